@@ -1,0 +1,32 @@
+"""The ``agentvln`` command."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+
+from agentvln.cli import router, serve, skills
+from agentvln.shared import __version__
+
+app = typer.Typer(
+    name="agentvln", help="AgentVLN: vision-and-language navigation as Zenoh skill services.",
+    no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False,
+)
+app.command("router")(router.router)
+app.command("serve")(serve.serve)
+app.add_typer(skills.app, name="skills")
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"agentvln {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                          help="print the version and exit")] = False,
+) -> None:
+    """AgentVLN command line."""

@@ -1,0 +1,83 @@
+"""Every Zenoh key expression of the system, built in one place (DESIGN.md, "Zenoh contract")."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+_SEGMENT = re.compile(r"^[A-Za-z0-9_\-.]+$")
+
+
+def check_segment(value: str, what: str) -> str:
+    """A key segment may not be empty or hold Zenoh's special characters (/ * $ ? # [ ])."""
+    if not _SEGMENT.match(value or ""):
+        raise ValueError(f"{what} {value!r} must be non-empty letters, digits, '_', '-' or '.'")
+    return value
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions of one robot: ``<ns>/<robot>/...``."""
+
+    namespace: str = "agentvln"
+    robot: str = "robot0"
+
+    def __post_init__(self) -> None:
+        check_segment(self.namespace, "namespace")
+        check_segment(self.robot, "robot")
+
+    @property
+    def prefix(self) -> str:
+        return f"{self.namespace}/{self.robot}"
+
+    def skill(self, service: str, skill: str) -> str:
+        return f"{self.prefix}/skill/{service}/{skill}"
+
+    def alive(self, service: str, skill: str) -> str:
+        return f"{self.prefix}/alive/{service}/{skill}"
+
+    def progress(self, service: str, skill: str, call_id: str) -> str:
+        """Progress of one call of a planning skill (pub/sub)."""
+        return f"{self.prefix}/progress/{service}/{skill}/{call_id}"
+
+    @property
+    def all_skills(self) -> str:
+        return f"{self.prefix}/skill/**"
+
+    @property
+    def all_alive(self) -> str:
+        return f"{self.prefix}/alive/**"
+
+    @property
+    def rgbd(self) -> str:
+        return f"{self.prefix}/sensor/rgbd"
+
+    @property
+    def body_state(self) -> str:
+        return f"{self.prefix}/body/state"
+
+    @property
+    def estop(self) -> str:
+        return f"{self.prefix}/safety/estop"
+
+    def task_event(self, task_id: str) -> str:
+        return f"{self.prefix}/task/{check_segment(task_id, 'task id')}/event"
+
+    @property
+    def all_task_events(self) -> str:
+        return f"{self.prefix}/task/*/event"
+
+    def parse_alive(self, key: str) -> tuple[str, str] | None:
+        """``<prefix>/alive/<service>/<skill>`` -> (service, skill), else None."""
+        head = f"{self.prefix}/alive/"
+        if not key.startswith(head):
+            return None
+        parts = key[len(head):].split("/")
+        return (parts[0], parts[1]) if len(parts) == 2 else None
+
+    def parse_skill(self, key: str) -> tuple[str, str] | None:
+        head = f"{self.prefix}/skill/"
+        if not key.startswith(head):
+            return None
+        parts = key[len(head):].split("/")
+        return (parts[0], parts[1]) if len(parts) == 2 else None

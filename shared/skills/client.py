@@ -1,0 +1,232 @@
+"""Calling skills: ``await client.call("perception/measure", request, timeout=...)``.
+
+Zero replies means the skill is not there or died mid-call (``SkillUnavailable``); Zenoh's
+``Timeout`` error reply means it was too slow (``SkillTimeout``); a JSON error reply is the skill
+saying no (``SkillReplyError``, or ``SkillInputRejected`` when the request never reached the
+handler). A call that times out or whose awaiting task is cancelled also sends ``?cancel`` for its
+call id, so a planning skill does not keep driving the robot for a caller that has gone.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, TypeVar, overload
+
+import zenoh
+from pydantic import BaseModel, ValidationError
+
+from agentvln.shared.codec import CodecError, Encoding, decode, encode, parse_encoding
+from agentvln.shared.keys import Keys
+from agentvln.shared.skills.errors import (
+    SkillBadReply,
+    SkillInputRejected,
+    SkillNotFound,
+    SkillReplyError,
+    SkillTimeout,
+    SkillUnavailable,
+)
+from agentvln.shared.skills.protocol import (
+    PARAM_CALL_ID,
+    PARAM_CANCEL,
+    PARAM_DESCRIBE,
+    CancelReply,
+    ErrorCode,
+    ProgressEvent,
+    SkillDescription,
+)
+
+log = logging.getLogger(__name__)
+ModelT = TypeVar("ModelT", bound=BaseModel)
+
+_INPUT_CODES = {c.value for c in (ErrorCode.MALFORMED_PAYLOAD, ErrorCode.INVALID_INPUT, ErrorCode.PAYLOAD_TOO_LARGE,
+                                  ErrorCode.UNSUPPORTED_ENCODING, ErrorCode.BAD_PARAMETERS)}
+_GRACE_S = 1.0  # beyond the zenoh timeout, in case the query is never finalised
+
+
+@dataclass(frozen=True)
+class SkillRef:
+    """A live skill, as discovery sees it."""
+
+    service: str
+    name: str
+    key: str
+
+    @property
+    def qualified_name(self) -> str:
+        return f"{self.service}/{self.name}"
+
+
+async def gather_replies(start: Callable[[zenoh.handlers.Callback], Any], timeout: float) -> list[Any]:
+    """Run a zenoh get-like call with callbacks, and await all its replies without blocking the loop."""
+    loop = asyncio.get_running_loop()
+    done: asyncio.Future[None] = loop.create_future()
+    replies: list[Any] = []
+
+    def finish() -> None:
+        if not done.done():
+            done.set_result(None)
+
+    handler = zenoh.handlers.Callback(replies.append, lambda: loop.call_soon_threadsafe(finish), indirect=False)
+    start(handler)
+    await asyncio.wait_for(done, timeout + _GRACE_S)
+    return replies
+
+
+class SkillClient:
+    """Calls, describes and discovers the skills of one robot over a session it does not own."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+        self.session = session
+        self.keys = keys
+
+    # -- calling -----------------------------------------------------------------------------
+
+    @overload
+    async def call(self, skill: str, request: BaseModel | dict[str, Any] | None = ..., *, output: type[ModelT],
+                   timeout: float = ..., encoding: Encoding = ..., call_id: str | None = ...,
+                   on_progress: Callable[[ProgressEvent], Any] | None = ...) -> ModelT: ...
+
+    @overload
+    async def call(self, skill: str, request: BaseModel | dict[str, Any] | None = ..., *, output: None = ...,
+                   timeout: float = ..., encoding: Encoding = ..., call_id: str | None = ...,
+                   on_progress: Callable[[ProgressEvent], Any] | None = ...) -> Any: ...
+
+    async def call(self, skill: str, request: BaseModel | dict[str, Any] | None = None, *,
+                   output: type[ModelT] | None = None, timeout: float = 10.0,
+                   encoding: Encoding = Encoding.MSGPACK, call_id: str | None = None,
+                   on_progress: Callable[[ProgressEvent], Any] | None = None) -> Any:
+        """Call a skill and return its result (validated into ``output`` when given)."""
+        payload = encode(request if request is not None else {}, encoding)
+        return await self.call_raw(skill, payload, output=output, timeout=timeout, encoding=encoding,
+                                   call_id=call_id, on_progress=on_progress)
+
+    async def call_raw(self, skill: str, payload: bytes, *, output: type[ModelT] | None = None,
+                       timeout: float = 10.0, encoding: Encoding = Encoding.JSON, call_id: str | None = None,
+                       on_progress: Callable[[ProgressEvent], Any] | None = None) -> Any:
+        """Call with a payload already encoded (the CLI sends what a person typed, for the skill to judge)."""
+        ref = await self.resolve(skill)
+        call_id = call_id or uuid.uuid4().hex
+        progress_sub = self._subscribe_progress(ref, call_id, on_progress) if on_progress else None
+        try:
+            replies = await self._get(ref, f"{PARAM_CALL_ID}={call_id}", payload, encoding, timeout)
+        except asyncio.CancelledError:
+            await self._cancel_quietly(ref, call_id)
+            raise
+        except asyncio.TimeoutError:  # zenoh never finalised the query: treat as a timeout
+            await self._cancel_quietly(ref, call_id)
+            raise SkillTimeout(ref.qualified_name, timeout) from None
+        finally:
+            if progress_sub is not None:
+                progress_sub.undeclare()
+        try:
+            return self._result(ref, replies, output, timeout)
+        except SkillTimeout:
+            await self._cancel_quietly(ref, call_id)
+            raise
+
+    async def cancel(self, skill: str, call_id: str | None = None, timeout: float = 2.0) -> list[str]:
+        """Cancel one in-flight call of a skill (or all of them); returns the call ids cancelled."""
+        ref = await self.resolve(skill)
+        selector = f"{PARAM_CANCEL}={call_id}" if call_id else PARAM_CANCEL
+        replies = await self._get(ref, selector, None, Encoding.JSON, timeout)
+        return self._result(ref, replies, CancelReply, timeout).cancelled
+
+    async def describe(self, skill: str, timeout: float = 3.0) -> SkillDescription:
+        ref = await self.resolve(skill)
+        replies = await self._get(ref, PARAM_DESCRIBE, None, Encoding.JSON, timeout)
+        return self._result(ref, replies, SkillDescription, timeout)
+
+    # -- discovery ---------------------------------------------------------------------------
+
+    async def list_skills(self, timeout: float = 1.0) -> list[SkillRef]:
+        """Live skills of this robot, from their liveliness tokens."""
+        replies = await gather_replies(
+            lambda h: self.session.liveliness().get(self.keys.all_alive, h, timeout=timeout), timeout)
+        refs = set()
+        for reply in replies:
+            if reply.ok is not None and (parsed := self.keys.parse_alive(str(reply.ok.key_expr))):
+                refs.add(SkillRef(parsed[0], parsed[1], self.keys.skill(*parsed)))
+        return sorted(refs, key=lambda r: r.qualified_name)
+
+    async def describe_all(self, timeout: float = 3.0) -> list[SkillDescription]:
+        """Descriptions of every live skill (the brain's tool list)."""
+        refs = await self.list_skills()
+        found = await asyncio.gather(*(self.describe(r.qualified_name, timeout) for r in refs), return_exceptions=True)
+        return [d for d in found if isinstance(d, SkillDescription)]
+
+    async def resolve(self, skill: str) -> SkillRef:
+        """``service/skill`` is used as is; a bare ``skill`` must match exactly one live skill."""
+        if "/" in skill:
+            service, _, name = skill.partition("/")
+            try:
+                return SkillRef(service, name, self.keys.skill(service, name))
+            except ValueError as exc:
+                raise SkillNotFound(skill, str(exc)) from None
+        matches = [r for r in await self.list_skills() if r.name == skill]
+        if len(matches) != 1:
+            have = ", ".join(r.qualified_name for r in matches) or "none is live"
+            raise SkillNotFound(skill, f"need exactly one live skill of that name ({have})")
+        return matches[0]
+
+    # -- plumbing ----------------------------------------------------------------------------
+
+    async def _get(self, ref: SkillRef, parameters: str, payload: bytes | None, encoding: Encoding,
+                   timeout: float) -> list[zenoh.Reply]:
+        kwargs: dict[str, Any] = {"timeout": timeout}
+        if payload is not None:
+            kwargs.update(payload=payload, encoding=encoding.value)
+        selector = f"{ref.key}?{parameters}" if parameters else ref.key
+        return await gather_replies(lambda h: self.session.get(selector, h, **kwargs), timeout)
+
+    def _result(self, ref: SkillRef, replies: list[zenoh.Reply], output: type[ModelT] | None, timeout: float) -> Any:
+        name = ref.qualified_name
+        if not replies:
+            raise SkillUnavailable(name, "no reply: the skill is not served or its process died")
+        reply = replies[0]
+        if reply.err is not None:
+            raise _error_from(name, reply.err, timeout)
+        sample = reply.ok
+        try:
+            value = decode(sample.payload.to_bytes(), parse_encoding(str(sample.encoding)), max_bytes=1 << 34)
+            return output.model_validate(value) if output is not None else value
+        except (CodecError, ValidationError) as exc:
+            raise SkillBadReply(name, f"unexpected reply: {exc}") from None
+
+    async def _cancel_quietly(self, ref: SkillRef, call_id: str) -> None:
+        try:
+            await asyncio.shield(self._get(ref, f"{PARAM_CANCEL}={call_id}", None, Encoding.JSON, 1.0))
+        except (Exception, asyncio.CancelledError):  # best effort: the caller is already leaving
+            log.debug("cancel of %s %s not delivered", ref.qualified_name, call_id)
+
+    def _subscribe_progress(self, ref: SkillRef, call_id: str, on_progress: Callable[[ProgressEvent], Any]) -> Any:
+        loop = asyncio.get_running_loop()
+
+        def deliver(sample: zenoh.Sample) -> None:
+            try:
+                event = ProgressEvent.model_validate_json(sample.payload.to_bytes())
+            except ValidationError:
+                return
+            loop.call_soon_threadsafe(on_progress, event)
+
+        key = self.keys.progress(ref.service, ref.name, call_id)
+        return self.session.declare_subscriber(key, zenoh.handlers.Callback(deliver, indirect=False))
+
+
+def _error_from(name: str, err: zenoh.ReplyError, timeout: float) -> Exception:
+    text = err.payload.to_bytes()
+    if str(err.encoding).startswith("application/json"):
+        try:
+            body = json.loads(text)
+            code, detail = str(body["error"]), str(body.get("detail", ""))
+        except (ValueError, KeyError, TypeError):
+            return SkillBadReply(name, f"error reply without a code: {text[:200]!r}")
+        cls = SkillInputRejected if code in _INPUT_CODES else SkillReplyError
+        return cls(name, code, detail, body.get("data"))
+    if text.strip() == b"Timeout":
+        return SkillTimeout(name, timeout)
+    return SkillReplyError(name, "zenoh_error", text.decode(errors="replace"))

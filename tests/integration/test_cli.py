@@ -1,0 +1,133 @@
+"""The `agentvln` command and the PyPI zenoh-cli probing real skills, as a person would."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from agentvln.shared import __version__
+from tests.conftest import Network
+from tests.support import BIN, REPO, run_cli
+
+pytestmark = pytest.mark.usefixtures("demo")
+ZENOH_CLI = str(BIN / "zenoh")
+
+
+def cli(network: Network, *args: str, stdin: bytes | None = None) -> subprocess.CompletedProcess[str]:
+    return run_cli(*args, env=network.env, stdin=stdin)
+
+
+def test_version() -> None:
+    done = run_cli("--version")
+    assert done.returncode == 0 and done.stdout.strip() == f"agentvln {__version__}"
+
+
+def test_skills_list_as_json(network: Network) -> None:
+    done = cli(network, "skills", "list", "--json")
+    assert done.returncode == 0, done.stderr
+    rows = {row["skill"]: row for row in json.loads(done.stdout)}
+    assert set(rows) == {"demo/add", "demo/echo", "demo/fail", "demo/frame", "demo/wait"}
+    assert rows["demo/wait"]["tau"] == "planning" and rows["demo/add"]["tau"] == "perception"
+
+
+def test_skills_list_table(network: Network) -> None:
+    done = cli(network, "skills", "list")
+    assert done.returncode == 0 and "demo/frame" in done.stdout and "5 live skills" in done.stdout
+
+
+def test_skills_describe(network: Network) -> None:
+    done = cli(network, "skills", "describe", "add")
+    assert done.returncode == 0
+    described = json.loads(done.stdout)
+    assert described["key"] == f"agentvln/{network.robot}/skill/demo/add"
+    assert described["input_schema"]["required"] == ["a", "b"]
+
+
+@pytest.mark.parametrize(("args", "code", "needle"), [
+    (["demo/add", '{"a": 2, "b": 40}'], 0, '"sum": 42.0'),
+    (["add", '{"a": 2, "b": 40}'], 0, '"sum": 42.0'),
+    (["demo/add", '{"a": 2}'], 1, "invalid_input"),
+    (["demo/add", '{"a": 2,'], 1, "malformed_payload"),
+    (["demo/fail", "{}"], 1, "skill_failed"),
+    (["demo/nope", "{}"], 2, "no reply"),
+    (["nope", "{}"], 2, "need exactly one"),
+    (["demo/wait", '{"seconds": 30}', "--timeout", "0.5"], 2, "no reply within"),
+])
+def test_skills_call_exit_codes(network: Network, args: list[str], code: int, needle: str) -> None:
+    done = cli(network, "skills", "call", *args)
+    assert done.returncode == code, (done.stdout, done.stderr)
+    assert needle in (done.stdout if code == 0 else done.stderr)
+
+
+def test_skills_call_reads_a_file_and_stdin(network: Network, tmp_path: Path) -> None:
+    request = tmp_path / "req.json"
+    request.write_text('{"a": 1, "b": 2}')
+    assert json.loads(cli(network, "skills", "call", "demo/add", f"@{request}").stdout)["sum"] == 3.0
+    assert json.loads(cli(network, "skills", "call", "demo/add", "-", stdin=b'{"a": 5, "b": 5}').stdout)["sum"] == 10.0
+    missing = cli(network, "skills", "call", "demo/add", f"@{tmp_path / 'missing.json'}")
+    assert missing.returncode == 2 and "cannot read" in missing.stderr
+
+
+def test_no_router_is_a_clear_fast_error(tmp_path: Path) -> None:
+    start = time.monotonic()
+    done = run_cli("skills", "list", "--connect", "tcp/127.0.0.1:1")
+    assert done.returncode == 2 and "cannot reach a Zenoh router" in done.stderr
+    assert time.monotonic() - start < 15
+
+
+@pytest.mark.parametrize(("target", "needle"), [
+    ("brain", "not implemented yet"),
+    ("warp-drive", "unknown service"),
+    ("missing_file.py:SERVICE", "no such file"),
+    (f"{REPO / 'examples' / 'demo_service.py'}:skills", "is not an agentvln Service"),
+])
+def test_serve_refuses_what_it_cannot_run(target: str, needle: str) -> None:
+    done = run_cli("serve", target, timeout=30)
+    assert done.returncode == 2 and needle in done.stderr
+
+
+def test_serve_reports_bad_configuration() -> None:
+    done = run_cli("serve", f"{REPO / 'examples' / 'demo_service.py'}:SERVICE",
+                   env={"AGENTVLN_MAX_CONCURRENCY": "zero"}, timeout=30)
+    assert done.returncode == 2 and "bad configuration" in done.stderr
+
+
+@pytest.fixture(scope="module")
+def zenoh_cli() -> str:
+    if not Path(ZENOH_CLI).exists() and shutil.which("zenoh") is None:
+        pytest.fail("zenoh-cli is not installed; it is part of the [test] extra")
+    return ZENOH_CLI if Path(ZENOH_CLI).exists() else shutil.which("zenoh")
+
+
+def test_zenoh_cli_calls_a_skill_with_json(network: Network, zenoh_cli: str) -> None:
+    key = f"agentvln/{network.robot}/skill/demo/add"
+    done = subprocess.run([zenoh_cli, "--mode", "client", "--connect", network.endpoint, "get", "-s", key,
+                           "-v", '{"a": 2, "b": 40}', "--decoder", "json"], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)["sum"] == 42.0
+
+
+def test_zenoh_cli_describes_a_skill(network: Network, zenoh_cli: str) -> None:
+    key = f"agentvln/{network.robot}/skill/demo/wait?describe"
+    done = subprocess.run([zenoh_cli, "--mode", "client", "--connect", network.endpoint, "get", "-s", key,
+                           "--decoder", "json"], capture_output=True, text=True, timeout=60)
+    assert json.loads(done.stdout)["tau"] == "planning"
+
+
+def test_zenoh_cli_sees_a_clear_error_for_a_typo(network: Network, zenoh_cli: str) -> None:
+    key = f"agentvln/{network.robot}/skill/demo/add"
+    done = subprocess.run([zenoh_cli, "--mode", "client", "--connect", network.endpoint, "get", "-s", key,
+                           "-v", '{"a": 2, "b": }', "--decoder", "json"], capture_output=True, text=True, timeout=60)
+    assert "malformed_payload" in done.stderr
+
+
+def test_module_entry_point() -> None:
+    done = subprocess.run([sys.executable, "-m", "agentvln.cli", "--version"], capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 0 and __version__ in done.stdout

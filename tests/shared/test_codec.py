@@ -1,0 +1,96 @@
+"""Codecs and array contracts: what arrives is decoded safely or refused with a clear code."""
+
+from __future__ import annotations
+
+import base64
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+from pydantic import BaseModel
+
+from agentvln.shared.arrays import ALLOWED_DTYPES, NDArray, array_from_wire, array_to_wire
+from agentvln.shared.codec import CodecError, Encoding, decode, encode, parse_encoding
+
+
+class Holder(BaseModel):
+    array: NDArray
+    label: str = "x"
+
+
+dtypes = st.sampled_from(sorted(ALLOWED_DTYPES)).map(np.dtype)
+
+
+@settings(max_examples=100, deadline=None)
+@given(array=dtypes.flatmap(lambda d: hnp.arrays(d, hnp.array_shapes(min_dims=0, max_dims=4, max_side=5))),
+       encoding=st.sampled_from(list(Encoding)))
+def test_any_allowed_array_round_trips(array: np.ndarray, encoding: Encoding) -> None:
+    back = Holder.model_validate(decode(encode(Holder(array=array), encoding), encoding)).array
+    assert back.dtype == array.dtype and back.shape == array.shape
+    assert np.array_equal(back, array, equal_nan=array.dtype.kind == "f")
+
+
+def test_non_contiguous_and_big_endian_arrays_are_sent_correctly() -> None:
+    a = np.arange(24, dtype=">f4").reshape(4, 6)[:, ::2]
+    back = array_from_wire(msgpack.unpackb(msgpack.packb(array_to_wire(a))))
+    assert np.array_equal(back, a) and back.dtype == np.dtype("<f4")
+
+
+@pytest.mark.parametrize(("wire", "message"), [
+    ({"dtype": "object", "shape": [1], "data": b"12345678"}, "not allowed"),
+    ({"dtype": "V8", "shape": [1], "data": b"12345678"}, "not allowed"),
+    ({"dtype": "float99", "shape": [1], "data": b""}, "unknown array dtype"),
+    ({"dtype": 5, "shape": [1], "data": b""}, "must be a string"),
+    ({"dtype": "uint8", "shape": [3], "data": b"ab"}, "needs 3"),
+    ({"dtype": "uint8", "shape": [True], "data": b"a"}, "non-negative integers"),
+    ({"dtype": "uint8", "shape": [1] * 9, "data": b"a"}, "at most 8"),
+    ({"dtype": "uint8", "shape": [2], "data": "!!notbase64"}, "base64"),
+    ({"dtype": "uint8", "shape": [2]}, "must be a map"),
+    ([1, 2, 3], "must be a map"),
+])
+def test_malformed_arrays_are_refused(wire: object, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        array_from_wire(wire)
+
+
+def test_json_form_is_base64() -> None:
+    wire = Holder(array=np.array([1, 2], np.uint16)).model_dump(mode="json")["array"]
+    assert wire == {"dtype": "uint16", "shape": [2], "data": base64.b64encode(b"\x01\x00\x02\x00").decode()}
+
+
+@pytest.mark.parametrize(("raw", "expected"), [
+    (None, Encoding.JSON), ("", Encoding.JSON), ("zenoh/bytes", Encoding.JSON), ("text/plain", Encoding.JSON),
+    ("application/json", Encoding.JSON), ("application/json;charset=utf-8", Encoding.JSON),
+    ("application/msgpack", Encoding.MSGPACK), ("application/x-msgpack", Encoding.MSGPACK),
+])
+def test_encodings_understood(raw: str | None, expected: Encoding) -> None:
+    assert parse_encoding(raw) is expected
+
+
+def test_unknown_encoding_is_refused() -> None:
+    with pytest.raises(CodecError) as exc:
+        parse_encoding("application/cbor")
+    assert exc.value.code == "unsupported_encoding"
+
+
+def test_size_limit_is_checked_before_parsing() -> None:
+    with pytest.raises(CodecError) as exc:
+        decode(b"x" * 101, Encoding.JSON, max_bytes=100)  # not JSON either: the size check comes first
+    assert exc.value.code == "payload_too_large"
+
+
+@pytest.mark.parametrize(("data", "encoding"), [
+    (b"{", Encoding.JSON), (b"\xff", Encoding.JSON), (b"\xc1", Encoding.MSGPACK),
+    (b"\x81\xa1", Encoding.MSGPACK), (msgpack.packb(1) + b"\x01", Encoding.MSGPACK),
+])
+def test_malformed_payloads_are_refused(data: bytes, encoding: Encoding) -> None:
+    with pytest.raises(CodecError) as exc:
+        decode(data, encoding)
+    assert exc.value.code == "malformed_payload"
+
+
+def test_empty_payload_is_an_empty_request() -> None:
+    assert decode(b"", Encoding.JSON) == {} and decode(b"", Encoding.MSGPACK) == {}

@@ -1,0 +1,90 @@
+"""Declaring skills: the contract comes from the code, and mistakes are caught at import time."""
+
+from __future__ import annotations
+
+import pytest
+from pydantic import BaseModel
+
+from agentvln.shared.skills import SkillContext, SkillSet, Tau, make_skill
+
+
+class In(BaseModel):
+    x: int
+
+
+class Out(BaseModel):
+    y: int
+
+
+def test_models_and_description_come_from_the_handler() -> None:
+    skills = SkillSet("svc")
+
+    @skills.skill(tau=Tau.PLANNING)
+    async def go(request: In, ctx: SkillContext) -> Out:
+        """Go somewhere.
+
+        More text.
+        """
+        return Out(y=request.x)
+
+    skill = skills["go"]
+    assert skill.input_model is In and skill.output_model is Out and not skill.blocking
+    assert skill.description == "Go somewhere.\n\nMore text." and skill.cancellable
+    described = skill.describe("k")
+    assert described.input_schema["properties"]["x"]["type"] == "integer"
+
+
+def test_plain_def_handlers_are_blocking() -> None:
+    def crunch(request: In) -> Out:
+        """Crunch numbers."""
+        return Out(y=request.x)
+
+    skill = make_skill(crunch, "svc", tau=Tau.PERCEPTION)
+    assert skill.blocking and not skill.takes_context and not skill.cancellable
+
+
+def test_declaration_mistakes() -> None:
+    async def undocumented(request: In) -> Out:
+        return Out(y=1)
+
+    async def untyped(request, ctx):  # type: ignore[no-untyped-def]
+        """Untyped."""
+
+    async def too_many(request: In, ctx: SkillContext, extra: int) -> Out:
+        """Too many."""
+        return Out(y=1)
+
+    with pytest.raises(ValueError, match="description"):
+        make_skill(undocumented, "svc", tau=Tau.PERCEPTION)
+    with pytest.raises(TypeError, match="pydantic model"):
+        make_skill(untyped, "svc", tau=Tau.PERCEPTION)
+    with pytest.raises(TypeError, match="handler must take"):
+        make_skill(too_many, "svc", tau=Tau.PERCEPTION)
+    with pytest.raises(ValueError, match="skill name"):
+        make_skill(undocumented, "svc", tau=Tau.PERCEPTION, name="bad/name", description="x")
+
+    skills = SkillSet("svc")
+    skills.add(make_skill(undocumented, "svc", tau=Tau.PERCEPTION, description="once"))
+    with pytest.raises(ValueError, match="twice"):
+        skills.add(make_skill(undocumented, "svc", tau=Tau.PERCEPTION, description="twice"))
+    with pytest.raises(KeyError, match="have"):
+        skills["nope"]
+
+
+async def test_context_cancellation_and_progress() -> None:
+    published = []
+
+    async def h(request: In, ctx: SkillContext) -> Out:
+        """H."""
+        return Out(y=1)
+
+    skill = make_skill(h, "svc", tau=Tau.PLANNING)
+    ctx = SkillContext(skill, "c1", publish=published.append)
+    ctx.progress({"a": 1})
+    ctx.progress(Out(y=2))
+    assert [(e.seq, e.data) for e in published] == [(0, {"a": 1}), (1, {"y": 2})]
+    assert not await ctx.wait_cancelled(0.01)
+    ctx.cancel()
+    assert ctx.cancelled and await ctx.wait_cancelled(1.0)
+    with pytest.raises(Exception, match="cancelled"):
+        ctx.raise_if_cancelled()
