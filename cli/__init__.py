@@ -1,0 +1,1 @@
+"""The ``agentvln`` command line (``cli/`` -> ``agentvln.cli``)."""

@@ -1,0 +1,1 @@
+"""AgentVLN services: one sub-package per process (``services/<name>/`` -> ``agentvln.services.<name>``)."""

@@ -15,6 +15,7 @@ import msgpack
 import numpy as np
 from pydantic import BaseModel
 
+from agentvln.shared import msgpack_fast
 from agentvln.shared.arrays import array_to_wire
 
 DEFAULT_MAX_PAYLOAD_BYTES = 32 * 1024 * 1024
@@ -88,7 +89,7 @@ def encode(value: Any, encoding: Encoding) -> bytes:
         return json.dumps(value, default=_json_default, separators=(",", ":")).encode()
     if isinstance(value, BaseModel):
         value = value.model_dump(mode="python")
-    return msgpack.packb(value, default=_msgpack_default, use_bin_type=True)
+    return msgpack_fast.packb(value, default=_msgpack_default)
 
 
 def decode(data: bytes | bytearray | memoryview, encoding: Encoding, *, max_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES) -> Any:
@@ -106,6 +107,6 @@ def decode(data: bytes | bytearray | memoryview, encoding: Encoding, *, max_byte
     if size == 0:
         return {}
     try:
-        return msgpack.unpackb(bytes(data), raw=False, strict_map_key=False)
+        return msgpack_fast.unpackb(data)
     except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as exc:
         raise CodecError("malformed_payload", f"not valid msgpack: {exc}") from None

@@ -51,3 +51,4 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
         zenoh.init_log_from_env_or("error")
         _logging_ready = True
     return zenoh.open(zenoh_config(settings))
+

@@ -1,0 +1,1 @@
+"""The brain service; see README.md in this folder."""

@@ -1,0 +1,1 @@
+"""The gateway service; see README.md in this folder."""

@@ -1,0 +1,24 @@
+# One image for every AgentVLN process; docker-compose.yml picks the command (`agentvln ...`).
+# The same commands run as local processes in the tests (tests/test_packaging.py checks them).
+FROM python:3.11-slim
+
+ENV PIP_NO_CACHE_DIR=1 PYTHONUNBUFFERED=1
+WORKDIR /opt/agentvln
+
+# Dependencies first, so source edits do not reinstall them.
+COPY pyproject.toml setup.py README.md ./
+COPY shared/__init__.py shared/__init__.py
+COPY services/__init__.py services/__init__.py
+COPY cli/__init__.py cli/__init__.py
+RUN pip install .
+
+COPY shared shared
+COPY services services
+COPY cli cli
+COPY examples examples
+RUN pip install --no-deps . && agentvln --version
+
+# Every process joins the router service of docker-compose.yml unless told otherwise.
+ENV AGENTVLN_ZENOH_CONNECT=tcp/router:7447
+ENTRYPOINT ["agentvln"]
+CMD ["--help"]
