@@ -133,16 +133,32 @@ class SkillServer:
     # -- query path --------------------------------------------------------------------------
 
     def _on_query_for(self, skill: Skill[Any, Any], key: str) -> Callable[[zenoh.Query], None]:
-        def on_query(query: zenoh.Query) -> None:  # on a zenoh thread: schedule and return at once
+        description = skill.describe(key).model_dump_json().encode()
+
+        def on_query(query: zenoh.Query) -> None:
+            """On a zenoh thread: answer control queries at once, schedule calls onto the loop.
+
+            ``describe`` and ``cancel`` never wait behind busy handlers (a cancel is a safety path).
+            """
             reply = _Reply(query, key)
-            loop = self._loop
-            if loop is None or loop.is_closed() or self._closing:
-                reply.err(ErrorCode.SHUTTING_DOWN.value, "the service is shutting down")
-                return
             try:
+                params = query.parameters
+                if PARAM_DESCRIBE in params:
+                    reply.ok(description, Encoding.JSON)
+                    return
+                if PARAM_CANCEL in params:
+                    reply.ok(self._cancel(skill, params.get(PARAM_CANCEL) or "").model_dump_json().encode(), Encoding.JSON)
+                    return
+                loop = self._loop
+                if loop is None or loop.is_closed() or self._closing:
+                    reply.err(ErrorCode.SHUTTING_DOWN.value, "the service is shutting down")
+                    return
                 loop.call_soon_threadsafe(self._spawn, skill, query, reply)
-            except RuntimeError:  # loop closed between the check and the call
+            except RuntimeError:  # the loop closed between the check and the call
                 reply.err(ErrorCode.SHUTTING_DOWN.value, "the service is shutting down")
+            except Exception as exc:  # never leave a query unanswered
+                log.exception("control query on %s failed", key)
+                reply.err(ErrorCode.SKILL_FAILED.value, f"{type(exc).__name__}: {exc}")
 
         return on_query
 
@@ -153,13 +169,7 @@ class SkillServer:
 
     async def _answer(self, skill: Skill[Any, Any], query: zenoh.Query, reply: _Reply) -> None:
         try:
-            params = query.parameters
-            if PARAM_DESCRIBE in params:
-                reply.ok(skill.describe(reply.key).model_dump_json().encode(), Encoding.JSON)
-            elif PARAM_CANCEL in params:
-                reply.ok(self._cancel(skill, params.get(PARAM_CANCEL) or "").model_dump_json().encode(), Encoding.JSON)
-            else:
-                await self._run(skill, query, reply, _call_id(params.get(PARAM_CALL_ID)))
+            await self._run(skill, query, reply, _call_id(query.parameters.get(PARAM_CALL_ID)))
         except SkillError as exc:
             reply.err(exc.code, exc.detail, exc.data)
         except CodecError as exc:
@@ -174,10 +184,13 @@ class SkillServer:
             reply.err(ErrorCode.SKILL_FAILED.value, "the skill ended without replying")  # no-op if answered
 
     def _cancel(self, skill: Skill[Any, Any], call_id: str) -> CancelReply:
-        hits = [cid for cid, (ctx, _, _) in self._inflight.items()
+        """Thread-safe: runs on a zenoh thread; ``SkillContext.cancel`` hands over to the loop."""
+        hits = [cid for cid, (ctx, _, _) in list(self._inflight.items())
                 if ctx.skill is skill and (not call_id or cid == call_id)]
         for cid in hits:
-            self._inflight[cid][0].cancel()
+            entry = self._inflight.get(cid)
+            if entry is not None:
+                entry[0].cancel()
         return CancelReply(cancelled=hits)
 
     async def _run(self, skill: Skill[Any, Any], query: zenoh.Query, reply: _Reply, call_id: str) -> None:

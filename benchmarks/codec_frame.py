@@ -1,0 +1,60 @@
+"""Encoding a 640x480 RGB-D frame: plain msgpack against the one-copy path the codec uses.
+
+    .venv/bin/python benchmarks/codec_frame.py
+
+Justifies shared/msgpack_fast.py: the same bytes on the wire, fewer copies of the arrays.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from agentvln.shared import msgpack_fast  # noqa: E402
+from agentvln.shared.codec import _msgpack_default  # noqa: E402
+from agentvln.shared.messages import CameraIntrinsics, Pose, RGBDFrame  # noqa: E402
+
+
+def frame() -> RGBDFrame:
+    rng = np.random.default_rng(0)
+    return RGBDFrame(seq=0, stamp=0.0, intrinsics=CameraIntrinsics.from_hfov(), pose=Pose(),
+                     rgb=rng.integers(0, 255, (480, 640, 3), dtype=np.uint8),
+                     depth=rng.random((480, 640), dtype=np.float32))
+
+
+def median_ms(fn, n: int = 200) -> float:
+    for _ in range(10):
+        fn()
+    samples = []
+    for _ in range(n):
+        t = time.perf_counter()
+        fn()
+        samples.append(time.perf_counter() - t)
+    return float(np.median(samples) * 1e3)
+
+
+def main() -> None:
+    value = frame().model_dump(mode="python")
+    plain = msgpack.packb(value, default=_msgpack_default, use_bin_type=True)
+    fast = msgpack_fast.packb(value, default=_msgpack_default)
+    assert plain == fast, "the fast path must produce the same bytes"
+    rows = [
+        ("pack: msgpack.packb", median_ms(lambda: msgpack.packb(value, default=_msgpack_default, use_bin_type=True))),
+        ("pack: msgpack_fast.packb", median_ms(lambda: msgpack_fast.packb(value, default=_msgpack_default))),
+        ("unpack: msgpack.unpackb", median_ms(lambda: msgpack.unpackb(plain, raw=False))),
+        ("unpack: msgpack_fast.unpackb", median_ms(lambda: msgpack_fast.unpackb(plain))),
+    ]
+    print(f"RGB-D frame, {len(plain):,} B of msgpack")
+    for name, ms in rows:
+        print(f"{name:<32}{ms:8.3f} ms")
+    print(f"pack   x{rows[0][1] / rows[1][1]:.2f} faster, unpack x{rows[2][1] / rows[3][1]:.2f} faster")
+
+
+if __name__ == "__main__":
+    main()
