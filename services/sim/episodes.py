@@ -1,0 +1,222 @@
+"""Episodes in the R2R-CE / VLN-CE on-disk format, and their generation from scenes.
+
+On disk (``.json.gz`` or ``.json``): ``{"episodes": [...]}`` with episode_id, scene_id,
+start_position, start_rotation, goals[{position, radius}], reference_path, info.geodesic_distance
+and instruction.instruction_text - positions in Habitat's y-up frame ``(x, z, -y)`` of ours and
+rotations as Habitat quaternions ``[x, y, z, w]``; this module is the only place that converts.
+
+Splits: ``train`` and ``val_seen`` use the train scenes (seeds from 0), with different episodes;
+``val_unseen`` uses held-out scenes (seeds from 500000).
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+import math
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, Field, ValidationError
+
+from agentvln.services.sim.generator import generate, scene_id_for, seed_of
+from agentvln.services.sim.instructions import generate_instruction, goal_candidates, goal_point
+from agentvln.services.sim.navigation import NavGrid, path_length
+from agentvln.services.sim.scene import Scene
+
+Split = Literal["train", "val_seen", "val_unseen"]
+SPLIT_SCENE_SEED0: dict[str, int] = {"train": 0, "val_seen": 0, "val_unseen": 500_000}
+_SPLIT_STREAM = {"train": 1, "val_seen": 2, "val_unseen": 3}
+SUCCESS_RADIUS = 3.0
+MAX_EPISODE_FILE_BYTES = 512 * 1024 * 1024
+
+
+# -- Habitat conversion (the file boundary) ----------------------------------------------------
+
+def to_habitat(x: float, y: float, z: float = 0.0) -> list[float]:
+    return [float(x), float(z), float(-y)]
+
+
+def from_habitat(p: list[float]) -> tuple[float, float, float]:
+    return float(p[0]), float(-p[2]), float(p[1])
+
+
+def yaw_to_habitat_rotation(yaw: float) -> list[float]:
+    """Habitat agents face -z; our yaw is the heading in the x-y plane, counter-clockwise from +x."""
+    phi = yaw - math.pi / 2
+    return [0.0, math.sin(phi / 2), 0.0, math.cos(phi / 2)]
+
+
+def habitat_rotation_to_yaw(q: list[float]) -> float:
+    x, y, z, w = q
+    # the heading of the rotated -z axis, projected onto the floor
+    fx = -(2 * (x * z + w * y))
+    fz = -(1 - 2 * (x * x + y * y))
+    return math.atan2(-fz, fx)
+
+
+# -- the file format ---------------------------------------------------------------------------
+
+class Goal(BaseModel):
+    position: list[float] = Field(min_length=3, max_length=3)
+    radius: float = SUCCESS_RADIUS
+
+
+class InstructionText(BaseModel):
+    instruction_text: str = Field(min_length=1)
+    instruction_tokens: list[int] = Field(default_factory=list)
+
+
+class Episode(BaseModel):
+    """One R2R-CE episode (extra fields of other datasets are kept, not required)."""
+
+    model_config = {"extra": "allow"}
+
+    episode_id: int | str
+    trajectory_id: int | None = None
+    scene_id: str
+    start_position: list[float] = Field(min_length=3, max_length=3)
+    start_rotation: list[float] = Field(min_length=4, max_length=4)
+    goals: list[Goal] = Field(min_length=1)
+    reference_path: list[list[float]] = Field(default_factory=list)
+    instruction: InstructionText
+    info: dict[str, Any] = Field(default_factory=dict)
+
+    @property
+    def scene_key(self) -> str:
+        """The scene's id without directories or extension (``mp3d/x/x.glb`` -> ``x``)."""
+        return Path(self.scene_id).name.removesuffix(".glb").removesuffix(".json")
+
+    @property
+    def start(self) -> tuple[float, float, float]:
+        x, y, _ = from_habitat(self.start_position)
+        return x, y, habitat_rotation_to_yaw(self.start_rotation)
+
+    @property
+    def goal(self) -> tuple[float, float]:
+        x, y, _ = from_habitat(self.goals[0].position)
+        return x, y
+
+    @property
+    def reference(self) -> list[tuple[float, float]]:
+        return [from_habitat(p)[:2] for p in self.reference_path]
+
+
+class EpisodeFile(BaseModel):
+    model_config = {"extra": "allow"}
+
+    episodes: list[Episode]
+
+
+def load_episodes(path: Path) -> list[Episode]:
+    """Read an R2R-CE episode file, with a clear error for anything unreadable or malformed."""
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        if size > MAX_EPISODE_FILE_BYTES:
+            raise ValueError(f"{path} is {size} bytes; the limit is {MAX_EPISODE_FILE_BYTES}")
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"cannot read episode file {path}: {exc.strerror}") from None
+    try:
+        if raw[:2] == b"\x1f\x8b":
+            raw = gzip.decompress(raw)
+        data = json.loads(raw)
+    except (OSError, EOFError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"episode file {path} is not (gzipped) JSON: {exc}") from None
+    try:
+        return EpisodeFile.model_validate(data).episodes
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(map(str, first["loc"]))
+        raise ValueError(f"episode file {path} is malformed at {where}: {first['msg']}") from None
+
+
+def save_episodes(path: Path, episodes: list[Episode]) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps({"episodes": [e.model_dump(mode="json") for e in episodes]}).encode()
+    path.write_bytes(gzip.compress(text, mtime=0) if path.suffix == ".gz" else text)
+
+
+# -- generation ---------------------------------------------------------------------------------
+
+def split_scene_seeds(split: Split, scenes: int) -> list[int]:
+    base = SPLIT_SCENE_SEED0[split]
+    return list(range(base, base + scenes))
+
+
+def scene_episodes(scene: Scene, grid: NavGrid, split: Split, count: int, first_id: int,
+                   min_geodesic: float = 4.0, max_geodesic: float = 20.0, tries: int = 400) -> list[Episode]:
+    """Up to ``count`` episodes in one scene, deterministic for (scene, split)."""
+    rng = np.random.default_rng([scene.seed, _SPLIT_STREAM[split], 0x65706973])
+    goals = goal_candidates(scene)
+    cells = np.argwhere(grid.navigable)
+    episodes: list[Episode] = []
+    for _ in range(tries):
+        if len(episodes) >= count or not goals:
+            break
+        goal_obj = goals[int(rng.integers(len(goals)))]
+        goal = goal_point(grid, goal_obj, rng)
+        if goal is None:
+            continue
+        field_, _ = grid.distance_field(*goal)
+        reach = np.isfinite(field_) & (field_ >= min_geodesic) & (field_ <= max_geodesic)
+        options = np.argwhere(reach)
+        if len(options) == 0:
+            continue
+        r, c = options[int(rng.integers(len(options)))]
+        start = grid.center_of(int(r), int(c))
+        if not grid.fits(*start):
+            continue
+        path = grid.shortest_path(start, goal)
+        if len(path) < 2:
+            continue
+        yaw = float(rng.uniform(-math.pi, math.pi))
+        instruction = generate_instruction(rng, scene, path, yaw, goal_obj)
+        if instruction is None:
+            continue
+        geodesic = float(grid.geodesic_in(field_, start))
+        episodes.append(Episode(
+            episode_id=first_id + len(episodes), trajectory_id=first_id + len(episodes), scene_id=scene.scene_id,
+            start_position=to_habitat(*start), start_rotation=yaw_to_habitat_rotation(yaw),
+            goals=[Goal(position=to_habitat(*goal), radius=SUCCESS_RADIUS)],
+            reference_path=[to_habitat(*p) for p in resample(path, 2.0)],
+            instruction=InstructionText(instruction_text=instruction.text),
+            info={"geodesic_distance": round(geodesic, 4), "split": split, "goal_instance": goal_obj.instance,
+                  "goal_category": goal_obj.category, "goal_room": scene.rooms[goal_obj.room].type,
+                  "landmarks": [{"instance": m.instance, "name": m.name, "side": m.side} for m in instruction.landmarks],
+                  "path_length": round(path_length(path), 4)},
+        ))
+    return episodes
+
+
+def resample(path: list[tuple[float, float]], spacing: float) -> list[tuple[float, float]]:
+    """Keep every vertex and add points so that no two consecutive points are over ``spacing`` apart."""
+    out = [path[0]]
+    for a, b in zip(path, path[1:], strict=False):
+        n = max(1, int(math.ceil(math.dist(a, b) / spacing)))
+        out += [(a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n) for k in range(1, n + 1)]
+    return [(round(x, 4), round(y, 4)) for x, y in out]
+
+
+def generate_split(split: Split, scenes: int, per_scene: int, radius: float = 0.18) -> Iterator[tuple[Scene, list[Episode]]]:
+    """Scenes of a split with their episodes, one scene at a time (for progress bars)."""
+    next_id = 0
+    for seed in split_scene_seeds(split, scenes):
+        scene = generate(seed)
+        grid = NavGrid(scene, radius=radius)
+        episodes = scene_episodes(scene, grid, split, per_scene, next_id)
+        next_id += per_scene
+        yield scene, episodes
+
+
+def scene_for(episode: Episode) -> Scene:
+    """The scene an episode names (regenerated from its id: scenes are a function of their seed)."""
+    return generate(seed_of(episode.scene_key))
+
+
+__all__ = ["Episode", "EpisodeFile", "generate_split", "load_episodes", "save_episodes", "scene_episodes",
+           "scene_for", "scene_id_for"]
