@@ -5,6 +5,11 @@ FROM python:3.11-slim
 ENV PIP_NO_CACHE_DIR=1 PYTHONUNBUFFERED=1
 WORKDIR /opt/agentvln
 
+# Mesa's EGL and OSMesa: the simulator renders headless on the CPU (or a GPU's EGL when present).
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends libegl1 libgl1-mesa-dri libosmesa6 \
+    && rm -rf /var/lib/apt/lists/*
+
 # Dependencies first, so source edits do not reinstall them.
 COPY pyproject.toml setup.py README.md ./
 COPY shared/__init__.py shared/__init__.py

@@ -5,9 +5,8 @@
 # IPC namespace. Probe skills from the host with
 #   agentvln skills list --connect tcp/127.0.0.1:7447
 #
-# The simulator, perception, planner, brain and gateway services join this file as their
-# issues land (see services/<name>/README.md). Until then `--profile demo` adds the framework's
-# demo skill service.
+# Perception, planner, brain and gateway join this file as their issues land (see
+# services/<name>/README.md). `--profile demo` adds the framework's demo skill service.
 
 x-agentvln: &agentvln
   image: agentvln:latest
@@ -31,6 +30,16 @@ services:
       - "127.0.0.1:7447:7447"
     ipc: shareable
     shm_size: "512m"
+
+  sim:
+    <<: *agentvln
+    command: ["serve", "sim"]
+    environment:
+      AGENTVLN_ZENOH_CONNECT: tcp/router:7447
+      AGENTVLN_ROBOT: ${AGENTVLN_ROBOT:-robot0}
+      AGENTVLN_LOG_LEVEL: ${AGENTVLN_LOG_LEVEL:-INFO}
+      AGENTVLN_SIM_SCENE: ${AGENTVLN_SIM_SCENE:-apt1-000000}
+      MUJOCO_GL: ${MUJOCO_GL:-egl}
 
   demo:
     <<: *agentvln

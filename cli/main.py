@@ -6,7 +6,7 @@ from typing import Annotated
 
 import typer
 
-from agentvln.cli import router, serve, skills
+from agentvln.cli import episodes, router, serve, skills
 from agentvln.shared import __version__
 
 app = typer.Typer(
@@ -16,6 +16,7 @@ app = typer.Typer(
 app.command("router")(router.router)
 app.command("serve")(serve.serve)
 app.add_typer(skills.app, name="skills")
+app.add_typer(episodes.app, name="episodes")
 
 
 def _version(value: bool) -> None:

@@ -191,6 +191,22 @@ class CandidateWaypoint(BaseModel):
     source: Literal["frontier", "path", "truth"] = "frontier"
 
 
+class BodyState(BaseModel):
+    """What a body (simulated or real) publishes on ``<ns>/<robot>/body/state``."""
+
+    seq: int = Field(ge=0)
+    stamp: float = Field(default_factory=time.time)
+    x: float
+    y: float
+    yaw: float = Field(description="heading in radians, counter-clockwise from world +x")
+    v: float = Field(default=0.0, description="commanded forward velocity, m/s")
+    omega: float = Field(default=0.0, description="commanded turn rate, rad/s")
+    estop: bool = False
+    collided: bool = Field(default=False, description="the last motion was blocked")
+    scene_id: str | None = None
+    episode_id: str | None = None
+
+
 class TaskState(str, Enum):
     QUEUED = "queued"
     RUNNING = "running"

@@ -123,8 +123,9 @@ def _try_generate(rng: np.random.Generator, seed: int, scene_id: str) -> Scene |
         return None
     objects = _structure(rooms, doors, walls, width, depth)
     placer = _Placer(rng, rooms, doors, width, depth, first_instance=len(objects) + 1)
-    for room in rooms:
-        placer.furnish(room)
+    for room in sorted(rooms, key=lambda r: r.area):  # small rooms first: they are the hard ones
+        if not placer.furnish(room):
+            return None
     floors = {r.index: FLOORS[r.type] for r in rooms}
     return Scene(scene_id=scene_id, generator=GENERATOR, seed=seed, width=width, depth=depth, rooms=rooms,
                  doors=doors, objects=objects + placer.objects, floor_colours=floors)
@@ -282,10 +283,24 @@ class _Placer:
 
     # -- per room ---------------------------------------------------------------------------
 
-    def furnish(self, room: Room) -> None:
+    def furnish(self, room: Room, attempts: int = 8) -> bool:
+        """Furnish a room so that it has every must-have of its type; False if that cannot be done."""
+        required = {c for c, _, lo, _ in ROOM_FURNITURE[room.type] if lo > 0}
+        for _ in range(attempts):
+            kept, instance = len(self.objects), self.next_instance
+            self._furnish_once(room)
+            if required <= {o.category for o in self.objects[kept:]}:
+                return True
+            del self.objects[kept:]
+            self.next_instance = instance
+            self._rects[room.index] = []
+        return False
+
+    def _furnish_once(self, room: Room) -> None:
         for category, mode, lo, hi in ROOM_FURNITURE[room.type]:
-            for _ in range(int(self.rng.integers(lo, hi + 1))):
-                placed = self._place(room, category, mode)
+            present = sum(1 for o in self.objects if o.room == room.index and o.category == category)
+            for k in range(max(0, int(self.rng.integers(lo, hi + 1)) - present)):
+                placed = self._place(room, category, mode, tries=80 if k < lo else 25)
                 if placed is not None:
                     self._companions(room, placed)
 
@@ -305,6 +320,16 @@ class _Placer:
             fx, fy = _front(quarter)
             reach = (hy if fy else hx) + 0.7
             self._place_at(room, "coffee_table", (x + fx * reach, y + fy * reach), quarter)
+        elif obj.category == "counter":  # a kitchen row: sink and oven beside the counter, same wall
+            fx, fy = _front(quarter)
+            sx, sy = -fy, fx
+            half_len = hx if sx else hy
+            back = (x - fx * (hy if fy else hx), y - fy * (hy if fy else hx))
+            for category, sign in (("sink", 1), ("oven", -1)):
+                w, d, colour = CATEGORIES[category].sample(self.rng)
+                along = half_len + w / 2 + 0.02
+                pos = (back[0] + fx * (d / 2 + 0.01) + sign * sx * along, back[1] + fy * (d / 2 + 0.01) + sign * sy * along)
+                self._place_at(room, category, pos, quarter, (w, d, colour))
         elif obj.category == "bed":
             fx, fy = _front(quarter)
             sx, sy = -fy, fx  # along the headboard wall
@@ -382,14 +407,14 @@ class _Placer:
         for door in self.doors:
             if room.index not in door.rooms:
                 continue
-            half = door.width / 2 + 0.2
+            half, reach = door.width / 2 + 0.1, 0.8
             if door.axis == "x":
                 inward = 1 if abs(room.x0 - door.coord) < 1e-6 else -1
-                xs = sorted((door.coord, door.coord + inward * 1.1))
+                xs = sorted((door.coord, door.coord + inward * reach))
                 zones.append((xs[0], door.center - half, xs[1], door.center + half))
             else:
                 inward = 1 if abs(room.y0 - door.coord) < 1e-6 else -1
-                ys = sorted((door.coord, door.coord + inward * 1.1))
+                ys = sorted((door.coord, door.coord + inward * reach))
                 zones.append((door.center - half, ys[0], door.center + half, ys[1]))
         return zones
 

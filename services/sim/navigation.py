@@ -62,6 +62,43 @@ class Footprints:
             out[start:start + chunk] = best
         return out
 
+    def segment_clearance(self, a: tuple[float, float], b: tuple[float, float]) -> float:
+        """Exact distance from the segment a-b to the nearest obstacle (0 if it touches one)."""
+        pa, pb = np.asarray(a, float), np.asarray(b, float)
+        best = float(self.clearance(np.stack([pa, pb])).min())
+        if len(self.rects):
+            r = self.rects
+            if _segment_hits_rects(pa, pb, r).any():
+                return 0.0
+            corners = np.concatenate([r[:, [0, 1]], r[:, [0, 3]], r[:, [2, 1]], r[:, [2, 3]]])
+            best = min(best, float(_point_segment_distance(corners, pa, pb).min()))
+        if len(self.circles):
+            c = self.circles
+            d = _point_segment_distance(c[:, :2], pa, pb) - c[:, 2]
+            best = min(best, float(np.maximum(d, 0.0).min()))
+        return best
+
+
+def _point_segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    d = b - a
+    length2 = float(d @ d)
+    t = np.zeros(len(points)) if length2 == 0 else np.clip((points - a) @ d / length2, 0.0, 1.0)
+    return np.hypot(*(points - (a + t[:, None] * d)).T)
+
+
+def _segment_hits_rects(a: np.ndarray, b: np.ndarray, rects: np.ndarray) -> np.ndarray:
+    """Liang-Barsky: which rectangles the segment a-b passes through."""
+    t0, t1 = np.zeros(len(rects)), np.ones(len(rects))
+    hit = np.ones(len(rects), bool)
+    for axis, (lo, hi) in enumerate(((0, 2), (1, 3))):
+        d = b[axis] - a[axis]
+        if abs(d) < 1e-12:
+            hit &= (a[axis] >= rects[:, lo]) & (a[axis] <= rects[:, hi])
+            continue
+        e, x = (rects[:, lo] - a[axis]) / d, (rects[:, hi] - a[axis]) / d
+        t0, t1 = np.maximum(t0, np.minimum(e, x)), np.minimum(t1, np.maximum(e, x))
+    return hit & (t0 <= t1)
+
 
 @dataclass
 class NavGrid:
@@ -206,10 +243,9 @@ class NavGrid:
             i = j
         return out
 
-    def segment_clear(self, a: tuple[float, float], b: tuple[float, float], step: float = 0.05) -> bool:
-        n = max(2, int(math.ceil(math.hypot(b[0] - a[0], b[1] - a[1]) / step)) + 1)
-        pts = np.linspace(a, b, n)
-        return bool((self.footprints.clearance(pts) >= self.radius - 1e-9).all())
+    def segment_clear(self, a: tuple[float, float], b: tuple[float, float]) -> bool:
+        """Exact: the disc can slide from a to b touching nothing."""
+        return self.footprints.segment_clearance(a, b) >= self.radius - 1e-9
 
 
 def path_length(points: list[tuple[float, float]]) -> float:

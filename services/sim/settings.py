@@ -1,0 +1,35 @@
+"""Configuration of the simulator service (env prefix ``AGENTVLN_SIM_``, or a ``sim:`` YAML section)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import SettingsConfigDict
+
+from agentvln.shared.config import ServiceSettings
+
+
+class SimSettings(ServiceSettings):
+    model_config = SettingsConfigDict(env_prefix="AGENTVLN_SIM_", extra="ignore", populate_by_name=True)
+
+    scene: str = Field(default="apt1-000000", description="scene loaded at start (until a reset)")
+    episodes_file: Path | None = Field(default=None, description="R2R-CE episode file that `reset` reads ids from")
+    width: int = Field(default=640, ge=32, le=1920)
+    height: int = Field(default=480, ge=32, le=1080)
+    hfov_deg: float = Field(default=110.0, gt=10, lt=170)
+    camera_height: float = Field(default=1.25, gt=0.1, lt=2.4, description="metres above the floor")
+    tilt_deg: float = Field(default=0.0, ge=-45, le=45, description="camera pitch, positive looks down")
+    render_backend: Literal["auto", "egl", "osmesa"] = Field(default="auto", description="auto: EGL, else OSMesa")
+    agent_radius: float = Field(default=0.18, gt=0.05, le=0.5)
+    forward_step: float = Field(default=0.25, gt=0, le=1.0, description="metres per forward primitive")
+    turn_step_deg: float = Field(default=15.0, gt=0, le=90, description="degrees per turn primitive")
+    noise_factor: float = Field(default=0.0, ge=0.0, lt=1.0, description="actuation noise f (0: none)")
+    noise_seed: int = 0
+    max_v: float = Field(default=0.5, gt=0, le=2.0, description="velocity mode clamp, m/s")
+    max_omega: float = Field(default=1.0, gt=0, le=4.0, description="velocity mode clamp, rad/s")
+    deadman_s: float = Field(default=0.5, gt=0, le=5.0, description="velocity falls to zero without commands")
+    control_hz: float = Field(default=20.0, ge=1, le=200)
+    publish_frames: bool = Field(default=True, description="publish a frame on sensor/rgbd after each motion")
+    publish_instances: bool = Field(default=False, description="include instance ids in published frames")

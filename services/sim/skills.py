@@ -1,0 +1,235 @@
+"""The simulator's skills: the body contract (`observe`, `act`, `drive`) plus sim-only `reset` and `truth`.
+
+Every call runs on the simulator's one thread (it owns the GL context and the body), so calls
+never interleave inside the simulator.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, Field, field_validator, model_validator
+
+from agentvln.services.sim.state import SimState
+from agentvln.shared.messages import BodyState, RGBDFrame
+from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
+
+skills = SkillSet("sim")
+
+
+def _state(ctx: SkillContext) -> SimState:
+    return ctx.state  # type: ignore[no-any-return]
+
+
+class ObserveRequest(BaseModel):
+    instances: bool = Field(default=False, description="also return per-pixel instance ids (simulator only)")
+
+
+class Observation(BaseModel):
+    frame: RGBDFrame
+    state: BodyState
+    categories: dict[int, str] | None = Field(default=None, description="instance id -> category, with instances")
+
+
+@skills.skill(tau=Tau.PERCEPTION)
+async def observe(request: ObserveRequest, ctx: SkillContext) -> Observation:
+    """The latest RGB-D frame with camera intrinsics and pose (camera to world), and the body state."""
+    state = _state(ctx)
+
+    def run() -> Observation:
+        frame = state.world.observe(instances=request.instances)
+        assert state.world.scene is not None
+        categories = state.world.scene.instance_categories() if request.instances else None
+        return Observation(frame=frame, state=state.body_state(), categories=categories)
+
+    return await state.run(run)
+
+
+class ActRequest(BaseModel):
+    """One primitive: a named action with the configured amount, or an explicit amount."""
+
+    action: Literal["forward", "left", "right"] | None = Field(
+        default=None, description="forward (default 0.25 m), left / right (default 15 degrees)")
+    forward: float | None = Field(default=None, ge=-2.0, le=2.0, description="metres; negative backs up")
+    turn: float | None = Field(default=None, ge=-180.0, le=180.0, description="degrees, positive to the left")
+
+    @field_validator("forward", "turn")
+    @classmethod
+    def _finite(cls, value: float | None) -> float | None:
+        if value is not None and not math.isfinite(value):
+            raise ValueError("must be a finite number")
+        return value
+
+    @model_validator(mode="after")
+    def _exactly_one(self) -> ActRequest:
+        given = [v is not None for v in (self.action, self.forward, self.turn)]
+        if sum(given) != 1:
+            raise ValueError("give exactly one of action, forward, turn")
+        return self
+
+
+class ActResult(BaseModel):
+    moved: float = Field(description="metres travelled")
+    turned: float = Field(description="degrees turned, left positive")
+    collided: bool = Field(description="the move was blocked (the body stopped short, touching nothing)")
+    state: BodyState
+
+
+@skills.skill(tau=Tau.PLANNING)
+async def act(request: ActRequest, ctx: SkillContext) -> ActResult:
+    """Execute one motion primitive on the body (forward metres or turn degrees), with collision."""
+    state = _state(ctx)
+    state.refuse_if_estopped()
+    if request.action == "forward" or request.forward is not None:
+        action, amount = "forward", request.forward
+    else:
+        action = "turn"
+        if request.turn is not None:
+            amount = math.radians(request.turn)
+        else:
+            amount = state.world.turn_step * (1 if request.action == "left" else -1)
+
+    def run() -> ActResult:
+        result = state.world.act(action, amount)
+        return ActResult(moved=result.moved, turned=math.degrees(result.turned), collided=result.collided,
+                         state=state.body_state())
+
+    result = await state.run(run)
+    await state.publish_after_motion()
+    return result
+
+
+class DriveRequest(BaseModel):
+    v: float = Field(description="forward velocity, m/s (clamped)")
+    omega: float = Field(description="turn rate, rad/s, left positive (clamped)")
+
+    @field_validator("v", "omega")
+    @classmethod
+    def _finite(cls, value: float) -> float:
+        if not math.isfinite(value):
+            raise ValueError("must be a finite number")
+        return value
+
+
+class DriveResult(BaseModel):
+    v: float
+    omega: float
+    clamped: bool
+    deadman_s: float = Field(description="the body stops if no command arrives within this long")
+
+
+@skills.skill(tau=Tau.PLANNING)
+async def drive(request: DriveRequest, ctx: SkillContext) -> DriveResult:
+    """Velocity mode: hold (v, omega) until the next command; the body stops when commands stop arriving."""
+    state = _state(ctx)
+    state.refuse_if_estopped()
+    v, omega, clamped = state.command_velocity(request.v, request.omega)
+    return DriveResult(v=v, omega=omega, clamped=clamped, deadman_s=state.settings.deadman_s)
+
+
+class Pose2D(BaseModel):
+    x: float
+    y: float
+    yaw: float = Field(default=0.0, description="radians")
+
+    @model_validator(mode="after")
+    def _finite(self) -> Pose2D:
+        if not all(math.isfinite(v) for v in (self.x, self.y, self.yaw)):
+            raise ValueError("pose values must be finite")
+        return self
+
+
+class ResetRequest(BaseModel):
+    """Load an episode (by id, from ``episodes_file`` or the service's configured file), or a scene and pose."""
+
+    episode_id: str | int | None = None
+    episodes_file: str | None = Field(default=None, description="R2R-CE .json(.gz) path readable by the service")
+    scene_id: str | None = Field(default=None, description="e.g. apt1-000042")
+    pose: Pose2D | None = Field(default=None, description="with scene_id; default: a free spot near the centre")
+
+    @model_validator(mode="after")
+    def _one_target(self) -> ResetRequest:
+        if (self.episode_id is None) == (self.scene_id is None):
+            raise ValueError("give either episode_id or scene_id")
+        if self.pose is not None and self.scene_id is None:
+            raise ValueError("pose goes with scene_id")
+        return self
+
+
+class ResetResult(BaseModel):
+    scene_id: str
+    episode_id: str | None
+    instruction: str | None
+    state: BodyState
+
+
+@skills.skill(tau=Tau.PLANNING)
+async def reset(request: ResetRequest, ctx: SkillContext) -> ResetResult:
+    """Load an episode or a scene and place the body (simulator only)."""
+    state = _state(ctx)
+
+    def run() -> ResetResult:
+        world = state.world
+        try:
+            if request.episode_id is not None:
+                path = request.episodes_file or state.settings.episodes_file
+                if path is None:
+                    raise SkillError("no_episodes_file", "give episodes_file (none is configured)")
+                episode = world.episode_from(Path(path), str(request.episode_id))
+                world.load_episode(episode)
+            else:
+                assert request.scene_id is not None
+                pose = request.pose
+                world.load(request.scene_id, pose.x if pose else None, pose.y if pose else None,
+                           pose.yaw if pose else 0.0)
+        except KeyError as exc:
+            raise SkillError("unknown_episode", str(exc.args[0])) from None
+        except ValueError as exc:
+            raise SkillError("bad_reset", str(exc)) from None
+        assert world.scene is not None
+        ep = world.episode
+        return ResetResult(scene_id=world.scene.scene_id, episode_id=str(ep.episode_id) if ep else None,
+                           instruction=ep.instruction.instruction_text if ep else None, state=state.body_state())
+
+    result = await state.run(run)
+    state.stop_velocity()
+    await state.publish_after_motion()
+    return result
+
+
+class TruthRequest(BaseModel):
+    trajectory: bool = Field(default=False, description="include the full trajectory")
+
+
+class TruthResult(BaseModel):
+    """Privileged ground truth: for evaluation and dataset building only, never for the brain."""
+
+    scene_id: str
+    episode_id: str | None
+    position: tuple[float, float]
+    yaw: float
+    goal: tuple[float, float] | None
+    geodesic_to_goal: float | None
+    euclidean_to_goal: float | None
+    success_radius: float
+    within_success: bool | None
+    oracle_geodesic: float | None = Field(description="smallest geodesic distance to the goal so far")
+    path_length: float
+    steps: int
+    collisions: int
+    start: tuple[float, float, float]
+    reference_path: list[tuple[float, float]]
+    trajectory: list[tuple[float, float]] | None = None
+
+
+@skills.skill(tau=Tau.PERCEPTION)
+async def truth(request: TruthRequest, ctx: SkillContext) -> TruthResult:
+    """Privileged ground truth of the episode (geodesic distance to goal, success, path); never for the brain."""
+    state = _state(ctx)
+    t = await state.run(state.world.truth)
+    data = {**t.__dict__}
+    if not request.trajectory:
+        data["trajectory"] = None
+    return TruthResult(**data)

@@ -1,0 +1,133 @@
+"""What the simulator service holds while it runs: the world, its thread, velocity mode, e-stop, publishing."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import time
+from collections.abc import AsyncIterator, Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, TypeVar
+
+import zenoh
+
+from agentvln.services.sim.mjcf import CameraSpec
+from agentvln.services.sim.settings import SimSettings
+from agentvln.services.sim.world import SimWorld
+from agentvln.shared.codec import Encoding, encode
+from agentvln.shared.messages import BodyState
+from agentvln.shared.skills import SkillError
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+
+
+class SimState:
+    def __init__(self, settings: SimSettings, session: zenoh.Session | None) -> None:
+        self.settings = settings
+        self.session = session
+        self.keys = settings.keys
+        self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim")  # owns GL and the body
+        camera = CameraSpec(width=settings.width, height=settings.height, hfov_deg=settings.hfov_deg,
+                            height_m=settings.camera_height, tilt_deg=settings.tilt_deg)
+        self.world = SimWorld(camera=camera, backend=settings.render_backend, radius=settings.agent_radius,
+                              forward_step=settings.forward_step, turn_step=math.radians(settings.turn_step_deg),
+                              noise_factor=settings.noise_factor, noise_seed=settings.noise_seed)
+        self.estop = False
+        self.v = self.omega = 0.0
+        self._last_command = 0.0
+
+    async def run(self, fn: Callable[[], T]) -> T:
+        return await asyncio.get_running_loop().run_in_executor(self._thread, fn)
+
+    # -- safety ---------------------------------------------------------------------------------
+
+    def on_estop(self, sample: zenoh.Sample) -> None:
+        """Latched e-stop from ``<ns>/<robot>/safety/estop``: JSON {"engaged": bool} (or true/false)."""
+        try:
+            value = json.loads(sample.payload.to_bytes())
+            engaged = bool(value.get("engaged")) if isinstance(value, dict) else bool(value)
+        except (ValueError, AttributeError):
+            log.warning("ignoring malformed e-stop message %r", sample.payload.to_bytes()[:100])
+            return
+        self.estop = engaged
+        if engaged:
+            self.stop_velocity()
+        log.warning("e-stop %s", "ENGAGED" if engaged else "released")
+
+    def refuse_if_estopped(self) -> None:
+        if self.estop:
+            raise SkillError("estop", "the e-stop is engaged; release it before moving")
+
+    # -- velocity mode -------------------------------------------------------------------------
+
+    def command_velocity(self, v: float, omega: float) -> tuple[float, float, bool]:
+        cv = max(-self.settings.max_v, min(self.settings.max_v, v))
+        co = max(-self.settings.max_omega, min(self.settings.max_omega, omega))
+        self.v, self.omega = cv, co
+        self._last_command = time.monotonic()
+        return cv, co, (cv, co) != (v, omega)
+
+    def stop_velocity(self) -> None:
+        self.v = self.omega = 0.0
+
+    async def control_loop(self) -> None:
+        """Integrate velocity commands at ``control_hz``; the deadman zeroes them when they stop coming."""
+        dt = 1.0 / self.settings.control_hz
+        while True:
+            await asyncio.sleep(dt)
+            if self.v == 0.0 and self.omega == 0.0:
+                continue
+            if self.estop or time.monotonic() - self._last_command > self.settings.deadman_s:
+                self.stop_velocity()
+                await self.publish_state()
+                continue
+            v, omega = self.v, self.omega
+            try:
+                await self.run(lambda: self.world.drive(v, omega, dt))
+            except RuntimeError:  # no scene loaded yet
+                self.stop_velocity()
+                continue
+            await self.publish_state()
+
+    # -- publishing ----------------------------------------------------------------------------
+
+    def body_state(self) -> BodyState:
+        return self.world.state(self.v, self.omega, self.estop)
+
+    async def publish_state(self) -> None:
+        if self.session is not None:
+            self.session.put(self.keys.body_state, self.body_state().model_dump_json(), encoding="application/json")
+
+    async def publish_after_motion(self) -> None:
+        await self.publish_state()
+        if self.session is not None and self.settings.publish_frames:
+            frame = await self.run(lambda: self.world.observe(instances=self.settings.publish_instances))
+            self.session.put(self.keys.rgbd, encode(frame, Encoding.MSGPACK), encoding="application/msgpack")
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self._thread.submit(self.world.close).result(timeout=5)
+        self._thread.shutdown(wait=False)
+
+
+@contextlib.asynccontextmanager
+async def sim_lifespan(settings: SimSettings, session: zenoh.Session) -> AsyncIterator[SimState]:
+    state = SimState(settings, session)
+    await state.run(lambda: state.world.load(settings.scene))
+    subscriber = session.declare_subscriber(settings.keys.estop, zenoh.handlers.Callback(state.on_estop, indirect=False))
+    control = asyncio.create_task(state.control_loop())
+    await state.publish_after_motion()
+    try:
+        yield state
+    finally:
+        control.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await control
+        subscriber.undeclare()
+        state.close()
+
+

@@ -1,0 +1,175 @@
+"""The simulator service as a process: the body contract over Zenoh, bad input, e-stop, velocity mode."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from agentvln.services.sim.episodes import generate_split, save_episodes
+from agentvln.shared.codec import Encoding, decode
+from agentvln.shared.messages import BodyState, RGBDFrame
+from agentvln.shared.skills import SkillClient, SkillInputRejected, SkillReplyError
+from tests.conftest import Network, start_service
+from tests.support import Proc
+
+
+@pytest.fixture(scope="module")
+def episodes_file(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list]:
+    path = tmp_path_factory.mktemp("episodes") / "val_unseen.json.gz"
+    episodes = [e for _, eps in generate_split("val_unseen", 2, 3) for e in eps]
+    save_episodes(path, episodes)
+    return path, episodes
+
+
+@pytest.fixture(scope="module")
+def sim(network: Network, session: zenoh.Session, episodes_file, tmp_path_factory) -> Proc:
+    env = {"AGENTVLN_SIM_EPISODES_FILE": str(episodes_file[0]), "AGENTVLN_SIM_DEADMAN_S": "0.3",
+           "AGENTVLN_SIM_SCENE": "apt1-000003"}
+    return start_service(network, session, "sim", "sim", 5, tmp_path_factory.mktemp("sim") / "sim.log", env=env)
+
+
+pytestmark = pytest.mark.usefixtures("sim")
+
+
+async def test_observe_gives_a_frame_with_intrinsics_and_pose(client: SkillClient) -> None:
+    reply = await client.call("sim/observe", {}, encoding=Encoding.MSGPACK, timeout=20)
+    frame = RGBDFrame.model_validate(reply["frame"])
+    assert frame.rgb.shape == (480, 640, 3) and frame.depth.shape == (480, 640) and frame.instance is None
+    assert frame.intrinsics.fx == pytest.approx(320 / math.tan(math.radians(55)))
+    assert frame.pose.position[2] == pytest.approx(1.25)
+    assert (frame.depth > 0).mean() > 0.95
+    with_ids = await client.call("sim/observe", {"instances": True}, timeout=20)
+    ids = RGBDFrame.model_validate(with_ids["frame"]).instance
+    categories = {int(k): v for k, v in with_ids["categories"].items()}
+    assert {categories[i] for i in np.unique(ids) if i} >= {"floor", "wall"}
+
+
+async def test_primitives_move_and_turn(client: SkillClient) -> None:
+    await client.call("sim/reset", {"scene_id": "apt1-000003"}, timeout=20)
+    before = BodyState.model_validate((await client.call("sim/observe", {}, timeout=20))["state"])
+    left = await client.call("sim/act", {"action": "left"}, timeout=20)
+    assert left["turned"] == pytest.approx(15.0) and not left["collided"]
+    turned = await client.call("sim/act", {"turn": -30}, timeout=20)
+    assert BodyState.model_validate(turned["state"]).yaw == pytest.approx(before.yaw - math.radians(15), abs=1e-9)
+    for _ in range(200):
+        step = await client.call("sim/act", {"action": "forward"}, timeout=20)
+        if step["collided"]:
+            break
+        assert step["moved"] == pytest.approx(0.25)
+    else:
+        pytest.fail("200 steps without meeting anything")
+    assert step["moved"] < 0.25
+
+
+async def test_episode_reset_and_truth(client: SkillClient, episodes_file) -> None:
+    _, episodes = episodes_file
+    episode = episodes[1]
+    reset = await client.call("sim/reset", {"episode_id": episode.episode_id}, timeout=20)
+    assert reset["instruction"] == episode.instruction.instruction_text
+    assert reset["scene_id"] == episode.scene_id and reset["episode_id"] == str(episode.episode_id)
+    truth = await client.call("sim/truth", {"trajectory": True}, timeout=20)
+    assert truth["geodesic_to_goal"] == pytest.approx(episode.info["geodesic_distance"], abs=1e-3)
+    assert truth["steps"] == 0 and truth["path_length"] == 0.0 and len(truth["trajectory"]) == 1
+    await client.call("sim/act", {"action": "forward"}, timeout=20)
+    truth = await client.call("sim/truth", {}, timeout=20)
+    assert truth["steps"] == 1 and truth["trajectory"] is None
+    assert truth["oracle_geodesic"] <= episode.info["geodesic_distance"] + 1e-6
+
+
+@pytest.mark.parametrize(("skill", "request_", "code"), [
+    ("sim/act", {}, "invalid_input"),
+    ("sim/act", {"forward": 0.25, "turn": 15}, "invalid_input"),
+    ("sim/act", {"forward": 1e9}, "invalid_input"),
+    ("sim/act", {"turn": "left"}, "invalid_input"),
+    ("sim/act", {"action": "jump"}, "invalid_input"),
+    ("sim/drive", {"v": None, "omega": 0}, "invalid_input"),
+    ("sim/reset", {}, "invalid_input"),
+    ("sim/reset", {"scene_id": "castle-1"}, "bad_reset"),
+    ("sim/reset", {"scene_id": "apt1-000003", "pose": {"x": -5, "y": 0}}, "bad_reset"),
+    ("sim/reset", {"episode_id": "no-such-episode"}, "unknown_episode"),
+    ("sim/reset", {"episode_id": 0, "episodes_file": "/nonexistent/file.json.gz"}, "bad_reset"),
+])
+async def test_bad_input_is_a_clear_error(client: SkillClient, sim: Proc, skill: str, request_: dict,
+                                          code: str) -> None:
+    with pytest.raises(SkillReplyError) as exc:
+        await client.call(skill, request_, encoding=Encoding.JSON, timeout=20)
+    assert exc.value.code == code and exc.value.detail
+    assert sim.alive() and (await client.call("sim/truth", {}, timeout=20))["scene_id"]
+
+
+def test_nan_typed_in_json_is_refused(session: zenoh.Session, network: Network, sim: Proc) -> None:
+    replies = list(session.get(network.keys.skill("sim", "act"), payload=b'{"forward": NaN}', timeout=20))
+    body = json.loads(replies[0].err.payload.to_bytes())
+    assert body["error"] == "invalid_input" and sim.alive()
+
+
+async def test_a_malformed_episode_file_is_a_clear_error(client: SkillClient, tmp_path: Path) -> None:
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"episodes": [{"episode_id": 0}]}')
+    with pytest.raises(SkillReplyError) as exc:
+        await client.call("sim/reset", {"episode_id": 0, "episodes_file": str(bad)}, timeout=20)
+    assert exc.value.code == "bad_reset" and "malformed" in exc.value.detail
+
+
+async def test_estop_is_latched(client: SkillClient, session: zenoh.Session, network: Network) -> None:
+    session.put(network.keys.estop, json.dumps({"engaged": True}), encoding="application/json")
+    await asyncio.sleep(0.3)
+    try:
+        for request_ in ({"action": "forward"}, {"turn": 10}):
+            with pytest.raises(SkillReplyError) as exc:
+                await client.call("sim/act", request_, timeout=20)
+            assert exc.value.code == "estop"
+        with pytest.raises(SkillReplyError):
+            await client.call("sim/drive", {"v": 0.2, "omega": 0}, timeout=20)
+        state = await client.call("sim/observe", {}, timeout=20)
+        assert state["state"]["estop"] is True
+    finally:
+        session.put(network.keys.estop, json.dumps({"engaged": False}), encoding="application/json")
+        await asyncio.sleep(0.3)
+    assert not (await client.call("sim/act", {"turn": 10}, timeout=20))["collided"]
+
+
+async def test_velocity_mode_clamps_and_the_deadman_stops_it(client: SkillClient) -> None:
+    await client.call("sim/reset", {"scene_id": "apt1-000003"}, timeout=20)
+    start = (await client.call("sim/truth", {}, timeout=20))["position"]
+    reply = await client.call("sim/drive", {"v": 5.0, "omega": 0.0}, timeout=20)
+    assert reply["clamped"] and reply["v"] == pytest.approx(0.5)
+    await asyncio.sleep(1.2)  # no further commands: the 0.3 s deadman stops the body
+    state = (await client.call("sim/observe", {}, timeout=20))["state"]
+    assert state["v"] == 0.0
+    moved = math.dist(start, (await client.call("sim/truth", {}, timeout=20))["position"])
+    assert 0.02 < moved < 0.5 * 0.3 + 0.15
+    await asyncio.sleep(0.5)
+    assert math.dist(start, (await client.call("sim/truth", {}, timeout=20))["position"]) == pytest.approx(moved)
+
+
+async def test_frames_and_state_are_published(client: SkillClient, session: zenoh.Session, network: Network) -> None:
+    frames, states = [], []
+    subs = [session.declare_subscriber(network.keys.rgbd, lambda s: frames.append(s.payload.to_bytes())),
+            session.declare_subscriber(network.keys.body_state, lambda s: states.append(s.payload.to_bytes()))]
+    try:
+        await asyncio.sleep(0.3)
+        await client.call("sim/act", {"action": "right"}, timeout=20)
+        deadline = time.monotonic() + 5
+        while (not frames or not states) and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)
+    finally:
+        for sub in subs:
+            sub.undeclare()
+    frame = RGBDFrame.model_validate(decode(frames[-1], Encoding.MSGPACK))
+    assert frame.rgb.shape == (480, 640, 3)
+    assert BodyState.model_validate_json(states[-1]).scene_id == "apt1-000003"
+
+
+async def test_describe_offers_the_body_contract(client: SkillClient) -> None:
+    act = await client.describe("sim/act")
+    assert act.tau.value == "planning" and {"action", "forward", "turn"} <= set(act.input_schema["properties"])
+    with pytest.raises(SkillInputRejected):
+        await client.call("sim/observe", {"instances": "maybe"}, timeout=20)
