@@ -233,3 +233,41 @@ async def truth(request: TruthRequest, ctx: SkillContext) -> TruthResult:
     if not request.trajectory:
         data["trajectory"] = None
     return TruthResult(**data)
+
+
+class TopdownRequest(BaseModel):
+    pixels_per_metre: float = Field(default=50.0, ge=5.0, le=200.0)
+    trajectory: bool = Field(default=True, description="draw the path walked so far")
+    reference: bool = Field(default=False, description="draw the episode's reference path and goal (privileged)")
+
+
+class TopdownResult(BaseModel):
+    model_config = {"ser_json_bytes": "base64", "val_json_bytes": "base64"}
+
+    png: bytes = Field(description="PNG image, north (+y) up; base64 in JSON")
+    width: int
+    height: int
+    pixels_per_metre: float
+
+
+@skills.skill(tau=Tau.PERCEPTION)
+async def topdown(request: TopdownRequest, ctx: SkillContext) -> TopdownResult:
+    """A top-down picture of the scene with the agent (and optionally its path and the goal), as PNG."""
+    state = _state(ctx)
+
+    def run() -> TopdownResult:
+        from agentvln.services.sim.topdown import png_bytes, render_topdown
+
+        world = state.world
+        body, scene, episode = world.require_body(), world.scene, world.episode
+        assert scene is not None
+        image = render_topdown(
+            scene, pixels_per_metre=request.pixels_per_metre,
+            path=body.trajectory if request.trajectory else (), agent=(body.x, body.y, body.yaw),
+            reference=episode.reference if (request.reference and episode) else (),
+            goal=episode.goal if (request.reference and episode) else None,
+            goal_radius=episode.goals[0].radius if (request.reference and episode) else 0.0)
+        return TopdownResult(png=png_bytes(image), width=image.shape[1], height=image.shape[0],
+                             pixels_per_metre=request.pixels_per_metre)
+
+    return await state.run(run)

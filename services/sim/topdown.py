@@ -70,8 +70,12 @@ def _polyline(img: np.ndarray, points: Sequence[tuple[float, float]], px, colour
         cv2.polylines(img, [pts], False, colour, thickness, cv2.LINE_AA)
 
 
-def topdown_png(scene: Scene, **kwargs: object) -> bytes:
-    ok, data = cv2.imencode(".png", cv2.cvtColor(render_topdown(scene, **kwargs), cv2.COLOR_RGB2BGR))  # type: ignore[arg-type]
+def png_bytes(image: np.ndarray) -> bytes:
+    ok, data = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
     if not ok:
         raise RuntimeError("PNG encoding failed")
     return data.tobytes()
+
+
+def topdown_png(scene: Scene, **kwargs: object) -> bytes:
+    return png_bytes(render_topdown(scene, **kwargs))  # type: ignore[arg-type]

@@ -136,12 +136,12 @@ class SimWorld:
     # -- sensing ------------------------------------------------------------------------------
 
     def camera_pose(self) -> Pose:
-        body = self._body()
+        body = self.require_body()
         return camera_pose(Pose.from_planar(body.x, body.y, body.yaw), self.camera.height_m,
                            math.radians(self.camera.tilt_deg))
 
     def observe(self, instances: bool = False) -> RGBDFrame:
-        body = self._body()
+        body = self.require_body()
         key = (body.x, body.y, body.yaw, instances)
         if self._frame_cache is not None and self._frame_cache[0][:3] == key[:3] and (self._frame_cache[0][3] or not instances):
             return self._frame_cache[1]
@@ -154,7 +154,7 @@ class SimWorld:
         return frame
 
     def state(self, v: float = 0.0, omega: float = 0.0, estop: bool = False) -> BodyState:
-        body = self._body()
+        body = self.require_body()
         assert self.scene is not None
         return BodyState(seq=self.steps, x=body.x, y=body.y, yaw=body.yaw, v=v, omega=omega, estop=estop,
                          collided=self.last_collided, scene_id=self.scene.scene_id,
@@ -164,7 +164,7 @@ class SimWorld:
 
     def act(self, action: str, amount: float | None = None) -> MoveResult:
         """One primitive: ``forward`` (metres), ``turn`` (radians, left positive); noise applies if set."""
-        body = self._body()
+        body = self.require_body()
         if action not in ("forward", "turn"):
             raise ValueError(f"unknown action {action!r}")
         nominal = amount if amount is not None else (self.forward_step if action == "forward" else self.turn_step)
@@ -178,7 +178,7 @@ class SimWorld:
         return result
 
     def drive(self, v: float, omega: float, dt: float) -> MoveResult:
-        result = self._body().drive(v, omega, dt)
+        result = self.require_body().drive(v, omega, dt)
         self._after_motion(result, count_step=False)
         return result
 
@@ -194,7 +194,7 @@ class SimWorld:
     # -- ground truth (privileged) ------------------------------------------------------------
 
     def truth(self) -> Truth:
-        body = self._body()
+        body = self.require_body()
         assert self.scene is not None and self.grid is not None
         ep = self.episode
         goal = ep.goal if ep else None
@@ -218,7 +218,7 @@ class SimWorld:
             self.renderer.close()
             self.renderer = None
 
-    def _body(self) -> Body:
+    def require_body(self) -> Body:
         if self.body is None:
             raise RuntimeError("no scene loaded: call reset first")
         return self.body

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import base64
 import json
 import math
 import time
@@ -32,7 +33,7 @@ def episodes_file(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list]
 def sim(network: Network, session: zenoh.Session, episodes_file, tmp_path_factory) -> Proc:
     env = {"AGENTVLN_SIM_EPISODES_FILE": str(episodes_file[0]), "AGENTVLN_SIM_DEADMAN_S": "0.3",
            "AGENTVLN_SIM_SCENE": "apt1-000003"}
-    return start_service(network, session, "sim", "sim", 5, tmp_path_factory.mktemp("sim") / "sim.log", env=env)
+    return start_service(network, session, "sim", "sim", 6, tmp_path_factory.mktemp("sim") / "sim.log", env=env)
 
 
 pytestmark = pytest.mark.usefixtures("sim")
@@ -173,3 +174,10 @@ async def test_describe_offers_the_body_contract(client: SkillClient) -> None:
     assert act.tau.value == "planning" and {"action", "forward", "turn"} <= set(act.input_schema["properties"])
     with pytest.raises(SkillInputRejected):
         await client.call("sim/observe", {"instances": "maybe"}, timeout=20)
+
+
+async def test_topdown_png_over_json_and_msgpack(client: SkillClient) -> None:
+    for encoding in (Encoding.JSON, Encoding.MSGPACK):
+        reply = await client.call("sim/topdown", {"pixels_per_metre": 20}, encoding=encoding, timeout=20)
+        png = base64.b64decode(reply["png"]) if encoding is Encoding.JSON else reply["png"]
+        assert png[:4] == b"\x89PNG" and reply["width"] > 100

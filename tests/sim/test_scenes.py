@@ -87,3 +87,22 @@ def test_nav_grid_respects_clearance(scenes) -> None:
     cells = np.argwhere(grid.navigable)
     centres = (cells[:, ::-1] + 0.5) * grid.resolution
     assert (grid.footprints.clearance(centres) > grid.radius).all()
+
+
+def test_topdown_picture_shows_rooms_path_and_agent(scenes) -> None:
+    import cv2
+
+    from agentvln.services.sim.topdown import render_topdown, topdown_png
+
+    scene = scenes[0]
+    plain = render_topdown(scene, pixels_per_metre=40)
+    assert plain.shape == (int(scene.depth * 40) + 40, int(scene.width * 40) + 40, 3)
+    grid = NavGrid(scene)
+    cells = np.argwhere(grid.navigable)
+    a, b = grid.center_of(*cells[0]), grid.center_of(*cells[-1])
+    drawn = render_topdown(scene, pixels_per_metre=40, path=grid.shortest_path(a, b), agent=(a[0], a[1], 0.0))
+    changed = (np.abs(drawn.astype(int) - plain.astype(int)).sum(axis=2) > 0).mean()
+    assert 0.001 < changed < 0.2  # the path and the agent, not a repaint
+    png = topdown_png(scene)
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    assert cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR).shape[2] == 3
