@@ -95,3 +95,25 @@ def test_unknown_scene_is_a_clear_error(world: SimWorld) -> None:
     with pytest.raises(ValueError, match="unknown scene"):
         world.load("not-a-scene")
     assert world.observe().rgb.shape == (480, 640, 3)  # still usable
+
+
+def test_osmesa_fallback_renders_the_same_images(tmp_path) -> None:
+    """The OSMesa route (no EGL) gives the same bytes as EGL (the GL backend is fixed per process)."""
+    import subprocess
+    import sys
+
+    script = (
+        "import sys, hashlib, numpy as np\n"
+        "from agentvln.services.sim.world import SimWorld\n"
+        "w = SimWorld(backend=sys.argv[1]); w.load('apt1-000002'); w.body.yaw = 0.7\n"
+        "rgb, depth, ids = w.renderer.render(w.body.x, w.body.y, w.body.yaw)\n"
+        "print(hashlib.sha256(rgb.tobytes() + depth.tobytes() + ids.tobytes()).hexdigest()); w.close()\n"
+    )
+    hashes = {}
+    for backend in ("egl", "osmesa"):
+        env = {k: v for k, v in __import__("os").environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+        done = subprocess.run([sys.executable, "-c", script, backend], capture_output=True, text=True, timeout=120,
+                              env=env)
+        assert done.returncode == 0, done.stderr[-2000:]
+        hashes[backend] = done.stdout.strip().splitlines()[-1]
+    assert hashes["egl"] == hashes["osmesa"]
