@@ -1,0 +1,191 @@
+"""Candidate waypoints from a map: frontier midpoints and open-direction path points (section 4 of
+../shared/reference/agentvln-official.md, built from depth and pose instead of a navmesh).
+
+- Frontiers: known-free cells next to unknown cells, grouped into 8-connected segments; each
+  segment offers the cell nearest its centroid that keeps a safety distance from obstacles.
+- Path points: along a fan of bearings in view, the farthest safe free cell before the map stops
+  being free - so a corridor or doorway with nothing unknown behind it still yields a candidate.
+- Order: frontiers by length (longest first), then by distance; path points after them, nearest
+  first. Greedy spacing, at most K.
+- Visibility: a candidate is kept only if it projects into the image (equation 4) and the depth
+  there is not nearer than the candidate by more than the occlusion tolerance.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from scipy import ndimage
+
+from agentvln.services.perception.occupancy import FREE, UNKNOWN, OccupancyMap
+from agentvln.shared.geometry import floor_distance_and_bearing, project_to_image
+from agentvln.shared.messages import CandidateWaypoint, RGBDFrame
+
+
+@dataclass(frozen=True)
+class CandidateConfig:
+    max_candidates: int = 5
+    safety_distance: float = 0.25  # metres from the nearest obstacle
+    min_spacing: float = 0.5
+    min_frontier_cells: int = 3
+    min_distance: float = 0.8  # nearer candidates are not worth a decision
+    max_distance: float = 8.0
+    path_bearing_step_deg: float = 7.5
+    occlusion_tolerance: float = 0.2
+    depth_patch_radius: int = 3
+    window: float = 10.0  # metres around the agent searched for frontiers
+
+
+@dataclass
+class Proposal:
+    x: float
+    y: float
+    source: Literal["frontier", "path", "truth"]
+    length: float  # frontier length in metres (0 for path points)
+
+
+def frontier_proposals(classes: np.ndarray, clearance: np.ndarray, omap: OccupancyMap, agent: tuple[float, float],
+                       config: CandidateConfig, source: Literal["frontier", "truth"] = "frontier") -> list[Proposal]:
+    res = omap.config.resolution
+    free = classes == FREE
+    unknown = classes == UNKNOWN
+    near_unknown = ndimage.binary_dilation(unknown, structure=np.ones((3, 3), bool))
+    frontier = free & near_unknown
+    labels, count = ndimage.label(frontier, structure=np.ones((3, 3), bool))
+    if count == 0:
+        return []
+    out = []
+    safe = clearance >= config.safety_distance
+    for index, cells in enumerate(ndimage.find_objects(labels), start=1):
+        if cells is None:
+            continue
+        rr, cc = np.nonzero(labels[cells] == index)
+        if len(rr) < config.min_frontier_cells:
+            continue
+        rr, cc = rr + cells[0].start, cc + cells[1].start
+        ok = safe[rr, cc]
+        if not ok.any():
+            continue
+        cy, cx = rr.mean(), cc.mean()
+        pick = np.argmin(np.where(ok, (rr - cy) ** 2 + (cc - cx) ** 2, np.inf))
+        x, y = omap.center(rr[pick], cc[pick])
+        out.append(Proposal(float(x), float(y), source, length=len(rr) * res))
+    return out
+
+
+def path_proposals(classes: np.ndarray, clearance: np.ndarray, omap: OccupancyMap, agent: tuple[float, float],
+                   heading: float, half_fov: float, config: CandidateConfig) -> list[Proposal]:
+    """The farthest safe free point along each bearing in view, stopping where free space ends."""
+    res = omap.config.resolution
+    h, w = classes.shape
+    out = []
+    steps = np.arange(1, int(config.max_distance / res)) * res
+    for bearing in np.arange(-half_fov, half_fov + 1e-9, math.radians(config.path_bearing_step_deg)):
+        ang = heading + bearing
+        xs, ys = agent[0] + steps * math.cos(ang), agent[1] + steps * math.sin(ang)
+        rows, cols = omap.cell(xs, ys)
+        inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+        stop = len(steps) if inside.all() else int(np.argmin(inside))
+        rows, cols = rows[:stop], cols[:stop]
+        walkable = (classes[rows, cols] == FREE) & (clearance[rows, cols] >= config.safety_distance)
+        blocked = np.nonzero(classes[rows, cols] != FREE)[0]
+        end = int(blocked[0]) if len(blocked) else len(rows)
+        good = np.nonzero(walkable[:end])[0]
+        if len(good) == 0:
+            continue
+        last = int(good[-1])
+        if steps[last] >= config.min_distance:
+            x, y = omap.center(rows[last], cols[last])
+            out.append(Proposal(float(x), float(y), "path", 0.0))
+    return out
+
+
+def order_and_space(proposals: list[Proposal], agent: tuple[float, float], config: CandidateConfig) -> list[Proposal]:
+    def key(p: Proposal) -> tuple[int, float, float]:
+        d = math.dist((p.x, p.y), agent)
+        return (0, -p.length, d) if p.source != "path" else (1, 0.0, d)
+
+    chosen: list[Proposal] = []
+    for p in sorted(proposals, key=key):
+        d = math.dist((p.x, p.y), agent)
+        if not config.min_distance <= d <= config.max_distance:
+            continue
+        if all(math.dist((p.x, p.y), (q.x, q.y)) >= config.min_spacing for q in chosen):
+            chosen.append(p)
+    return chosen
+
+
+def visible_candidates(proposals: list[Proposal], frame: RGBDFrame, floor_z: float,
+                       config: CandidateConfig) -> list[CandidateWaypoint]:
+    """Project floor points into the image; keep those in view and not hidden behind something nearer."""
+    if not proposals:
+        return []
+    world = np.array([(p.x, p.y, floor_z) for p in proposals])
+    proj = project_to_image(frame.intrinsics, frame.pose, world)
+    out: list[CandidateWaypoint] = []
+    h, w = frame.depth.shape
+    rad = config.depth_patch_radius
+    for i, p in enumerate(proposals):
+        if not proj.in_image[i]:
+            continue
+        u, v = proj.pixels[i]
+        iu, iv = int(round(u)), int(round(v))
+        patch = frame.depth[max(iv - rad, 0):iv + rad + 1, max(iu - rad, 0):iu + rad + 1]
+        valid = patch[np.isfinite(patch) & (patch > 0)]
+        if len(valid) == 0 or float(np.median(valid)) + config.occlusion_tolerance < proj.depth[i]:
+            continue
+        distance, bearing = floor_distance_and_bearing(frame.pose, world[i])
+        out.append(CandidateWaypoint(id=len(out), pixel=(float(u), float(v)), world=tuple(world[i]),  # type: ignore[arg-type]
+                                     distance=distance, bearing=bearing, source=p.source))
+        if len(out) >= config.max_candidates:
+            break
+    return out
+
+
+def candidates_from_map(omap: OccupancyMap, frame: RGBDFrame, config: CandidateConfig,
+                        classes: np.ndarray | None = None, source: Literal["frontier", "truth"] = "frontier",
+                        floor_z: float | None = None) -> list[CandidateWaypoint]:
+    """Frontier and path candidates of the map around the camera, visible in ``frame``."""
+    classes = omap.classes() if classes is None else classes
+    if classes.size == 0:
+        return []
+    cam = frame.pose.position
+    agent = (cam[0], cam[1])
+    forward = frame.pose.rotation[:, 2]
+    heading = math.atan2(forward[1], forward[0])
+    half_fov = math.atan((frame.intrinsics.width / 2) / frame.intrinsics.fx)
+    window, (r0, c0) = _window(omap, classes, agent, config.window)
+    clearance = ndimage.distance_transform_edt(window != 2) * omap.config.resolution
+    sub = _SubMap(omap, r0, c0)
+    proposals = frontier_proposals(window, clearance, sub, agent, config, source)  # type: ignore[arg-type]
+    proposals += path_proposals(window, clearance, sub, agent, heading, half_fov, config)  # type: ignore[arg-type]
+    ordered = order_and_space(proposals, agent, config)
+    floor = floor_z if floor_z is not None else (omap.floor_z if omap.floor_z is not None else cam[2] - omap.config.camera_height)
+    return visible_candidates(ordered, frame, floor, config)
+
+
+def _window(omap: OccupancyMap, classes: np.ndarray, agent: tuple[float, float], size: float) -> tuple[np.ndarray, tuple[int, int]]:
+    h, w = classes.shape
+    r, c = omap.cell(agent[0], agent[1])
+    half = int(size / omap.config.resolution)
+    r0, c0 = max(int(r) - half, 0), max(int(c) - half, 0)
+    return classes[r0:min(int(r) + half, h), c0:min(int(c) + half, w)], (r0, c0)
+
+
+class _SubMap:
+    """Cell <-> world conversion for a window of a map."""
+
+    def __init__(self, omap: OccupancyMap, r0: int, c0: int) -> None:
+        self.config = omap.config
+        self._omap = omap
+        self.r0, self.c0 = r0, c0
+
+    def cell(self, x: np.ndarray | float, y: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        r, c = self._omap.cell(x, y)
+        return r - self.r0, c - self.c0
+
+    def center(self, row: np.ndarray | int, col: np.ndarray | int) -> tuple[np.ndarray, np.ndarray]:
+        return self._omap.center(np.asarray(row) + self.r0, np.asarray(col) + self.c0)

@@ -1,0 +1,26 @@
+"""Configuration of the perception service (env prefix ``AGENTVLN_PERCEPTION_``, or a ``perception:`` YAML section)."""
+
+from __future__ import annotations
+
+from pydantic import Field
+from pydantic_settings import SettingsConfigDict
+
+from agentvln.shared.config import ServiceSettings
+
+
+class PerceptionSettings(ServiceSettings):
+    model_config = SettingsConfigDict(env_prefix="AGENTVLN_PERCEPTION_", extra="ignore", populate_by_name=True)
+
+    body: str = Field(default="sim", description="service whose `observe` skill gives frames")
+    frame_max_age_s: float = Field(default=0.5, gt=0, description="older topic frames are refreshed via observe")
+    camera_height: float = Field(default=1.25, gt=0.1, lt=3.0, description="camera above the floor, metres")
+    resolution: float = Field(default=0.05, ge=0.01, le=0.2, description="map cell size, metres")
+    max_range: float = Field(default=6.0, gt=0.5, le=20, description="depth trusted up to this, metres")
+    max_extent: float = Field(default=80.0, ge=10, le=400, description="map side length at most, metres")
+    stride: int = Field(default=4, ge=1, le=16, description="depth pixels used: every stride-th row and column")
+    max_candidates: int = Field(default=5, ge=1, le=20)
+    safety_distance: float = Field(default=0.25, ge=0.0, le=1.0, description="candidates keep this from obstacles")
+    min_spacing: float = Field(default=0.5, ge=0.0, le=5.0)
+    occlusion_tolerance: float = Field(default=0.2, ge=0.0, le=2.0)
+    robot_radius: float = Field(default=0.18, gt=0.0, le=1.0, description="for the costmap and navigable area")
+    costmap_margin: float = Field(default=0.1, ge=0.0, le=1.0, description="inflation beyond the radius")

@@ -1,0 +1,299 @@
+"""Perception skills (tau = 0): `perceive`, `measure`, `detect`, `pixel_to_world`, `map`."""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, Field, field_validator
+
+from agentvln.services.perception.candidates import candidates_from_map
+from agentvln.services.perception.detect import Detection, SimInstanceDetector, label_matches
+from agentvln.services.perception.measure import HELP, Answer, answer_free_space, answer_object, answer_pixel, parse_question
+from agentvln.services.perception.occupancy import FREE, OCCUPIED, UNKNOWN
+from agentvln.services.perception.overlay import MarkerStyle, draw_candidates, encode_image
+from agentvln.services.perception.pixel import PixelOutOfImage, pixel_to_world as _pixel_to_world
+from agentvln.services.perception.state import PerceptionState
+from agentvln.shared.arrays import NDArray
+from agentvln.shared.messages import CandidateWaypoint, RGBDFrame
+from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
+
+skills = SkillSet("perception")
+_BYTES = {"ser_json_bytes": "base64", "val_json_bytes": "base64"}
+
+
+def _state(ctx: SkillContext) -> PerceptionState:
+    return ctx.state  # type: ignore[no-any-return]
+
+
+def _heading(frame: RGBDFrame) -> float:
+    forward = frame.pose.rotation[:, 2]
+    return math.atan2(forward[1], forward[0])
+
+
+# -- perceive ------------------------------------------------------------------------------------
+
+class PerceiveRequest(BaseModel):
+    frame: RGBDFrame | None = Field(default=None, description="a frame to use; default: the body's latest")
+    source: Literal["depth", "truth"] = Field(
+        default="depth", description="depth: the map built from depth and pose; truth: the simulator's privileged map")
+    overlay: bool = Field(default=False, description="also return the frame with numbered markers drawn")
+    overlay_format: Literal["jpeg", "png"] = "jpeg"
+    marker_radius: int = Field(default=11, ge=2, le=60)
+    marker_colour: tuple[int, int, int] = Field(default=(40, 200, 60), description="RGB")
+    numbers: bool = True
+    reset_map: bool = Field(default=False, description="start a new map first")
+
+
+class PerceiveResult(BaseModel):
+    model_config = _BYTES
+
+    candidates: list[CandidateWaypoint]
+    source: Literal["depth", "truth"]
+    frame_seq: int
+    pose: tuple[float, float, float] = Field(description="camera x, y and heading (radians) of this decision")
+    image_size: tuple[int, int] = Field(description="(width, height) the pixels refer to")
+    coordinates: str = Field(description="the candidates as the official prompt writes them: [(u, v), ...]")
+    overlay: bytes | None = Field(default=None, description="JPEG/PNG of the frame with the visual prompts")
+    explored_m2: float
+
+
+@skills.skill(tau=Tau.PERCEPTION)
+async def perceive(request: PerceiveRequest, ctx: SkillContext) -> PerceiveResult:
+    """Integrate the latest RGB-D frame into the map and return the candidate waypoints in view (visual prompts)."""
+    state = _state(ctx)
+    frame = request.frame if request.frame is not None else (await state.fresh_frame())[0]
+    async with state.lock:
+        if request.reset_map:
+            state.reset()
+        state.integrate(frame)
+        if request.source == "truth":
+            truth = state.truth_map()
+            half_fov = math.atan((frame.intrinsics.width / 2) / frame.intrinsics.fx)
+            truth.reveal(frame.pose.position[0], frame.pose.position[1], _heading(frame), half_fov)
+            floor = frame.pose.position[2] - state.settings.camera_height
+            candidates = candidates_from_map(truth.map, frame, state.candidate_config, classes=truth.classes(),
+                                             source="truth", floor_z=floor)
+        else:
+            candidates = candidates_from_map(state.map, frame, state.candidate_config)
+        explored = float(state.map.explored().sum()) * state.map.config.resolution ** 2
+    overlay = None
+    if request.overlay:
+        style = MarkerStyle(radius=request.marker_radius, fill=request.marker_colour, numbers=request.numbers)
+        overlay = encode_image(draw_candidates(frame.rgb, candidates, style), request.overlay_format)
+    coords = "[" + ", ".join(f"({int(c.pixel[0])}, {int(c.pixel[1])})" for c in candidates) + "]"
+    cam = frame.pose.position
+    return PerceiveResult(candidates=candidates, source=request.source, frame_seq=frame.seq,
+                          pose=(cam[0], cam[1], _heading(frame)), image_size=(frame.intrinsics.width, frame.intrinsics.height),
+                          coordinates=coords, overlay=overlay, explored_m2=explored)
+
+
+# -- pixel_to_world ----------------------------------------------------------------------------
+
+class PixelRequest(BaseModel):
+    u: float
+    v: float
+    patch_radius: int = Field(default=3, ge=0, le=20, description="median depth over a (2r+1)^2 patch")
+    frame: RGBDFrame | None = Field(default=None, description="default: the frame of the last perceive, else the latest")
+
+    @field_validator("u", "v")
+    @classmethod
+    def _finite(cls, value: float) -> float:
+        if not math.isfinite(value):
+            raise ValueError("must be a finite number")
+        return value
+
+
+class PixelResult(BaseModel):
+    world: tuple[float, float, float]
+    camera: tuple[float, float, float] = Field(description="in the frame's camera frame (x right, y down, z forward)")
+    depth: float
+    method: Literal["depth", "floor_ray"] = Field(description="floor_ray: no depth there, the ray met the floor")
+    distance: float
+    bearing: float
+    frame_seq: int
+
+
+async def _frame_for(state: PerceptionState, given: RGBDFrame | None) -> RGBDFrame:
+    if given is not None:
+        return given
+    if state.current is not None:
+        return state.current
+    return (await state.fresh_frame())[0]
+
+
+@skills.skill(tau=Tau.PERCEPTION)
+async def pixel_to_world(request: PixelRequest, ctx: SkillContext) -> PixelResult:
+    """Back-project an image pixel to a 3D world point with robust depth (equations 6-7)."""
+    state = _state(ctx)
+    frame = await _frame_for(state, request.frame)
+    try:
+        p = _pixel_to_world(frame, request.u, request.v, radius=request.patch_radius,
+                            camera_height=state.settings.camera_height)
+    except PixelOutOfImage as exc:
+        raise SkillError("pixel_out_of_image", str(exc)) from None
+    return PixelResult(world=p.world, camera=p.camera, depth=p.depth, method=p.method, distance=p.distance,
+                       bearing=p.bearing, frame_seq=frame.seq)
+
+
+# -- detect --------------------------------------------------------------------------------------
+
+class DetectRequest(BaseModel):
+    labels: list[str] | None = Field(default=None, description="only these (synonyms understood); default all")
+    min_pixels: int = Field(default=60, ge=1)
+
+
+class DetectedObject(BaseModel):
+    label: str
+    instance: int | None
+    box: tuple[int, int, int, int] = Field(description="u0, v0, u1, v1 in the full-resolution image")
+    pixel: tuple[float, float] = Field(description="mask centroid")
+    pixels: int
+    depth: float = Field(description="median depth of the mask, metres")
+    world: tuple[float, float, float]
+    distance: float
+    bearing: float
+
+
+class DetectResult(BaseModel):
+    objects: list[DetectedObject]
+    detector: str = Field(description="sim-instances: the simulator stand-in (exact masks from the renderer)")
+    frame_seq: int
+
+
+async def _detections(state: PerceptionState, min_pixels: int) -> tuple[list[Detection], RGBDFrame]:
+    frame, categories = await state.fresh_frame(instances=True)
+    return SimInstanceDetector(min_pixels).detect(frame, categories), frame
+
+
+@skills.skill(tau=Tau.PERCEPTION)
+async def detect(request: DetectRequest, ctx: SkillContext) -> DetectResult:
+    """Objects in view: label, box, mask centroid pixel, median depth and world position."""
+    state = _state(ctx)
+    found, frame = await _detections(state, request.min_pixels)
+    if request.labels:
+        found = [d for d in found if any(label_matches(d.label, q) for q in request.labels)]
+    objects = [DetectedObject(**{k: getattr(d, k) for k in DetectedObject.model_fields}) for d in found]
+    return DetectResult(objects=objects, detector=SimInstanceDetector.name, frame_seq=frame.seq)
+
+
+# -- measure -------------------------------------------------------------------------------------
+
+class MeasureRequest(BaseModel):
+    """A question in words, or one structured form: pixel, label, or direction."""
+
+    question: str | None = Field(default=None, max_length=500, description='e.g. "How far is the sofa <355, 380> in front of me?"')
+    pixel: tuple[float, float] | None = None
+    label: str | None = Field(default=None, max_length=64, description="an object category or synonym")
+    direction: Literal["ahead", "left", "right"] | None = Field(default=None, description="free space that way")
+
+
+class MeasureResult(BaseModel):
+    answered: bool = Field(description="false: the question could not be answered (the text says why)")
+    answer: str
+    kind: str | None = None
+    distance: float | None = None
+    bearing: float | None = None
+    pixel: tuple[float, float] | None = None
+    world: tuple[float, float, float] | None = None
+    label: str | None = None
+
+
+@skills.skill(tau=Tau.PERCEPTION)
+async def measure(request: MeasureRequest, ctx: SkillContext) -> MeasureResult:
+    """Answer a geometric question about the current view (distance and bearing to a pixel or object, free space)."""
+    state = _state(ctx)
+    pixel, label, direction = request.pixel, request.label, request.direction
+    if request.question is not None:
+        parsed, mentioned = parse_question(request.question)
+        if parsed is None:
+            return _result(Answer(False, f"I cannot answer that. {HELP}"))
+        pixel = parsed.pixel or pixel
+        label = parsed.label or label
+        direction = parsed.direction or direction
+    if pixel is None and label is None and direction is None:
+        return _result(Answer(False, f"Nothing to measure. {HELP}"))
+    if direction is not None and pixel is None and label is None:
+        frame = await _frame_for(state, None)
+        async with state.lock:
+            state.integrate(frame)
+            cam = frame.pose.position
+            return _result(answer_free_space(state.map, cam[0], cam[1], _heading(frame), direction))
+    if pixel is not None:
+        return _result(answer_pixel(await _frame_for(state, None), pixel, label, state.settings.camera_height))
+    assert label is not None
+    found, _ = await _detections(state, 60)
+    return _result(answer_object(found, label))
+
+
+def _result(a: Answer) -> MeasureResult:
+    return MeasureResult(answered=a.answered, answer=a.text, kind=a.kind, distance=a.distance, bearing=a.bearing,
+                         pixel=a.pixel, world=a.world, label=a.label)
+
+
+# -- map -----------------------------------------------------------------------------------------
+
+class MapRequest(BaseModel):
+    png: bool = Field(default=True, description="include a PNG picture (north up)")
+    raw: bool = Field(default=False, description="include the raw grid and costmap arrays")
+    trajectory: bool = Field(default=True, description="draw the camera trajectory on the PNG")
+    pixels_per_cell: int = Field(default=2, ge=1, le=10)
+
+
+class MapResult(BaseModel):
+    model_config = _BYTES
+
+    resolution: float = Field(description="metres per cell")
+    origin: tuple[float, float] = Field(description="world (x, y) of cell (0, 0)'s corner; row = y, col = x")
+    shape: tuple[int, int]
+    grid: NDArray | None = Field(default=None, description="uint8: 0 unknown, 1 free, 2 occupied")
+    costmap: NDArray | None = Field(default=None, description="uint8: 0 free .. 253 inflated, 254 lethal, 255 unknown")
+    png: bytes | None = None
+    explored_m2: float
+    frames: int
+
+
+def costmap(classes: np.ndarray, clearance: np.ndarray, radius: float, margin: float) -> np.ndarray:
+    """Nav2-style costs: lethal on obstacles, inscribed within the radius, decaying through the margin."""
+    cost = np.zeros(classes.shape, np.uint8)
+    inflated = clearance <= radius + margin
+    ramp = np.clip(1.0 - (clearance - radius) / max(margin, 1e-6), 0.0, 1.0)
+    cost[inflated] = (ramp[inflated] * 252).astype(np.uint8) + 1
+    cost[clearance <= radius] = 253
+    cost[classes == OCCUPIED] = 254
+    cost[classes == UNKNOWN] = 255
+    return cost
+
+
+@skills.skill(tau=Tau.PERCEPTION)
+async def map(request: MapRequest, ctx: SkillContext) -> MapResult:  # noqa: A001 - the skill's name
+    """The occupancy grid (PNG and raw, with resolution and origin) and the planner's costmap."""
+    state = _state(ctx)
+    async with state.lock:
+        m = state.map
+        classes = m.classes()
+        clearance = m.clearance(classes)
+        trajectory = list(state.trajectory)
+    png = _map_png(m, classes, trajectory if request.trajectory else [], request.pixels_per_cell) if request.png else None
+    raw = request.raw and classes.size > 0
+    return MapResult(resolution=m.config.resolution, origin=m.origin, shape=classes.shape,  # type: ignore[arg-type]
+                     grid=classes if raw else None,
+                     costmap=costmap(classes, clearance, state.settings.robot_radius, state.settings.costmap_margin) if raw else None,
+                     png=png, explored_m2=float((classes != UNKNOWN).sum()) * m.config.resolution ** 2, frames=m.frames)
+
+
+def _map_png(m, classes: np.ndarray, trajectory: list[tuple[float, float]], scale: int) -> bytes:  # noqa: ANN001
+    if classes.size == 0:
+        return encode_image(np.full((8, 8, 3), 128, np.uint8), "png")
+    img = np.full(classes.shape + (3,), 128, np.uint8)
+    img[classes == FREE] = (235, 235, 235)
+    img[classes == OCCUPIED] = (30, 30, 30)
+    img = np.repeat(np.repeat(img, scale, axis=0), scale, axis=1)
+    if len(trajectory) >= 2:
+        rows, cols = m.cell(np.array([p[0] for p in trajectory]), np.array([p[1] for p in trajectory]))
+        pts = np.stack([cols * scale + scale // 2, rows * scale + scale // 2], axis=1).astype(np.int32)
+        cv2.polylines(img, [pts.reshape(-1, 1, 2)], False, (30, 90, 220), 1, cv2.LINE_AA)
+        cv2.circle(img, tuple(int(v) for v in pts[-1]), max(2, scale * 2), (240, 120, 20), -1)
+    return encode_image(img[::-1].copy(), "png")  # north up
