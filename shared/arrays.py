@@ -108,3 +108,23 @@ NDArray = Annotated[
     WithJsonSchema(_ARRAY_JSON_SCHEMA),
 ]
 """Type for an ndarray field of a pydantic model (validated, JSON- and msgpack-serialisable)."""
+
+
+def _blob_from_wire(value: Any) -> bytes:
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        return bytes(value)
+    if isinstance(value, str):
+        try:
+            return base64.b64decode(value, validate=True)
+        except binascii.Error as exc:
+            raise ValueError("not valid base64") from exc
+    raise ValueError(f"expected bytes or base64 text, got {type(value).__name__}")
+
+
+Blob = Annotated[
+    bytes,
+    PlainValidator(_blob_from_wire),
+    PlainSerializer(lambda b: base64.b64encode(b).decode("ascii"), when_used="json"),
+    WithJsonSchema({"type": "string", "contentEncoding": "base64", "description": "binary; base64 in JSON"}),
+]
+"""Binary data (an encoded image, say): raw bytes in msgpack, standard base64 in JSON."""

@@ -2,7 +2,8 @@
 ../shared/reference/agentvln-official.md, built from depth and pose instead of a navmesh).
 
 - Frontiers: known-free cells next to unknown cells, grouped into 8-connected segments; each
-  segment offers the cell nearest its centroid that keeps a safety distance from obstacles.
+  segment offers the known-free cell nearest its centroid that keeps the safety distance from both
+  obstacles and unknown space (nothing unseen can be under the waypoint).
 - Path points: along a fan of bearings in view, the farthest safe free cell before the map stops
   being free - so a corridor or doorway with nothing unknown behind it still yields a candidate.
 - Order: frontiers by length (longest first), then by distance; path points after them, nearest
@@ -20,7 +21,7 @@ from typing import Literal
 import numpy as np
 from scipy import ndimage
 
-from agentvln.services.perception.occupancy import FREE, UNKNOWN, OccupancyMap
+from agentvln.services.perception.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 from agentvln.shared.geometry import floor_distance_and_bearing, project_to_image
 from agentvln.shared.messages import CandidateWaypoint, RGBDFrame
 
@@ -31,6 +32,7 @@ class CandidateConfig:
     safety_distance: float = 0.25  # metres from the nearest obstacle
     min_spacing: float = 0.5
     min_frontier_cells: int = 3
+    min_unknown_area: float = 2.0  # m2; smaller enclosed unknown pockets make no frontier (official)
     min_distance: float = 0.8  # nearer candidates are not worth a decision
     max_distance: float = 8.0
     path_bearing_step_deg: float = 7.5
@@ -51,29 +53,52 @@ def frontier_proposals(classes: np.ndarray, clearance: np.ndarray, omap: Occupan
                        config: CandidateConfig, source: Literal["frontier", "truth"] = "frontier") -> list[Proposal]:
     res = omap.config.resolution
     free = classes == FREE
-    unknown = classes == UNKNOWN
+    # Walls seen at grazing angles leave gaps of unknown cells; close them so that free space does
+    # not "see" the outside through a wall.
+    walls = ndimage.binary_closing(classes == OCCUPIED, structure=np.ones((5, 5), bool))
+    unknown = _without_small_pockets((classes == UNKNOWN) & ~walls, config.min_unknown_area / res**2)
     near_unknown = ndimage.binary_dilation(unknown, structure=np.ones((3, 3), bool))
     frontier = free & near_unknown
     labels, count = ndimage.label(frontier, structure=np.ones((3, 3), bool))
     if count == 0:
         return []
+    # A frontier's waypoint sits just inside known free space: off obstacles by the safety distance
+    # and off the unknown by the same, so nothing unseen can be under it.
+    unknown_distance = ndimage.distance_transform_edt(~unknown) * res
+    safe = free & (clearance >= config.safety_distance) & (unknown_distance >= config.safety_distance)
+    reach = int(round(0.8 / res))
+    h, w = classes.shape
     out = []
-    safe = clearance >= config.safety_distance
     for index, cells in enumerate(ndimage.find_objects(labels), start=1):
         if cells is None:
             continue
         rr, cc = np.nonzero(labels[cells] == index)
         if len(rr) < config.min_frontier_cells:
             continue
-        rr, cc = rr + cells[0].start, cc + cells[1].start
-        ok = safe[rr, cc]
-        if not ok.any():
+        cy, cx = rr.mean() + cells[0].start, cc.mean() + cells[1].start
+        r0, r1 = max(int(cy) - reach, 0), min(int(cy) + reach + 1, h)
+        c0, c1 = max(int(cx) - reach, 0), min(int(cx) + reach + 1, w)
+        sr, sc = np.nonzero(safe[r0:r1, c0:c1])
+        if len(sr) == 0:
             continue
-        cy, cx = rr.mean(), cc.mean()
-        pick = np.argmin(np.where(ok, (rr - cy) ** 2 + (cc - cx) ** 2, np.inf))
-        x, y = omap.center(rr[pick], cc[pick])
+        sr, sc = sr + r0, sc + c0
+        pick = int(np.argmin((sr - cy) ** 2 + (sc - cx) ** 2))
+        x, y = omap.center(sr[pick], sc[pick])
         out.append(Proposal(float(x), float(y), source, length=len(rr) * res))
     return out
+
+
+def _without_small_pockets(unknown: np.ndarray, min_cells: float) -> np.ndarray:
+    """Unknown regions smaller than ``min_cells`` and not touching the window's edge count as seen."""
+    labels, count = ndimage.label(unknown)
+    if count == 0:
+        return unknown
+    sizes = np.bincount(labels.ravel(), minlength=count + 1)
+    edge = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    keep = sizes >= min_cells
+    keep[edge] = True
+    keep[0] = False
+    return keep[labels]
 
 
 def path_proposals(classes: np.ndarray, clearance: np.ndarray, omap: OccupancyMap, agent: tuple[float, float],

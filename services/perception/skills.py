@@ -16,12 +16,11 @@ from agentvln.services.perception.occupancy import FREE, OCCUPIED, UNKNOWN
 from agentvln.services.perception.overlay import MarkerStyle, draw_candidates, encode_image
 from agentvln.services.perception.pixel import PixelOutOfImage, pixel_to_world as _pixel_to_world
 from agentvln.services.perception.state import PerceptionState
-from agentvln.shared.arrays import NDArray
+from agentvln.shared.arrays import Blob, NDArray
 from agentvln.shared.messages import CandidateWaypoint, RGBDFrame
 from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
 
 skills = SkillSet("perception")
-_BYTES = {"ser_json_bytes": "base64", "val_json_bytes": "base64"}
 
 
 def _state(ctx: SkillContext) -> PerceptionState:
@@ -48,15 +47,13 @@ class PerceiveRequest(BaseModel):
 
 
 class PerceiveResult(BaseModel):
-    model_config = _BYTES
-
     candidates: list[CandidateWaypoint]
     source: Literal["depth", "truth"]
     frame_seq: int
     pose: tuple[float, float, float] = Field(description="camera x, y and heading (radians) of this decision")
     image_size: tuple[int, int] = Field(description="(width, height) the pixels refer to")
     coordinates: str = Field(description="the candidates as the official prompt writes them: [(u, v), ...]")
-    overlay: bytes | None = Field(default=None, description="JPEG/PNG of the frame with the visual prompts")
+    overlay: Blob | None = Field(default=None, description="JPEG/PNG of the frame with the visual prompts")
     explored_m2: float
 
 
@@ -243,14 +240,12 @@ class MapRequest(BaseModel):
 
 
 class MapResult(BaseModel):
-    model_config = _BYTES
-
     resolution: float = Field(description="metres per cell")
     origin: tuple[float, float] = Field(description="world (x, y) of cell (0, 0)'s corner; row = y, col = x")
     shape: tuple[int, int]
     grid: NDArray | None = Field(default=None, description="uint8: 0 unknown, 1 free, 2 occupied")
     costmap: NDArray | None = Field(default=None, description="uint8: 0 free .. 253 inflated, 254 lethal, 255 unknown")
-    png: bytes | None = None
+    png: Blob | None = None
     explored_m2: float
     frames: int
 

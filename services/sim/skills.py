@@ -13,6 +13,7 @@ from typing import Literal
 from pydantic import BaseModel, Field, field_validator, model_validator
 
 from agentvln.services.sim.state import SimState
+from agentvln.shared.arrays import Blob
 from agentvln.shared.messages import BodyState, RGBDFrame
 from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
 
@@ -242,9 +243,7 @@ class TopdownRequest(BaseModel):
 
 
 class TopdownResult(BaseModel):
-    model_config = {"ser_json_bytes": "base64", "val_json_bytes": "base64"}
-
-    png: bytes = Field(description="PNG image, north (+y) up; base64 in JSON")
+    png: Blob = Field(description="PNG image, north (+y) up; base64 in JSON")
     width: int
     height: int
     pixels_per_metre: float

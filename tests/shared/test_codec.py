@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from pydantic import BaseModel
 
-from agentvln.shared.arrays import ALLOWED_DTYPES, NDArray, array_from_wire, array_to_wire
+from agentvln.shared.arrays import ALLOWED_DTYPES, Blob, NDArray, array_from_wire, array_to_wire
 from agentvln.shared.codec import CodecError, Encoding, decode, encode, parse_encoding
 
 
@@ -94,3 +94,18 @@ def test_malformed_payloads_are_refused(data: bytes, encoding: Encoding) -> None
 
 def test_empty_payload_is_an_empty_request() -> None:
     assert decode(b"", Encoding.JSON) == {} and decode(b"", Encoding.MSGPACK) == {}
+
+
+class BlobHolder(BaseModel):
+    blob: Blob
+
+
+@pytest.mark.parametrize("encoding", list(Encoding))
+def test_blobs_are_raw_in_msgpack_and_standard_base64_in_json(encoding: Encoding) -> None:
+    data = bytes(range(256)) * 3
+    wire = encode(BlobHolder(blob=data), encoding)
+    assert BlobHolder.model_validate(decode(wire, encoding)).blob == data
+    if encoding is Encoding.JSON:
+        assert base64.b64encode(data).decode() in wire.decode()
+    with pytest.raises(ValueError):
+        BlobHolder.model_validate({"blob": "not base64!"})

@@ -1,0 +1,120 @@
+"""The occupancy map and the candidates, against the simulator's ground truth."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from agentvln.services.perception.candidates import CandidateConfig, candidates_from_map
+from agentvln.services.perception.occupancy import FREE, OCCUPIED, MapConfig, OccupancyMap
+from agentvln.services.sim.navigation import NavGrid
+from agentvln.services.sim.world import SimWorld
+from agentvln.shared.geometry import project_to_image
+from tests.perception.helpers import box_room, explored_iou, scan
+
+
+@pytest.fixture(scope="module")
+def world():
+    w = SimWorld()
+    yield w
+    w.close()
+
+
+@pytest.mark.parametrize("scene_id", ["apt1-000002", "apt1-000007", "apt1-000011", "apt1-500003"])
+def test_map_agrees_with_true_navigability(world: SimWorld, scene_id: str) -> None:
+    world.load(scene_id)
+    omap = OccupancyMap()
+    scan(world, omap)
+    for _ in range(8):  # walk a little and look again
+        world.act("forward", 0.5)
+    scan(world, omap, turns=12)
+    assert explored_iou(omap, world.grid) >= 0.9
+    assert omap.explored().sum() * 0.05**2 > 8.0  # it saw a real area, not a sliver
+
+
+def test_free_and_occupied_cells_match_geometry(world: SimWorld) -> None:
+    scene = box_room(5.0, 4.0)
+    world.use(scene, NavGrid(scene), 2.5, 2.0, 0.0)
+    omap = OccupancyMap()
+    scan(world, omap)
+    classes = omap.classes()
+    rows, cols = np.nonzero(classes == OCCUPIED)
+    xs, ys = omap.center(rows, cols)
+    near_wall = np.minimum.reduce([np.abs(xs - 0.05), np.abs(xs - 4.95), np.abs(ys - 0.05), np.abs(ys - 3.95)])
+    assert (near_wall < 0.1).mean() > 0.97  # occupied cells are the walls
+    rows, cols = np.nonzero(classes == FREE)
+    xs, ys = omap.center(rows, cols)
+    assert ((xs > 0) & (xs < 5) & (ys > 0) & (ys < 4)).all()  # nothing free outside the room
+
+
+def test_noise_and_invalid_depth_do_not_corrupt_the_map(world: SimWorld) -> None:
+    scene = box_room(5.0, 4.0)
+    world.use(scene, NavGrid(scene), 2.5, 2.0, 0.3)
+    frame = world.observe()
+    clean = OccupancyMap()
+    clean.integrate(frame)
+    noisy = frame.model_copy(update={"depth": frame.depth.copy()})
+    noisy.depth[::7, ::5] = np.nan
+    noisy.depth[3::11, ::3] = np.inf
+    noisy.depth[100:120, 200:260] = 0.0
+    other = OccupancyMap()
+    other.integrate(noisy)
+    agree = (clean.classes() == other.classes()).mean()
+    assert agree > 0.995
+    rng = np.random.default_rng(0)
+    jitter = OccupancyMap()
+    for _ in range(10):  # depth noise (1 % of range): log-odds keep the map steady
+        d = frame.depth * (1 + rng.normal(0, 0.01, frame.depth.shape)).astype(np.float32)
+        jitter.integrate(frame.model_copy(update={"depth": d}))
+    assert ((jitter.classes() == FREE) & (clean.classes() == OCCUPIED)).sum() < 20
+
+
+def test_memory_is_bounded() -> None:
+    omap = OccupancyMap(MapConfig(max_extent=20.0, chunk=4.0))
+    omap._ensure(np.array([0.0, 1.0]), np.array([0.0, 1.0]))
+    for far in (50.0, -80.0, 300.0):
+        omap._ensure(np.array([far]), np.array([far]))
+    assert max(omap.shape) * omap.config.resolution <= 20.0 + 1e-9
+
+
+@pytest.mark.parametrize("scene_id", ["apt1-000002", "apt1-000005", "apt1-500001"])
+def test_candidates_are_free_visible_and_reproject(world: SimWorld, scene_id: str) -> None:
+    world.load(scene_id)
+    omap = OccupancyMap()
+    config = CandidateConfig()
+    seen = 0
+    for k in range(12):
+        frame = world.observe()
+        omap.integrate(frame)
+        candidates = candidates_from_map(omap, frame, config)
+        assert len(candidates) <= config.max_candidates
+        assert [c.id for c in candidates] == list(range(len(candidates)))
+        for c in candidates:
+            x, y, z = c.world
+            assert world.grid.footprints.clearance(np.array([[x, y]]))[0] > 0.05, c  # free floor, off obstacles
+            proj = project_to_image(frame.intrinsics, frame.pose, np.array([c.world]))
+            assert proj.in_image[0] and np.hypot(*(proj.pixels[0] - np.array(c.pixel))) <= 2.0
+            assert c.distance >= config.min_distance
+        for a in candidates:
+            for b in candidates:
+                if a.id < b.id:
+                    assert math.dist(a.world, b.world) >= config.min_spacing - 1e-9
+        frontier_lengths = [c for c in candidates if c.source == "frontier"]
+        sources = [c.source for c in candidates]
+        assert sources == sorted(sources, key=lambda s: s != "frontier")  # frontiers first
+        seen += len(candidates) + 0 * len(frontier_lengths)
+        world.act("turn", math.radians(30))
+    assert seen >= 12
+
+
+def test_a_fully_explored_room_still_offers_open_directions(world: SimWorld) -> None:
+    scene = box_room(6.0, 4.0)
+    world.use(scene, NavGrid(scene), 1.5, 2.0, 0.0)
+    omap = OccupancyMap()
+    scan(world, omap)
+    frame = world.observe()
+    candidates = candidates_from_map(omap, frame, CandidateConfig())
+    assert candidates and all(c.source == "path" for c in candidates)
+    assert max(c.distance for c in candidates) > 2.5  # toward the far wall, not just at the feet
