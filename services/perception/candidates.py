@@ -38,7 +38,7 @@ class CandidateConfig:
     path_bearing_step_deg: float = 7.5
     occlusion_tolerance: float = 0.2
     depth_patch_radius: int = 3
-    window: float = 10.0  # metres around the agent searched for frontiers
+    window: float = 8.0  # metres each way around the agent searched for candidates
 
 
 @dataclass
@@ -49,23 +49,15 @@ class Proposal:
     length: float  # frontier length in metres (0 for path points)
 
 
-def frontier_proposals(classes: np.ndarray, clearance: np.ndarray, omap: OccupancyMap, agent: tuple[float, float],
+def frontier_proposals(classes: np.ndarray, unknown: np.ndarray, safe: np.ndarray, omap: OccupancyMap,
                        config: CandidateConfig, source: Literal["frontier", "truth"] = "frontier") -> list[Proposal]:
+    """One waypoint per frontier segment: the safe known-free cell nearest the segment's centroid."""
     res = omap.config.resolution
-    free = classes == FREE
-    # Walls seen at grazing angles leave gaps of unknown cells; close them so that free space does
-    # not "see" the outside through a wall.
-    walls = ndimage.binary_closing(classes == OCCUPIED, structure=np.ones((5, 5), bool))
-    unknown = _without_small_pockets((classes == UNKNOWN) & ~walls, config.min_unknown_area / res**2)
-    near_unknown = ndimage.binary_dilation(unknown, structure=np.ones((3, 3), bool))
-    frontier = free & near_unknown
+    near_unknown = ndimage.maximum_filter(unknown.view(np.uint8), size=3).astype(bool)
+    frontier = (classes == FREE) & near_unknown
     labels, count = ndimage.label(frontier, structure=np.ones((3, 3), bool))
     if count == 0:
         return []
-    # A frontier's waypoint sits just inside known free space: off obstacles by the safety distance
-    # and off the unknown by the same, so nothing unseen can be under it.
-    unknown_distance = ndimage.distance_transform_edt(~unknown) * res
-    safe = free & (clearance >= config.safety_distance) & (unknown_distance >= config.safety_distance)
     reach = int(round(0.8 / res))
     h, w = classes.shape
     out = []
@@ -101,7 +93,7 @@ def _without_small_pockets(unknown: np.ndarray, min_cells: float) -> np.ndarray:
     return keep[labels]
 
 
-def path_proposals(classes: np.ndarray, clearance: np.ndarray, omap: OccupancyMap, agent: tuple[float, float],
+def path_proposals(classes: np.ndarray, safe: np.ndarray, omap: OccupancyMap, agent: tuple[float, float],
                    heading: float, half_fov: float, config: CandidateConfig) -> list[Proposal]:
     """The farthest safe free point along each bearing in view, stopping where free space ends."""
     res = omap.config.resolution
@@ -115,7 +107,7 @@ def path_proposals(classes: np.ndarray, clearance: np.ndarray, omap: OccupancyMa
         inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
         stop = len(steps) if inside.all() else int(np.argmin(inside))
         rows, cols = rows[:stop], cols[:stop]
-        walkable = (classes[rows, cols] == FREE) & (clearance[rows, cols] >= config.safety_distance)
+        walkable = safe[rows, cols]
         blocked = np.nonzero(classes[rows, cols] != FREE)[0]
         end = int(blocked[0]) if len(blocked) else len(rows)
         good = np.nonzero(walkable[:end])[0]
@@ -183,10 +175,18 @@ def candidates_from_map(omap: OccupancyMap, frame: RGBDFrame, config: CandidateC
     heading = math.atan2(forward[1], forward[0])
     half_fov = math.atan((frame.intrinsics.width / 2) / frame.intrinsics.fx)
     window, (r0, c0) = _window(omap, classes, agent, config.window)
-    clearance = ndimage.distance_transform_edt(window != 2) * omap.config.resolution
+    res = omap.config.resolution
+    occupied = window == OCCUPIED
+    # Walls seen at grazing angles leave gaps of unknown cells: unknown cells right beside an
+    # obstacle make no frontier, so free space does not "see" the outside through a wall.
+    beside_wall = ndimage.maximum_filter(occupied.view(np.uint8), size=5).astype(bool)
+    unknown = _without_small_pockets((window == UNKNOWN) & ~beside_wall, config.min_unknown_area / res**2)
+    # Waypoints keep the safety distance from obstacles and from the unknown (nothing unseen under them).
+    blocked_distance = ndimage.distance_transform_edt(~(occupied | unknown)) * res
+    safe = (window == FREE) & (blocked_distance >= config.safety_distance)
     sub = _SubMap(omap, r0, c0)
-    proposals = frontier_proposals(window, clearance, sub, agent, config, source)  # type: ignore[arg-type]
-    proposals += path_proposals(window, clearance, sub, agent, heading, half_fov, config)  # type: ignore[arg-type]
+    proposals = frontier_proposals(window, unknown, safe, sub, config, source)  # type: ignore[arg-type]
+    proposals += path_proposals(window, safe, sub, agent, heading, half_fov, config)  # type: ignore[arg-type]
     ordered = order_and_space(proposals, agent, config)
     floor = floor_z if floor_z is not None else (omap.floor_z if omap.floor_z is not None else cam[2] - omap.config.camera_height)
     return visible_candidates(ordered, frame, floor, config)
