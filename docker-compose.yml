@@ -5,7 +5,7 @@
 # IPC namespace. Probe skills from the host with
 #   agentvln skills list --connect tcp/127.0.0.1:7447
 #
-# Perception, planner, brain and gateway join this file as their issues land (see
+# Planner, brain and gateway join this file as their issues land (see
 # services/<name>/README.md). `--profile demo` adds the framework's demo skill service.
 
 x-agentvln: &agentvln
@@ -40,6 +40,10 @@ services:
       AGENTVLN_LOG_LEVEL: ${AGENTVLN_LOG_LEVEL:-INFO}
       AGENTVLN_SIM_SCENE: ${AGENTVLN_SIM_SCENE:-apt1-000000}
       MUJOCO_GL: ${MUJOCO_GL:-egl}
+
+  perception:
+    <<: *agentvln
+    command: ["serve", "perception"]
 
   demo:
     <<: *agentvln
