@@ -60,6 +60,11 @@ class Keys:
     def estop(self) -> str:
         return f"{self.prefix}/safety/estop"
 
+    @property
+    def candidates(self) -> str:
+        """The candidates of the latest decision (perception publishes, the planner resolves ids)."""
+        return f"{self.prefix}/perception/candidates"
+
     def task_event(self, task_id: str) -> str:
         return f"{self.prefix}/task/{check_segment(task_id, 'task id')}/event"
 

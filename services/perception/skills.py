@@ -82,9 +82,12 @@ async def perceive(request: PerceiveRequest, ctx: SkillContext) -> PerceiveResul
         overlay = encode_image(draw_candidates(frame.rgb, candidates, style), request.overlay_format)
     coords = "[" + ", ".join(f"({int(c.pixel[0])}, {int(c.pixel[1])})" for c in candidates) + "]"
     cam = frame.pose.position
-    return PerceiveResult(candidates=candidates, source=request.source, frame_seq=frame.seq,
-                          pose=(cam[0], cam[1], _heading(frame)), image_size=(frame.intrinsics.width, frame.intrinsics.height),
-                          coordinates=coords, overlay=overlay, explored_m2=explored)
+    result = PerceiveResult(candidates=candidates, source=request.source, frame_seq=frame.seq,
+                            pose=(cam[0], cam[1], _heading(frame)),
+                            image_size=(frame.intrinsics.width, frame.intrinsics.height),
+                            coordinates=coords, overlay=overlay, explored_m2=explored)
+    state.publish_candidates(result.model_dump_json(include={"candidates", "frame_seq", "source"}))
+    return result
 
 
 # -- pixel_to_world ----------------------------------------------------------------------------

@@ -44,23 +44,47 @@ class PerceptionState:
         self.integrated: set[tuple[int, float]] = set()
         self.trajectory: list[tuple[float, float]] = []
         self.context: tuple[str | None, str | None] = (None, None)  # scene, episode of the body
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self.new_frame = asyncio.Event()
 
     # -- inputs from the body -----------------------------------------------------------------
 
     def on_frame(self, sample: zenoh.Sample) -> None:
+        """On a zenoh thread: keep the newest frame and wake the mapping task."""
         try:
             frame = RGBDFrame.model_validate(decode(sample.payload.to_bytes(), Encoding.MSGPACK))
         except (CodecError, ValidationError) as exc:
             log.warning("ignoring a malformed frame on %s: %s", sample.key_expr, str(exc)[:200])
             return
         self.latest, self.latest_at = frame, time.monotonic()
+        if self.loop is not None:
+            self.loop.call_soon_threadsafe(self.new_frame.set)
+
+    async def mapping_loop(self) -> None:
+        """Fold every frame the body publishes into the map, so the map follows motion between decisions."""
+        while True:
+            await self.new_frame.wait()
+            self.new_frame.clear()
+            frame = self.latest
+            if frame is None:
+                continue
+            async with self.lock:
+                try:
+                    self.integrate(frame)
+                except SkillError as exc:
+                    log.warning("frame %s not mapped: %s", frame.seq, exc.detail)
 
     def on_body_state(self, sample: zenoh.Sample) -> None:
+        """On a zenoh thread: hand the body's scene / episode to the loop, where the map lives."""
         try:
             state = BodyState.model_validate_json(sample.payload.to_bytes())
         except ValidationError:
             return
-        context = (state.scene_id, state.episode_id)
+        if self.loop is not None:
+            self.loop.call_soon_threadsafe(self.follow_body, (state.scene_id, state.episode_id))
+
+    def follow_body(self, context: tuple[str | None, str | None]) -> None:
+        """A new scene or episode starts a new map."""
         if context != self.context:
             if self.context != (None, None):
                 log.info("body moved to scene %s episode %s: new map", *context)
@@ -88,10 +112,7 @@ class PerceptionState:
             raise SkillError("no_frame", f"could not get a frame from {self.settings.body}: {exc}") from None
         frame = RGBDFrame.model_validate(reply["frame"])
         state = BodyState.model_validate(reply["state"])
-        if (state.scene_id, state.episode_id) != self.context:
-            if self.context != (None, None):
-                self.reset()
-            self.context = (state.scene_id, state.episode_id)
+        self.follow_body((state.scene_id, state.episode_id))
         categories = {int(k): v for k, v in reply["categories"].items()} if reply.get("categories") else None
         return frame, categories
 
@@ -104,8 +125,14 @@ class PerceptionState:
         check_frame(frame)
         self.map.integrate(frame)
         self.integrated.add(key)
+        if len(self.integrated) > 4096:  # only recent frames can come again
+            self.integrated = set(sorted(self.integrated)[-1024:])
         self.trajectory.append((frame.pose.position[0], frame.pose.position[1]))
         self.current = frame
+
+    def publish_candidates(self, payload: str) -> None:
+        if self.session is not None:
+            self.session.put(self.settings.keys.candidates, payload, encoding="application/json")
 
     def truth_map(self) -> TruthMap:
         scene = self.context[0]
@@ -132,6 +159,8 @@ def check_frame(frame: RGBDFrame) -> None:
 @contextlib.asynccontextmanager
 async def perception_lifespan(settings: PerceptionSettings, session: zenoh.Session) -> AsyncIterator[PerceptionState]:
     state = PerceptionState(settings, session)
+    state.loop = asyncio.get_running_loop()
+    mapping = asyncio.create_task(state.mapping_loop())
     subs: list[Any] = [
         session.declare_subscriber(settings.keys.rgbd, zenoh.handlers.Callback(state.on_frame, indirect=False)),
         session.declare_subscriber(settings.keys.body_state, zenoh.handlers.Callback(state.on_body_state, indirect=False)),
@@ -139,5 +168,8 @@ async def perception_lifespan(settings: PerceptionSettings, session: zenoh.Sessi
     try:
         yield state
     finally:
+        mapping.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await mapping
         for sub in subs:
             sub.undeclare()

@@ -61,7 +61,7 @@ async def test_the_map_grows_and_resets_with_the_episode(client: SkillClient) ->
     await client.call("sim/reset", {"scene_id": "apt1-000007"}, timeout=20)
     await asyncio.sleep(0.5)  # the body's state announces the new scene
     fresh = await client.call("perception/map", {}, timeout=30)
-    assert fresh["frames"] == 0
+    assert fresh["frames"] <= 1 and fresh["explored_m2"] < grown["explored_m2"]  # a new map, maybe one frame in
 
 
 async def test_measure_and_pixel_to_world(client: SkillClient) -> None:
