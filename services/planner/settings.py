@@ -1,0 +1,52 @@
+"""Configuration of the planner service (env prefix ``AGENTVLN_PLANNER_``, or a ``planner:`` YAML section)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import Field, field_validator
+from pydantic_settings import NoDecode, SettingsConfigDict
+
+from agentvln.shared.config import ServiceSettings
+
+
+class PlannerSettings(ServiceSettings):
+    model_config = SettingsConfigDict(env_prefix="AGENTVLN_PLANNER_", extra="ignore", populate_by_name=True)
+
+    body: str = Field(default="sim", description="service with the body skills (act, drive, observe)")
+    perception: str = Field(default="perception", description="service with perceive / map / pixel_to_world")
+    body_mode: Literal["discrete", "velocity"] = Field(default="discrete",
+                                                       description="primitives (sim) or velocity commands (robots)")
+    goal_radius: float = Field(default=0.3, gt=0.05, le=3.0, description="reached within this, metres")
+    max_steps: int = Field(default=200, ge=1, le=10_000, description="primitives per navigate at most")
+    max_seconds: float = Field(default=120.0, gt=0, le=3600)
+    replan_every: int = Field(default=4, ge=1, le=100, description="steps between replans on the updated map")
+    blocked_steps: int = Field(default=12, ge=2, le=200, description="no progress this long: blocked")
+    progress_epsilon: float = Field(default=0.1, gt=0, le=2.0, description="metres that count as progress")
+    forward_step: float = Field(default=0.25, gt=0, le=1.0)
+    turn_step_deg: float = Field(default=15.0, gt=0, le=90)
+    goal_snap: float = Field(default=0.3, ge=0, le=2.0, description="a goal in inflated space moves this far at most")
+    max_v: float = Field(default=0.4, gt=0, le=2.0)
+    max_omega: float = Field(default=1.0, gt=0, le=4.0)
+    max_accel: float = Field(default=0.5, gt=0, le=5.0)
+    control_hz: float = Field(default=10.0, ge=1, le=100)
+    map_max_age_s: float = Field(default=30.0, gt=0, description="a map older than this is stale")
+    keepout: Annotated[list[list[tuple[float, float]]], NoDecode] = Field(
+        default_factory=list, description="keep-out polygons, world metres, JSON: [[[x, y], ...], ...]")
+
+    @field_validator("keepout", mode="before")
+    @classmethod
+    def _parse(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            import json
+
+            value = json.loads(value) if value.strip() else []
+        return value
+
+    @field_validator("keepout")
+    @classmethod
+    def _polygons(cls, value: list[list[tuple[float, float]]]) -> list[list[tuple[float, float]]]:
+        for poly in value:
+            if len(poly) < 3:
+                raise ValueError("a keep-out polygon needs at least 3 points")
+        return value
