@@ -5,7 +5,7 @@
 # IPC namespace. Probe skills from the host with
 #   agentvln skills list --connect tcp/127.0.0.1:7447
 #
-# Planner, brain and gateway join this file as their issues land (see
+# The brain and the gateway join this file as their issues land (see
 # services/<name>/README.md). `--profile demo` adds the framework's demo skill service.
 
 x-agentvln: &agentvln
@@ -44,6 +44,10 @@ services:
   perception:
     <<: *agentvln
     command: ["serve", "perception"]
+
+  planner:
+    <<: *agentvln
+    command: ["serve", "planner"]
 
   demo:
     <<: *agentvln

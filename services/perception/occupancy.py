@@ -10,6 +10,7 @@ as the robot explores, up to a configured extent (bounded memory); points beyond
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,6 +47,7 @@ class OccupancyMap:
         self.logodds = np.zeros((0, 0), np.float32)
         self.origin = (0.0, 0.0)
         self.frames = 0
+        self.updated_at = 0.0  # wall clock of the last integrated frame
         self.floor_z: float | None = None
 
     # -- geometry -------------------------------------------------------------------------------
@@ -126,6 +128,7 @@ class OccupancyMap:
         lo[free] = np.clip(lo[free] + c.l_free, -c.l_clamp, c.l_clamp)
         lo[occupied] = np.clip(lo[occupied] + c.l_occupied, -c.l_clamp, c.l_clamp)
         self.frames += 1
+        self.updated_at = time.time()
 
     def _flat(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         h, w = self.shape

@@ -251,6 +251,7 @@ class MapResult(BaseModel):
     png: Blob | None = None
     explored_m2: float
     frames: int
+    updated_at: float = Field(description="wall-clock time of the last frame mapped (0: none)")
 
 
 def costmap(classes: np.ndarray, clearance: np.ndarray, radius: float, margin: float) -> np.ndarray:
@@ -279,7 +280,8 @@ async def map(request: MapRequest, ctx: SkillContext) -> MapResult:  # noqa: A00
     return MapResult(resolution=m.config.resolution, origin=m.origin, shape=classes.shape,  # type: ignore[arg-type]
                      grid=classes if raw else None,
                      costmap=costmap(classes, clearance, state.settings.robot_radius, state.settings.costmap_margin) if raw else None,
-                     png=png, explored_m2=float((classes != UNKNOWN).sum()) * m.config.resolution ** 2, frames=m.frames)
+                     png=png, explored_m2=float((classes != UNKNOWN).sum()) * m.config.resolution ** 2, frames=m.frames,
+                     updated_at=m.updated_at)
 
 
 def _map_png(m, classes: np.ndarray, trajectory: list[tuple[float, float]], scale: int) -> bytes:  # noqa: ANN001

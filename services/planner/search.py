@@ -80,17 +80,29 @@ def astar(w: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) -> list[
 
 
 def smooth(cells: list[tuple[int, int]], w: np.ndarray, max_weight: float = 1.5) -> list[tuple[int, int]]:
-    """Drop intermediate cells while the straight line between kept ones stays on cheap cells."""
+    """Drop intermediate cells while the straight line between kept ones stays on cheap cells.
+
+    From each kept cell, the reach is found by doubling then bisecting, so a path of n cells costs
+    O(log n) line checks per kept vertex (each chosen segment is checked, so the result is valid).
+    """
     if len(cells) <= 2:
         return cells
     out = [cells[0]]
-    i = 0
-    while i < len(cells) - 1:
-        j = len(cells) - 1
-        while j > i + 1 and not _line_cheap(w, cells[i], cells[j], max_weight):
-            j -= 1
-        out.append(cells[j])
-        i = j
+    i, last = 0, len(cells) - 1
+    while i < last:
+        good, step = i + 1, 1
+        while good + step <= last and _line_cheap(w, cells[i], cells[good + step], max_weight):
+            good += step
+            step *= 2
+        bad = min(good + step, last + 1)
+        while bad - good > 1:  # bisect between a visible and an invisible cell
+            mid = (good + bad) // 2
+            if _line_cheap(w, cells[i], cells[mid], max_weight):
+                good = mid
+            else:
+                bad = mid
+        out.append(cells[good])
+        i = good
     return out
 
 

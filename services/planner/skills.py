@@ -83,6 +83,9 @@ async def _grid(state: PlannerState) -> Grid:
     reply = await state.perception("map", {"png": False, "raw": True})
     if not reply.get("frames") or reply.get("costmap") is None:
         raise SkillError("no_map", "perception has no map yet: call perceive first")
+    age = time.time() - float(reply.get("updated_at", 0.0))
+    if age > state.settings.map_max_age_s:
+        raise SkillError("stale_map", f"the map was last updated {age:.0f} s ago; call perceive first")
     cost = array_from_wire(reply["costmap"])
     return Grid(cost=np.array(cost), resolution=float(reply["resolution"]), origin=tuple(reply["origin"]))  # type: ignore[arg-type]
 

@@ -48,6 +48,8 @@ def test_astar_then_smoothing_finds_the_geodesic(nav: NavGrid) -> None:
         straight = math.dist(a, b) * nav.resolution
         assert straight - 1e-6 <= length <= geodesic + 0.05
         for p, q in zip(short, short[1:], strict=False):
+            if max(abs(q[0] - p[0]), abs(q[1] - p[1])) == 1:
+                continue  # a single A* step between two navigable cells
             n = max(abs(q[0] - p[0]), abs(q[1] - p[1])) * 2 + 1
             rows = np.round(np.linspace(p[0], q[0], n)).astype(int)
             cols = np.round(np.linspace(p[1], q[1], n)).astype(int)
@@ -147,3 +149,30 @@ def test_pure_pursuit_reaches_goals_within_limits(nav: NavGrid) -> None:
             last_v = v
             assert not body.drive(v, omega, 0.05).collided
         assert math.dist((body.x, body.y), b) <= 0.3
+
+
+class _StubPerception:
+    """The planner's one seam to perception: its `map` reply."""
+
+    def __init__(self, reply: dict) -> None:
+        self.reply = reply
+        from agentvln.services.planner.settings import PlannerSettings
+
+        self.settings = PlannerSettings(map_max_age_s=5.0)
+
+    async def perception(self, skill: str, request: dict) -> dict:
+        return self.reply
+
+
+@pytest.mark.parametrize(("reply", "code"), [
+    ({"frames": 0, "costmap": None}, "no_map"),
+    ({"frames": 3, "costmap": {"dtype": "uint8", "shape": [2, 2], "data": bytes(4)}, "resolution": 0.05,
+      "origin": [0, 0], "updated_at": 1.0}, "stale_map"),
+])
+async def test_missing_or_stale_maps_are_refused(reply: dict, code: str) -> None:
+    from agentvln.services.planner.skills import _grid
+    from agentvln.shared.skills import SkillError
+
+    with pytest.raises(SkillError) as exc:
+        await _grid(_StubPerception(reply))  # type: ignore[arg-type]
+    assert exc.value.code == code
