@@ -189,8 +189,14 @@ class _Runner:
                 replanned = await self._replan(pose)
                 if replanned is not None:
                     path, follower, control = replanned, self._follower(replanned), self._controller(replanned, control)
-            pose = await (self._step_velocity(pose, control) if s.body_mode == "velocity"
-                          else self._step_discrete(follower, pose))
+            try:
+                pose = await (self._step_velocity(pose, control) if s.body_mode == "velocity"
+                              else self._step_discrete(follower, pose))
+            except SkillError as exc:
+                if exc.code != "estop":  # the body latched its e-stop before this loop saw it
+                    raise
+                await self._halt()
+                return self._result("estop", pose)
             self.ctx.progress({"step": self.steps, "distance": math.dist((pose.x, pose.y), self.goal),
                                "x": pose.x, "y": pose.y, "yaw": pose.yaw, "collisions": self.collisions})
 
@@ -274,7 +280,13 @@ async def move(request: MoveRequest, ctx: SkillContext) -> MoveResult:
             if ctx.cancelled:
                 reason = "cancelled"
                 break
-            reply = await state.body("act", {"action": request.action})
+            try:
+                reply = await state.body("act", {"action": request.action})
+            except SkillError as exc:
+                if exc.code != "estop":
+                    raise
+                reason = "estop"
+                break
             executed += 1
             collisions += int(reply["collided"])
             moved += float(reply["moved"])
