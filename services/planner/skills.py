@@ -163,7 +163,7 @@ class _Runner:
         if path is None:
             return self._result("no_path", pose)
         self.planned = float(sum(math.dist(a, b) for a, b in zip([(pose.x, pose.y), *path], path, strict=False)))
-        best, best_step = math.dist((pose.x, pose.y), self.goal), 0
+        best, best_step, best_at = math.dist((pose.x, pose.y), self.goal), 0, time.monotonic()
         follower = self._follower(path)
         control = self._controller(path)
         while True:
@@ -181,8 +181,9 @@ class _Runner:
                 await self._halt()
                 return self._result("timeout", pose)
             if distance < best - s.progress_epsilon:
-                best, best_step = distance, self.steps
-            elif self.steps - best_step >= s.blocked_steps:
+                best, best_step, best_at = distance, self.steps, time.monotonic()
+            elif (self.steps - best_step >= s.blocked_steps if s.body_mode == "discrete"
+                  else time.monotonic() - best_at >= s.blocked_seconds):
                 await self._halt()
                 return self._result("blocked", pose)
             if self.steps and self.steps % s.replan_every == 0:
