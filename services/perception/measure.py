@@ -11,6 +11,8 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass
+
+from pydantic import BaseModel, Field
 from typing import Literal
 
 import numpy as np
@@ -35,10 +37,11 @@ class Question:
     direction: Direction | None = None
 
 
-@dataclass(frozen=True)
-class Answer:
-    answered: bool
-    text: str
+class Answer(BaseModel):
+    """A measured answer: the `measure` skill's reply."""
+
+    answered: bool = Field(description="false: the question could not be answered (the text says why)")
+    answer: str
     kind: str | None = None
     distance: float | None = None
     bearing: float | None = None
@@ -75,31 +78,33 @@ def answer_pixel(frame: RGBDFrame, pixel: tuple[float, float], label: str | None
     try:
         point = pixel_to_world(frame, *pixel, camera_height=camera_height)
     except PixelOutOfImage as exc:
-        return Answer(False, f"I cannot answer: {exc}.", "pixel")
+        return Answer(answered=False, answer=f"I cannot answer: {exc}.", kind="pixel")
     what = f"The {label.replace('_', ' ')}" if label else f"The point at <{pixel[0]:.0f}, {pixel[1]:.0f}>"
     text = f"{what} is {point.distance:.1f} meters {bearing_words(point.bearing)}."
-    return Answer(True, text, "pixel", point.distance, point.bearing, pixel, point.world, label)
+    return Answer(answered=True, answer=text, kind="pixel", distance=point.distance, bearing=point.bearing,
+                  pixel=pixel, world=point.world, label=label)
 
 
 def answer_object(detections: list[Detection], label: str, pixel: tuple[float, float] | None = None) -> Answer:
     matches = [d for d in detections if label_matches(d.label, label)]
     word = label.replace("_", " ")
     if not matches:
-        return Answer(False, f"I cannot see a {word} in the current view.", "object", label=label)
+        return Answer(answered=False, answer=f"I cannot see a {word} in the current view.", kind="object", label=label)
     if pixel is not None:
         best = min(matches, key=lambda d: math.dist(d.pixel, pixel))
     else:
         best = min(matches, key=lambda d: (abs(d.bearing), d.distance))  # "in front of me": the most central
     more = f" (I see {len(matches)}; this is the one {'nearest that pixel' if pixel else 'most in front'})" if len(matches) > 1 else ""
     text = f"The {word} is {best.distance:.1f} meters {bearing_words(best.bearing)}{more}."
-    return Answer(True, text, "object", best.distance, best.bearing, best.pixel, best.world, best.label)
+    return Answer(answered=True, answer=text, kind="object", distance=best.distance, bearing=best.bearing,
+                  pixel=best.pixel, world=best.world, label=best.label)
 
 
 def answer_free_space(omap: OccupancyMap, x: float, y: float, heading: float, direction: Direction,
                       max_range: float = 8.0) -> Answer:
     """Metres of known free floor from the robot along a direction (stops at anything not known free)."""
     if omap.logodds.size == 0:
-        return Answer(False, "I cannot answer: nothing has been mapped yet.", "free_space")
+        return Answer(answered=False, answer="I cannot answer: nothing has been mapped yet.", kind="free_space")
     classes = omap.classes()
     res = omap.config.resolution
     ang = heading + _DIRECTIONS[direction]
@@ -114,4 +119,4 @@ def answer_free_space(omap: OccupancyMap, x: float, y: float, heading: float, di
     where = {"ahead": "ahead of you", "left": "to your left", "right": "to your right"}[direction]
     text = (f"There are {free:.1f} meters of free space {where}." if free > 0
             else f"There is no known free space {where}.")
-    return Answer(True, text, "free_space", free, _DIRECTIONS[direction])
+    return Answer(answered=True, answer=text, kind="free_space", distance=free, bearing=_DIRECTIONS[direction])

@@ -190,47 +190,31 @@ class MeasureRequest(BaseModel):
     direction: Literal["ahead", "left", "right"] | None = Field(default=None, description="free space that way")
 
 
-class MeasureResult(BaseModel):
-    answered: bool = Field(description="false: the question could not be answered (the text says why)")
-    answer: str
-    kind: str | None = None
-    distance: float | None = None
-    bearing: float | None = None
-    pixel: tuple[float, float] | None = None
-    world: tuple[float, float, float] | None = None
-    label: str | None = None
-
-
 @skills.skill(tau=Tau.PERCEPTION)
-async def measure(request: MeasureRequest, ctx: SkillContext) -> MeasureResult:
+async def measure(request: MeasureRequest, ctx: SkillContext) -> Answer:
     """Answer a geometric question about the current view (distance and bearing to a pixel or object, free space)."""
     state = _state(ctx)
     pixel, label, direction = request.pixel, request.label, request.direction
     if request.question is not None:
         parsed, mentioned = parse_question(request.question)
         if parsed is None:
-            return _result(Answer(False, f"I cannot answer that. {HELP}"))
+            return Answer(answered=False, answer=f"I cannot answer that. {HELP}")
         pixel = parsed.pixel or pixel
         label = parsed.label or label
         direction = parsed.direction or direction
     if pixel is None and label is None and direction is None:
-        return _result(Answer(False, f"Nothing to measure. {HELP}"))
+        return Answer(answered=False, answer=f"Nothing to measure. {HELP}")
     if direction is not None and pixel is None and label is None:
         frame = await _frame_for(state, None)
         async with state.lock:
             state.integrate(frame)
             cam = frame.pose.position
-            return _result(answer_free_space(state.map, cam[0], cam[1], _heading(frame), direction))
+            return answer_free_space(state.map, cam[0], cam[1], _heading(frame), direction)
     if pixel is not None:
-        return _result(answer_pixel(await _frame_for(state, None), pixel, label, state.settings.camera_height))
+        return answer_pixel(await _frame_for(state, None), pixel, label, state.settings.camera_height)
     assert label is not None
     found, _ = await _detections(state, 60)
-    return _result(answer_object(found, label))
-
-
-def _result(a: Answer) -> MeasureResult:
-    return MeasureResult(answered=a.answered, answer=a.text, kind=a.kind, distance=a.distance, bearing=a.bearing,
-                         pixel=a.pixel, world=a.world, label=a.label)
+    return answer_object(found, label)
 
 
 # -- map -----------------------------------------------------------------------------------------

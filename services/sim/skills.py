@@ -13,6 +13,7 @@ from typing import Literal
 from pydantic import BaseModel, Field, field_validator, model_validator
 
 from agentvln.services.sim.state import SimState
+from agentvln.services.sim.world import Truth
 from agentvln.shared.arrays import Blob
 from agentvln.shared.messages import BodyState, RGBDFrame
 from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
@@ -204,36 +205,12 @@ class TruthRequest(BaseModel):
     trajectory: bool = Field(default=False, description="include the full trajectory")
 
 
-class TruthResult(BaseModel):
-    """Privileged ground truth: for evaluation and dataset building only, never for the brain."""
-
-    scene_id: str
-    episode_id: str | None
-    position: tuple[float, float]
-    yaw: float
-    goal: tuple[float, float] | None
-    geodesic_to_goal: float | None
-    euclidean_to_goal: float | None
-    success_radius: float
-    within_success: bool | None
-    oracle_geodesic: float | None = Field(description="smallest geodesic distance to the goal so far")
-    path_length: float
-    steps: int
-    collisions: int
-    start: tuple[float, float, float]
-    reference_path: list[tuple[float, float]]
-    trajectory: list[tuple[float, float]] | None = None
-
-
 @skills.skill(tau=Tau.PERCEPTION)
-async def truth(request: TruthRequest, ctx: SkillContext) -> TruthResult:
+async def truth(request: TruthRequest, ctx: SkillContext) -> Truth:
     """Privileged ground truth of the episode (geodesic distance to goal, success, path); never for the brain."""
     state = _state(ctx)
     t = await state.run(state.world.truth)
-    data = {**t.__dict__}
-    if not request.trajectory:
-        data["trajectory"] = None
-    return TruthResult(**data)
+    return t if request.trajectory else t.model_copy(update={"trajectory": None})
 
 
 class TopdownRequest(BaseModel):

@@ -16,6 +16,7 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+from pydantic import BaseModel, Field
 
 from agentvln.services.sim.body import Body, MoveResult, noise_scale
 from agentvln.services.sim.episodes import SUCCESS_RADIUS, Episode, load_episodes
@@ -43,9 +44,8 @@ def load_scene(scene_id: str, radius: float) -> tuple[Scene, NavGrid]:
     return scene, NavGrid(scene, radius=radius)
 
 
-@dataclass
-class Truth:
-    """Privileged measures of the current episode."""
+class Truth(BaseModel):
+    """Privileged ground truth of the episode: for evaluation and dataset building only, never for the brain."""
 
     scene_id: str
     episode_id: str | None
@@ -56,13 +56,13 @@ class Truth:
     euclidean_to_goal: float | None
     success_radius: float
     within_success: bool | None
-    oracle_geodesic: float | None
+    oracle_geodesic: float | None = Field(description="smallest geodesic distance to the goal so far")
     path_length: float
     steps: int
     collisions: int
     start: tuple[float, float, float]
     reference_path: list[tuple[float, float]]
-    trajectory: list[tuple[float, float]]
+    trajectory: list[tuple[float, float]] | None = None
 
 
 @dataclass

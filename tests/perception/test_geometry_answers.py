@@ -75,7 +75,7 @@ def test_free_space_ahead_within_5_percent(facing_wall) -> None:
     ahead = answer_free_space(omap, x, y, 0.0, "ahead")
     true_free = WALL_FACE - x  # the wall face; the map stops at the occupied cell's edge
     assert ahead.answered and abs(ahead.distance - true_free) <= 0.05 * true_free
-    assert "meters of free space ahead of you" in ahead.text
+    assert "meters of free space ahead of you" in ahead.answer
 
 
 def test_measure_an_object_within_5_percent(facing_wall) -> None:
@@ -90,16 +90,16 @@ def test_measure_an_object_within_5_percent(facing_wall) -> None:
     front_x = min(p.center[0] - p.size[0] for p in obj.parts if p.kind == "box")
     true = math.hypot(front_x - world.body.x, obj.position[1] - world.body.y)
     assert answer.answered and abs(answer.distance - true) <= 0.05 * true
-    assert "fridge" in answer.text or "refrigerator" in answer.text
-    assert "left" in answer.text
+    assert "fridge" in answer.answer or "refrigerator" in answer.answer
+    assert "left" in answer.answer
     missing = answer_object(detections, "sofa")
-    assert not missing.answered and "cannot see a sofa" in missing.text
+    assert not missing.answered and "cannot see a sofa" in missing.answer
 
 
 def test_answer_pixel_sentence(facing_wall) -> None:
     world, _ = facing_wall
     a = answer_pixel(world.observe(), (320, 240), "wall")
-    assert a.answered and a.text == "The wall is 3.0 meters in front of you."
+    assert a.answered and a.answer == "The wall is 3.0 meters in front of you."
     assert not answer_pixel(world.observe(), (900, 10)).answered
 
 
