@@ -203,13 +203,23 @@ async def reset(request: ResetRequest, ctx: SkillContext) -> ResetResult:
 
 class TruthRequest(BaseModel):
     trajectory: bool = Field(default=False, description="include the full trajectory")
+    points: list[tuple[float, float]] | None = Field(default=None, max_length=1000,
+                                                     description="world points to give the goal geodesic of")
+    path: bool = Field(default=False, description="include the shortest path from here to the goal")
+
+    @field_validator("points")
+    @classmethod
+    def _finite_points(cls, value: list[tuple[float, float]] | None) -> list[tuple[float, float]] | None:
+        if value is not None and not all(math.isfinite(c) for p in value for c in p):
+            raise ValueError("points must be finite")
+        return value
 
 
 @skills.skill(tau=Tau.PERCEPTION)
 async def truth(request: TruthRequest, ctx: SkillContext) -> Truth:
     """Privileged ground truth of the episode (geodesic distance to goal, success, path); never for the brain."""
     state = _state(ctx)
-    t = await state.run(state.world.truth)
+    t = await state.run(lambda: state.world.truth(request.points, request.path))
     return t if request.trajectory else t.model_copy(update={"trajectory": None})
 
 

@@ -63,6 +63,8 @@ class Truth(BaseModel):
     start: tuple[float, float, float]
     reference_path: list[tuple[float, float]]
     trajectory: list[tuple[float, float]] | None = None
+    point_geodesics: list[float | None] | None = Field(default=None, description="geodesic to the goal of each asked point")
+    shortest_path: list[tuple[float, float]] | None = Field(default=None, description="from here to the goal")
 
 
 @dataclass
@@ -193,7 +195,7 @@ class SimWorld:
 
     # -- ground truth (privileged) ------------------------------------------------------------
 
-    def truth(self) -> Truth:
+    def truth(self, points: list[tuple[float, float]] | None = None, path: bool = False) -> Truth:
         body = self.require_body()
         assert self.scene is not None and self.grid is not None
         ep = self.episode
@@ -211,7 +213,18 @@ class SimWorld:
             steps=self.steps, collisions=body.collisions,
             start=ep.start if ep else (body.trajectory[0][0], body.trajectory[0][1], 0.0),
             reference_path=ep.reference if ep else [], trajectory=list(body.trajectory),
+            point_geodesics=self._point_geodesics(points) if points is not None else None,
+            shortest_path=self.grid.shortest_path((body.x, body.y), goal) if (path and goal) else None,
         )
+
+    def _point_geodesics(self, points: list[tuple[float, float]]) -> list[float | None]:
+        if self._goal_field is None or self.grid is None:
+            return [None] * len(points)
+        out: list[float | None] = []
+        for p in points:
+            d = self.grid.geodesic_in(self._goal_field, p)
+            out.append(d if math.isfinite(d) else None)
+        return out
 
     def close(self) -> None:
         if self.renderer is not None:

@@ -1,0 +1,27 @@
+"""Configuration of the brain service (env prefix ``AGENTVLN_BRAIN_``, or a ``brain:`` YAML section)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import SettingsConfigDict
+
+from agentvln.shared.config import ServiceSettings
+
+
+class BrainSettings(ServiceSettings):
+    model_config = SettingsConfigDict(env_prefix="AGENTVLN_BRAIN_", extra="ignore", populate_by_name=True)
+
+    backend: Literal["oracle", "replay"] = Field(default="oracle", description="the policy (more arrive with issue #6)")
+    dialect: Literal["agentvln"] = "agentvln"
+    body: str = "sim"
+    perception: str = "perception"
+    planner: str = "planner"
+    max_steps: int = Field(default=500, ge=1, le=100_000, description="primitive actions per task")
+    max_seconds: float = Field(default=900.0, gt=0, description="wall clock per task")
+    max_decisions: int = Field(default=200, ge=1, le=10_000)
+    max_queued: int = Field(default=16, ge=0, le=1000, description="tasks waiting behind the running one; more are refused")
+    history_frames: int = Field(default=8, ge=0, le=32)
+    skill_timeout_s: float = Field(default=120.0, gt=0)
+    keep_finished: int = Field(default=1000, ge=1, description="finished tasks kept for `get`")

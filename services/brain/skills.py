@@ -1,0 +1,72 @@
+"""The brain's skills: `submit`, `get`, `cancel`, `list` (tasks), served beside the decision loop."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, Field
+
+from agentvln.services.brain.state import BrainState
+from agentvln.services.brain.tasks import Task, TaskOptions
+from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
+
+skills = SkillSet("brain")
+
+
+def _state(ctx: SkillContext) -> BrainState:
+    return ctx.state  # type: ignore[no-any-return]
+
+
+class SubmitRequest(BaseModel):
+    instruction: str = Field(min_length=1, max_length=4000)
+    episode_id: str | None = Field(default=None, max_length=128, description="recorded with the task (evaluation)")
+    options: TaskOptions = Field(default_factory=TaskOptions)
+
+
+@skills.skill(tau=Tau.PLANNING)
+async def submit(request: SubmitRequest, ctx: SkillContext) -> Task:
+    """Queue a navigation instruction as a task; it runs when the body is free. Returns the task."""
+    state = _state(ctx)
+    if state.settings.backend == "replay" and request.options.replay is None:
+        raise SkillError("bad_options", "the replay backend needs options.replay (the scripted outputs)")
+    try:
+        return state.queue.new(request.instruction.strip(), request.options, request.episode_id)
+    except OverflowError as exc:
+        raise SkillError("queue_full", str(exc)) from None
+
+
+class TaskRef(BaseModel):
+    task_id: str = Field(min_length=1, max_length=64)
+
+
+@skills.skill(tau=Tau.PERCEPTION)
+async def get(request: TaskRef, ctx: SkillContext) -> Task:
+    """A task's state, reason, steps and decisions."""
+    task = _state(ctx).queue.tasks.get(request.task_id)
+    if task is None:
+        raise SkillError("unknown_task", f"no task {request.task_id!r}")
+    return task
+
+
+@skills.skill(tau=Tau.PLANNING)
+async def cancel(request: TaskRef, ctx: SkillContext) -> Task:
+    """Cancel a queued or running task (a running one stops the body through the planner)."""
+    state = _state(ctx)
+    task = state.queue.tasks.get(request.task_id)
+    if task is None:
+        raise SkillError("unknown_task", f"no task {request.task_id!r}")
+    if not task.state.terminal:
+        await state.cancel(task)
+    return task
+
+
+class ListRequest(BaseModel):
+    limit: int = Field(default=50, ge=1, le=1000)
+
+
+class TaskList(BaseModel):
+    tasks: list[Task]
+
+
+@skills.skill(tau=Tau.PERCEPTION, name="list")
+async def list_tasks(request: ListRequest, ctx: SkillContext) -> TaskList:
+    """The most recent tasks, newest last."""
+    return TaskList(tasks=list(_state(ctx).queue.tasks.values())[-request.limit:])

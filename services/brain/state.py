@@ -1,0 +1,71 @@
+"""What the brain holds: the task queue, the worker that runs tasks one at a time, the policy."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import AsyncIterator
+
+import zenoh
+
+from agentvln.services.brain.backends.base import Policy
+from agentvln.services.brain.backends.oracle import OraclePolicy
+from agentvln.services.brain.backends.replay import ReplayPolicy
+from agentvln.services.brain.dialects.agentvln import PromptBuilder
+from agentvln.services.brain.loop import Runner
+from agentvln.services.brain.settings import BrainSettings
+from agentvln.services.brain.tasks import EventPublisher, Task, TaskQueue
+from agentvln.shared.messages import TaskState
+from agentvln.shared.skills import SkillCallError, SkillClient
+
+log = logging.getLogger(__name__)
+
+
+class BrainState:
+    def __init__(self, settings: BrainSettings, session: zenoh.Session) -> None:
+        self.settings = settings
+        self.client = SkillClient(session, settings.keys)
+        self.queue = TaskQueue(settings.max_queued, settings.keep_finished)
+        self.events = EventPublisher(session, settings.keys)
+        self.builder = PromptBuilder()  # one per service: its conjunction draws continue across tasks
+
+    def policy_for(self, task: Task) -> Policy:
+        if self.settings.backend == "replay":
+            return ReplayPolicy(task.options.replay or [])
+        return OraclePolicy()
+
+    async def cancel(self, task: Task) -> None:
+        self.queue.cancelled.add(task.task_id)
+        if task.state is TaskState.QUEUED:
+            task.state, task.reason = TaskState.CANCELLED, "cancelled"
+            self.events.publish(task, "state", "cancelled")
+        elif self.queue.running == task.task_id:
+            with contextlib.suppress(SkillCallError):  # stop the motion now, the loop ends at its check
+                await self.client.call(f"{self.settings.planner}/stop", {}, timeout=5)
+
+    async def worker(self) -> None:
+        while True:
+            task_id = await self.queue.waiting.get()
+            task = self.queue.tasks.get(task_id)
+            if task is None or task.state is not TaskState.QUEUED:
+                continue
+            self.queue.running = task_id
+            try:
+                runner = Runner(task, self.policy_for(task), self.client, self.settings, self.events, self.builder,
+                                is_cancelled=lambda tid=task_id: tid in self.queue.cancelled)
+                await runner.run()
+            finally:
+                self.queue.running = None
+
+
+@contextlib.asynccontextmanager
+async def brain_lifespan(settings: BrainSettings, session: zenoh.Session) -> AsyncIterator[BrainState]:
+    state = BrainState(settings, session)
+    worker = asyncio.create_task(state.worker())
+    try:
+        yield state
+    finally:
+        worker.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await worker
