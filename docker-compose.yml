@@ -5,7 +5,7 @@
 # IPC namespace. Probe skills from the host with
 #   agentvln skills list --connect tcp/127.0.0.1:7447
 #
-# The brain and the gateway join this file as their issues land (see
+# The gateway joins this file as their issues land (see
 # services/<name>/README.md). `--profile demo` adds the framework's demo skill service.
 
 x-agentvln: &agentvln
@@ -48,6 +48,10 @@ services:
   planner:
     <<: *agentvln
     command: ["serve", "planner"]
+
+  brain:
+    <<: *agentvln
+    command: ["serve", "brain"]
 
   demo:
     <<: *agentvln

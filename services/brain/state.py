@@ -31,7 +31,8 @@ class BrainState:
         self.builder = PromptBuilder()  # one per service: its conjunction draws continue across tasks
 
     def policy_for(self, task: Task) -> Policy:
-        if self.settings.backend == "replay":
+        """A task with scripted outputs replays them, whatever the configured backend."""
+        if task.options.replay is not None or self.settings.backend == "replay":
             return ReplayPolicy(task.options.replay or [])
         return OraclePolicy()
 

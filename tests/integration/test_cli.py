@@ -82,7 +82,6 @@ def test_no_router_is_a_clear_fast_error(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(("target", "needle"), [
-    ("brain", "not implemented yet"),
     ("warp-drive", "unknown service"),
     ("missing_file.py:SERVICE", "no such file"),
     (f"{REPO / 'examples' / 'demo_service.py'}:skills", "is not an agentvln Service"),

@@ -107,26 +107,32 @@ def parse(text: str) -> Parsed:
                 return Parsed(kind, pixel=(float(m.group(1)), float(m.group(2))), raw=raw)  # type: ignore[arg-type]
             return Parsed("fail", raw=raw)
     if text.startswith("<action>"):
-        actions = _actions(text[len("<action>"):])
-        if actions:
-            return Parsed("actions", actions=actions, raw=raw) if actions != ("stop",) * len(actions) else Parsed("stop", raw=raw)
-        return Parsed("fail", raw=raw)
+        return _from_actions(_actions(text[len("<action>"):]), raw)
     m = _COORD.search(text)
     if m:
         return Parsed("unknown", pixel=(float(m.group(1)), float(m.group(2))), raw=raw)
     actions = _actions(text)
     if actions:
-        return Parsed("actions", actions=actions, raw=raw)
+        return _from_actions(actions, raw)
     if "STOP" in text:
         return Parsed("stop", raw=raw)
     return Parsed("fail", raw=raw)
+
+
+def _from_actions(actions: tuple[str, ...], raw: str) -> Parsed:
+    """STOPs are dropped from an action sequence; a sequence of nothing but STOP stops."""
+    if not actions:
+        return Parsed("fail", raw=raw)
+    if all(a == "stop" for a in actions):
+        return Parsed("stop", raw=raw)
+    return Parsed("actions", actions=actions, raw=raw)
 
 
 def _actions(text: str) -> tuple[str, ...]:
     tokens = [t.rstrip(",;") for t in text.split()]
     mapped = tuple(ACTION_TOKENS[t] for t in tokens if t in ACTION_TOKENS)
     moving = tuple(a for a in mapped if a != "stop")
-    return moving if moving else mapped
+    return moving or mapped
 
 
 def snap(pixel: tuple[float, float], candidates: list[tuple[float, float]], radius: float = SNAP_PX) -> int | None:

@@ -1,0 +1,128 @@
+"""The brain as a process over the whole stack: oracle and replay tasks, events, queue, cancel, failures."""
+
+from __future__ import annotations
+
+import asyncio
+
+import signal
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from agentvln.services.sim.episodes import generate_split, save_episodes
+from agentvln.shared.messages import TaskEvent
+from agentvln.shared.skills import SkillClient, SkillInputRejected, SkillReplyError
+from tests.conftest import Network, start_service
+
+
+@pytest.fixture(scope="module")
+def episodes(tmp_path_factory) -> tuple[Path, list]:
+    path = tmp_path_factory.mktemp("episodes") / "val_unseen.json.gz"
+    eps = [e for _, es in generate_split("val_unseen", 3, 2) for e in es]
+    save_episodes(path, eps)
+    return path, eps
+
+
+@pytest.fixture(scope="module")
+def stack(network: Network, session: zenoh.Session, episodes, tmp_path_factory) -> dict:
+    logs = tmp_path_factory.mktemp("brain")
+    return {
+        "sim": start_service(network, session, "sim", "sim", 6, logs / "sim.log",
+                             env={"AGENTVLN_SIM_EPISODES_FILE": str(episodes[0])}),
+        "perception": start_service(network, session, "perception", "perception", 5, logs / "perception.log"),
+        "planner": start_service(network, session, "planner", "planner", 3, logs / "planner.log"),
+        "brain": start_service(network, session, "brain", "brain", 4, logs / "brain.log",
+                               env={"AGENTVLN_BRAIN_BACKEND": "oracle"}),
+    }
+
+
+pytestmark = pytest.mark.usefixtures("stack")
+
+
+async def _finish(client: SkillClient, task_id: str, timeout: float = 120) -> dict:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        task = await client.call("brain/get", {"task_id": task_id}, timeout=10)
+        if task["state"] not in ("queued", "running"):
+            return task
+        await asyncio.sleep(0.2)
+    pytest.fail(f"task {task_id} did not finish in {timeout} s")
+
+
+async def test_the_oracle_brain_completes_episodes(client: SkillClient, episodes, session: zenoh.Session,
+                                                   network: Network) -> None:
+    _, eps = episodes
+    events: list[TaskEvent] = []
+    sub = session.declare_subscriber(network.keys.all_task_events,
+                                     lambda s: events.append(TaskEvent.model_validate_json(s.payload.to_bytes())))
+    successes = 0
+    try:
+        await asyncio.sleep(0.3)
+        for episode in eps:
+            await client.call("sim/reset", {"episode_id": episode.episode_id}, timeout=20)
+            task = await client.call("brain/submit", {"instruction": episode.instruction.instruction_text,
+                                                      "episode_id": str(episode.episode_id)}, timeout=10)
+            done = await _finish(client, task["task_id"])
+            truth = await client.call("sim/truth", {}, timeout=20)
+            successes += done["state"] == "succeeded" and done["reason"] == "stop" and truth["within_success"]
+        await asyncio.sleep(0.5)
+    finally:
+        sub.undeclare()
+    assert successes >= len(eps) - 1, successes
+    mine = [e for e in events if e.task_id == task["task_id"]]
+    assert [e.seq for e in mine] == list(range(len(mine)))
+    assert mine[0].kind == "state" and mine[0].message == "started" and mine[-1].message == "stop"
+    decisions = [e for e in mine if e.kind == "decision"]
+    assert decisions and all({"raw", "parsed", "call", "result", "latency", "stage"} <= e.data.keys() for e in decisions)
+    assert decisions[-1].data["parsed"]["kind"] == "stop"
+
+
+async def test_replayed_outputs_drive_every_stage(client: SkillClient) -> None:
+    await client.call("sim/reset", {"scene_id": "apt1-000002"}, timeout=20)
+    script = ["<action> TURN_LEFT TURN_LEFT", "complete nonsense", "<frontiers_coord> (1, 1)", "STOP"]
+    task = await client.call("brain/submit", {"instruction": "Look around, then stop.", "options": {"replay": script}},
+                             timeout=10)
+    done = await _finish(client, task["task_id"])
+    assert done["state"] == "succeeded" and done["decisions"] == 4
+    assert done["steps"] >= 3  # two turns and the fallback FORWARD, plus whatever navigate did
+
+
+async def test_tasks_queue_and_cancel(client: SkillClient) -> None:
+    await client.call("sim/reset", {"scene_id": "apt1-000002"}, timeout=20)
+    long = ["<action> TURN_LEFT"] * 200
+    first = await client.call("brain/submit", {"instruction": "spin", "options": {"replay": long}}, timeout=10)
+    second = await client.call("brain/submit", {"instruction": "stop", "options": {"replay": ["STOP"]}}, timeout=10)
+    await asyncio.sleep(1.0)
+    assert (await client.call("brain/get", {"task_id": second["task_id"]}, timeout=10))["state"] == "queued"
+    await client.call("brain/cancel", {"task_id": first["task_id"]}, timeout=10)
+    assert (await _finish(client, first["task_id"]))["state"] == "cancelled"
+    assert (await _finish(client, second["task_id"]))["state"] == "succeeded"
+    listed = await client.call("brain/list", {}, timeout=10)
+    assert {first["task_id"], second["task_id"]} <= {t["task_id"] for t in listed["tasks"]}
+
+
+@pytest.mark.parametrize(("skill", "request_", "code"), [
+    ("brain/submit", {"instruction": ""}, "invalid_input"),
+    ("brain/submit", {}, "invalid_input"),
+    ("brain/get", {"task_id": "nope"}, "unknown_task"),
+    ("brain/cancel", {"task_id": "nope"}, "unknown_task"),
+])
+async def test_bad_requests(client: SkillClient, skill: str, request_: dict, code: str) -> None:
+    with pytest.raises((SkillReplyError, SkillInputRejected)) as exc:
+        await client.call(skill, request_, timeout=10)
+    assert exc.value.code == code
+
+
+async def test_a_skill_dying_mid_task_ends_it_and_the_brain_serves_on(client: SkillClient, stack: dict) -> None:
+    await client.call("sim/reset", {"scene_id": "apt1-000002"}, timeout=20)
+    task = await client.call("brain/submit", {"instruction": "spin", "options": {"replay": ["<action> TURN_LEFT"] * 300}},
+                             timeout=10)
+    await asyncio.sleep(1.5)
+    stack["planner"].popen.send_signal(signal.SIGKILL)
+    done = await _finish(client, task["task_id"], timeout=60)
+    assert done["state"] == "failed" and "planner/move" in done["reason"] and "did not answer" in done["reason"]
+    after = await client.call("brain/submit", {"instruction": "stop", "options": {"replay": ["STOP"]}}, timeout=10)
+    assert (await _finish(client, after["task_id"]))["state"] == "succeeded"
+    assert stack["brain"].alive()
