@@ -17,8 +17,8 @@ import typer
 from agentvln.cli.common import fail, setup_logging
 from agentvln.shared.service import Service, run_service
 
-# name -> module whose SERVICE attribute is the service. A service joins this table when its
-# issue lands; until then `agentvln serve NAME` says so instead of starting something hollow.
+# name -> module whose SERVICE attribute is the service: what docker-compose.yml's containers run.
+# A name whose module is missing is reported as not implemented instead of starting something hollow.
 SERVICES: dict[str, str] = {
     "sim": "agentvln.services.sim.main",
     "perception": "agentvln.services.perception.main",

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Annotated, Any, Literal, TypeVar
+from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import AliasChoices, Field, field_validator
@@ -122,5 +122,3 @@ def load_yaml_config(path: Path) -> dict[str, Any]:
         raise ValueError(f"config file {path} must hold a mapping at the top level")
     return data
 
-
-SettingsT = TypeVar("SettingsT", bound=ServiceSettings)

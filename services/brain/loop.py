@@ -42,6 +42,7 @@ class Runner:
         self.results: list[str] = []
         self.max_steps = task.options.max_steps or settings.max_steps
         self.max_seconds = task.options.max_seconds or settings.max_seconds
+        self.last_dispatch_s = 0.0
 
     async def run(self) -> None:
         task = self.task
@@ -83,8 +84,11 @@ class Runner:
         s, task = self.settings, self.task
         t0 = time.perf_counter()
         observed = await self._call(f"{s.body}/observe", {})
+        ta = time.perf_counter()
         frame = RGBDFrame.model_validate(observed["frame"])
+        tb = time.perf_counter()
         perceived = await self._call(f"{s.perception}/perceive", {"frame": frame})
+        tc = time.perf_counter()
         candidates = [CandidateWaypoint.model_validate(c) for c in perceived["candidates"]]
         pixels = [c.pixel for c in candidates]
         shown = agentvln.sample_history(len(self.history), s.history_frames)
@@ -100,16 +104,20 @@ class Runner:
         task.decisions += 1
         call, result = await self._dispatch(parsed, candidates)
         t3 = time.perf_counter()
+        skill_s = (ta - t0) + (tc - tb) + self.last_dispatch_s
+        own_s = (t3 - t0) - skill_s - (t2 - t1)  # the brain's own work: parsing frames, prompts, bookkeeping
         self.events.publish(task, "decision", STAGES[parsed.kind], decision=task.decisions, stage=STAGES[parsed.kind],
                             prompt=prompt[:300], candidates=[list(p) for p in pixels], raw=raw,
                             parsed={"kind": parsed.kind, "pixel": parsed.pixel, "actions": list(parsed.actions)},
                             call=call, result=result, steps=task.steps,
-                            latency={"observe_perceive_s": t1 - t0, "policy_s": t2 - t1, "skill_s": t3 - t2})
+                            latency={"observe_s": ta - t0, "perceive_s": tc - tb, "policy_s": t2 - t1,
+                                     "skill_s": self.last_dispatch_s, "brain_s": own_s})
         if parsed.kind == "stop":
             raise TaskEnded(TaskState.SUCCEEDED, "stop")
 
     async def _dispatch(self, parsed: agentvln.Parsed, candidates: list[CandidateWaypoint]) -> tuple[dict | None, Any]:
         s, remaining = self.settings, max(1, self.max_steps - self.task.steps)
+        self.last_dispatch_s = 0.0
         if parsed.kind == "stop":
             return None, None
         if parsed.kind in ("waypoint", "unknown", "target"):
@@ -120,13 +128,16 @@ class Runner:
         else:
             actions = list(parsed.actions) if parsed.kind == "actions" else ["forward"]  # the official fallback
             call = {"skill": f"{s.planner}/move", "arguments": {"action": actions[0], "count": _run_length(actions)}}
+        started = time.perf_counter()
         try:
             result = await self._call(call["skill"], call["arguments"])
         except SkillReplyError as exc:
+            self.last_dispatch_s = time.perf_counter() - started
             if exc.code == "estop":
                 raise TaskEnded(TaskState.CANCELLED, "estop") from None
             self.results.append(f"{call['skill']} failed: {exc.code}")
             return call, {"error": exc.code, "detail": exc.detail}
+        self.last_dispatch_s = time.perf_counter() - started
         self.task.steps += int(result.get("steps", result.get("executed", 0)))
         if result.get("reason") == "estop":
             raise TaskEnded(TaskState.CANCELLED, "estop")

@@ -153,7 +153,6 @@ def scene_episodes(scene: Scene, grid: NavGrid, split: Split, count: int, first_
     """Up to ``count`` episodes in one scene, deterministic for (scene, split)."""
     rng = np.random.default_rng([scene.seed, _SPLIT_STREAM[split], 0x65706973])
     goals = goal_candidates(scene)
-    cells = np.argwhere(grid.navigable)
     episodes: list[Episode] = []
     for _ in range(tries):
         if len(episodes) >= count or not goals:

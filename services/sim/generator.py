@@ -309,7 +309,7 @@ class _Placer:
         quarter = round(obj.yaw / (math.pi / 2)) % 4
         hx, hy = self._half(obj)
         if obj.category == "table":
-            for side, (dx, dy) in enumerate(((0, -1), (0, 1), (-1, 0), (1, 0))):
+            for dx, dy in ((0, -1), (0, 1), (-1, 0), (1, 0)):
                 if self.rng.random() < 0.7:
                     reach = (hy if dy else hx) + 0.18
                     self._place_at(room, "chair", (x + dx * reach, y + dy * reach), _facing(-dx, -dy))

@@ -10,7 +10,7 @@ import math
 import time
 from collections.abc import AsyncIterator, Callable
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any, TypeVar
+from typing import TypeVar
 
 import zenoh
 
@@ -87,7 +87,7 @@ class SimState:
                 continue
             v, omega = self.v, self.omega
             try:
-                await self.run(lambda: self.world.drive(v, omega, dt))
+                await self.run(lambda v=v, omega=omega: self.world.drive(v, omega, dt))
             except RuntimeError:  # no scene loaded yet
                 self.stop_velocity()
                 continue

@@ -65,17 +65,15 @@ async def test_a_world_point_goal_and_move(client: SkillClient) -> None:
 
 async def test_unreachable_goals_end_quickly_without_moving(client: SkillClient) -> None:
     await client.call("sim/reset", {"scene_id": "apt1-000002"}, timeout=20)
-    perceived = await client.call("perception/perceive", {"reset_map": True}, timeout=30)
+    await client.call("perception/perceive", {"reset_map": True}, timeout=30)
     before = await _truth(client)
     grid = await client.call("perception/map", {"raw": True, "png": False}, timeout=30)
     ox, oy = grid["origin"]
-    rows, cols = grid["shape"]
-    corner = (ox + 0.1, oy + 0.1)  # mapped area, far outside the apartment: unknown, unreachable
+    corner = (ox + 0.1, oy + 0.1)  # inside the map's bounds, far outside the apartment: unknown, unreachable
     result = await client.call("planner/navigate", {"point": list(corner)}, timeout=60)
     assert result["reason"] in ("no_path", "blocked") and result["steps"] <= 12
     if result["reason"] == "no_path":
         assert (await _truth(client))["position"] == before["position"]
-    assert perceived["candidates"] is not None and rows > 0 and cols > 0
 
 
 @pytest.mark.parametrize(("request_", "code"), [

@@ -85,7 +85,7 @@ def test_candidates_are_free_visible_and_reproject(world: SimWorld, scene_id: st
     omap = OccupancyMap()
     config = CandidateConfig()
     seen = 0
-    for k in range(12):
+    for _ in range(12):
         frame = world.observe()
         omap.integrate(frame)
         candidates = candidates_from_map(omap, frame, config)
@@ -101,10 +101,9 @@ def test_candidates_are_free_visible_and_reproject(world: SimWorld, scene_id: st
             for b in candidates:
                 if a.id < b.id:
                     assert math.dist(a.world, b.world) >= config.min_spacing - 1e-9
-        frontier_lengths = [c for c in candidates if c.source == "frontier"]
         sources = [c.source for c in candidates]
         assert sources == sorted(sources, key=lambda s: s != "frontier")  # frontiers first
-        seen += len(candidates) + 0 * len(frontier_lengths)
+        seen += len(candidates)
         world.act("turn", math.radians(30))
     assert seen >= 12
 
