@@ -95,7 +95,7 @@ class SkillServer:
         self._executor = ThreadPoolExecutor(max_workers=worker_threads, thread_name_prefix="skill-worker")
         self._loop: asyncio.AbstractEventLoop | None = None
         self._entities: list[Any] = []
-        self._inflight: dict[str, tuple[SkillContext, _Reply, asyncio.Task[None]]] = {}
+        self._inflight: dict[str, SkillContext] = {}  # call id -> its context, for ?cancel
         self._tasks: set[asyncio.Task[None]] = set()  # strong refs: the loop only keeps weak ones
         self._closing = False
 
@@ -120,7 +120,7 @@ class SkillServer:
             except zenoh.ZError:  # the session may already be closed
                 pass
         self._entities.clear()
-        for ctx, _, _ in list(self._inflight.values()):
+        for ctx in list(self._inflight.values()):
             ctx.cancel()
         tasks = list(self._tasks)
         if tasks:  # a task cancelled here answers its query with shutting_down
@@ -185,12 +185,12 @@ class SkillServer:
 
     def _cancel(self, skill: Skill[Any, Any], call_id: str) -> CancelReply:
         """Thread-safe: runs on a zenoh thread; ``SkillContext.cancel`` hands over to the loop."""
-        hits = [cid for cid, (ctx, _, _) in list(self._inflight.items())
+        hits = [cid for cid, ctx in list(self._inflight.items())
                 if ctx.skill is skill and (not call_id or cid == call_id)]
         for cid in hits:
-            entry = self._inflight.get(cid)
-            if entry is not None:
-                entry[0].cancel()
+            ctx = self._inflight.get(cid)
+            if ctx is not None:
+                ctx.cancel()
         return CancelReply(cancelled=hits)
 
     async def _run(self, skill: Skill[Any, Any], query: zenoh.Query, reply: _Reply, call_id: str) -> None:
@@ -200,9 +200,7 @@ class SkillServer:
         if call_id in self._inflight:
             raise SkillError(ErrorCode.BAD_PARAMETERS.value, f"call_id {call_id!r} is already in flight")
         ctx = SkillContext(skill, call_id, self.state, self._publisher(skill, call_id))
-        task = asyncio.current_task()
-        assert task is not None
-        self._inflight[call_id] = (ctx, reply, task)
+        self._inflight[call_id] = ctx
         try:
             async with self._slots:
                 started = time.perf_counter()
