@@ -8,15 +8,19 @@ to one FORWARD, as the official code does.
 
 from __future__ import annotations
 
+import contextlib
+import json
 import logging
 import time
 from typing import Any
 
 from agentvln.services.brain.backends.base import DecisionInput, Policy
 from agentvln.services.brain.dialects import agentvln
+from agentvln.services.brain.dialects import tools as tools_dialect
+from agentvln.services.perception.overlay import MarkerStyle, draw_candidates
 from agentvln.services.brain.settings import BrainSettings
 from agentvln.services.brain.tasks import EventPublisher, Task
-from agentvln.shared.messages import CandidateWaypoint, RGBDFrame, TaskState
+from agentvln.shared.messages import CandidateWaypoint, RGBDFrame, SkillCall, TaskState
 from agentvln.shared.skills import SkillCallError, SkillClient, SkillReplyError, SkillTimeout, SkillUnavailable
 
 log = logging.getLogger(__name__)
@@ -42,7 +46,9 @@ class Runner:
         self.results: list[str] = []
         self.max_steps = task.options.max_steps or settings.max_steps
         self.max_seconds = task.options.max_seconds or settings.max_seconds
-        self.last_dispatch_s = 0.0
+        self.dialect = task.options.dialect or settings.dialect
+        self.tools: list[dict[str, Any]] | None = None
+        self.last_dispatch_s = self.skill_s = self.policy_s = 0.0
 
     async def run(self) -> None:
         task = self.task
@@ -81,7 +87,7 @@ class Runner:
             raise TaskEnded(TaskState.FAILED, f"error: {skill} did not answer ({exc})") from None
 
     async def _decide_once(self) -> None:
-        s, task = self.settings, self.task
+        s = self.settings
         t0 = time.perf_counter()
         observed = await self._call(f"{s.body}/observe", {})
         ta = time.perf_counter()
@@ -90,30 +96,111 @@ class Runner:
         perceived = await self._call(f"{s.perception}/perceive", {"frame": frame})
         tc = time.perf_counter()
         candidates = [CandidateWaypoint.model_validate(c) for c in perceived["candidates"]]
-        pixels = [c.pixel for c in candidates]
         shown = agentvln.sample_history(len(self.history), s.history_frames)
-        prompt = self.builder.build(task.instruction, pixels, len(shown))
-        images = [self.history[i] for i in shown] + [frame.rgb]
-        t1 = time.perf_counter()
-        raw = await self.policy.decide(DecisionInput(
-            instruction=task.instruction, prompt=prompt, images=images, frame=frame, candidates=candidates,
-            decision=task.decisions, client=self.client, body=s.body, results=list(self.results)))
-        t2 = time.perf_counter()
+        history = [self.history[i] for i in shown]
+        self.skill_s = (ta - t0) + (tc - tb)
+        self.policy_s = 0.0
+        if self.dialect == "agentvln":
+            record = await self._agentvln_decision(frame, candidates, history)
+        else:
+            record = await self._tools_decision(frame, candidates, history)
         self.history.append(frame.rgb)  # after the call, as the official evaluation does
-        parsed = agentvln.parse(raw)
-        task.decisions += 1
-        call, result = await self._dispatch(parsed, candidates)
-        t3 = time.perf_counter()
-        skill_s = (ta - t0) + (tc - tb) + self.last_dispatch_s
-        own_s = (t3 - t0) - skill_s - (t2 - t1)  # the brain's own work: parsing frames, prompts, bookkeeping
-        self.events.publish(task, "decision", STAGES[parsed.kind], decision=task.decisions, stage=STAGES[parsed.kind],
-                            prompt=prompt[:300], candidates=[list(p) for p in pixels], raw=raw,
-                            parsed={"kind": parsed.kind, "pixel": parsed.pixel, "actions": list(parsed.actions)},
-                            call=call, result=result, steps=task.steps,
-                            latency={"observe_s": ta - t0, "perceive_s": tc - tb, "policy_s": t2 - t1,
-                                     "skill_s": self.last_dispatch_s, "brain_s": own_s})
-        if parsed.kind == "stop":
+        self.task.decisions += 1
+        total = time.perf_counter() - t0
+        skill_s = self.skill_s + self.last_dispatch_s
+        record["latency"] = {"observe_s": ta - t0, "perceive_s": tc - tb, "policy_s": self.policy_s,
+                             "skill_s": self.last_dispatch_s, "brain_s": total - skill_s - self.policy_s}
+        self.events.publish(self.task, "decision", record["stage"], decision=self.task.decisions,
+                            candidates=[list(c.pixel) for c in candidates], steps=self.task.steps, **record)
+        if record["stage"] == "stop":
             raise TaskEnded(TaskState.SUCCEEDED, "stop")
+
+    async def _ask(self, inp: DecisionInput) -> str:
+        started = time.perf_counter()
+        try:
+            return await self.policy.decide(inp)
+        finally:
+            self.policy_s += time.perf_counter() - started
+
+    def _input(self, frame: RGBDFrame, candidates: list[CandidateWaypoint], prompt: str, images: list[Any],
+               **extra: Any) -> DecisionInput:
+        return DecisionInput(instruction=self.task.instruction, prompt=prompt, images=images, frame=frame,
+                             candidates=candidates, decision=self.task.decisions, client=self.client,
+                             body=self.settings.body, results=list(self.results), **extra)
+
+    async def _agentvln_decision(self, frame: RGBDFrame, candidates: list[CandidateWaypoint],
+                                 history: list[Any]) -> dict[str, Any]:
+        prompt = self.builder.build(self.task.instruction, [c.pixel for c in candidates], len(history))
+        raw = await self._ask(self._input(frame, candidates, prompt, [*history, frame.rgb]))
+        parsed = agentvln.parse(raw)
+        call, result = await self._dispatch(parsed, candidates)
+        return {"stage": STAGES[parsed.kind], "prompt": prompt[:300], "raw": raw,
+                "parsed": {"kind": parsed.kind, "pixel": parsed.pixel, "actions": list(parsed.actions)},
+                "call": call, "result": result}
+
+    async def _tools_decision(self, frame: RGBDFrame, candidates: list[CandidateWaypoint],
+                              history: list[Any]) -> dict[str, Any]:
+        """Tool calls, with up to ``qd_rounds`` perception questions answered before the motion (QD-PCoT)."""
+        tools = await self._tool_list()
+        images = [*history, draw_candidates(frame.rgb, candidates, MarkerStyle())]
+        head = (f"These are your historical observations: {'<image>' * len(history)}. " if history else "")
+        answers: list[str] = []
+        queries: list[dict[str, Any]] = []
+        call: SkillCall | None = None
+        raw = ""
+        for round_ in range(self.settings.qd_rounds + 1):
+            text = tools_dialect.user_text(self.task.instruction, [(c.id, *c.pixel) for c in candidates], answers)
+            prompt = f"{head}Current view: <image>.\n{text}"
+            raw = await self._ask(self._input(frame, candidates, prompt, images, system=tools_dialect.SYSTEM,
+                                              tools=tools))
+            try:
+                call = tools_dialect.parse_tool_call(raw)
+            except tools_dialect.ToolParseError:
+                call = None
+                break
+            if not call.skill.startswith("perception/") or round_ == self.settings.qd_rounds:
+                break
+            answer = await self._perception_answer(call)
+            answers.append(answer)
+            queries.append({"call": call.model_dump(), "answer": answer})
+        stage, dispatched, result = await self._dispatch_tool(call)
+        return {"stage": stage, "prompt": prompt[:300], "raw": raw, "queries": queries,
+                "parsed": call.model_dump() if call else None, "call": dispatched, "result": result}
+
+    async def _perception_answer(self, call: SkillCall) -> str:
+        started = time.perf_counter()
+        try:
+            result = await self._call(call.skill, call.arguments)
+        except SkillReplyError as exc:
+            return f"error: {exc.code}: {exc.detail}"
+        finally:
+            self.skill_s += time.perf_counter() - started
+        return str(result.get("answer") or json.dumps(result)[:400])
+
+    async def _tool_list(self) -> list[dict[str, Any]]:
+        if self.tools is None:
+            found = []
+            for qualified in tools_dialect.OFFERED:
+                with contextlib.suppress(SkillCallError):
+                    found.append(await self.client.describe(qualified))
+            self.tools = tools_dialect.openai_tools(found)
+        return self.tools
+
+    async def _dispatch_tool(self, call: SkillCall | None) -> tuple[str, dict | None, Any]:
+        self.last_dispatch_s = 0.0
+        if call is not None and call.skill == "done":
+            return "stop", None, None
+        if call is None or call.skill.startswith("perception/"):
+            # unparseable, or still asking after the last round: the official fallback, one FORWARD
+            call = SkillCall(skill=f"{self.settings.planner}/move", arguments={"action": "forward", "count": 1})
+        arguments = dict(call.arguments)
+        if call.skill.endswith("/navigate"):
+            arguments.setdefault("max_steps", max(1, self.max_steps - self.task.steps))
+            stage = "global" if "candidate" in arguments else "local"
+        else:
+            stage = "correction"
+        result = await self._run_skill({"skill": call.skill, "arguments": arguments})
+        return stage, {"skill": call.skill, "arguments": arguments}, result
 
     async def _dispatch(self, parsed: agentvln.Parsed, candidates: list[CandidateWaypoint]) -> tuple[dict | None, Any]:
         s, remaining = self.settings, max(1, self.max_steps - self.task.steps)
@@ -128,6 +215,10 @@ class Runner:
         else:
             actions = list(parsed.actions) if parsed.kind == "actions" else ["forward"]  # the official fallback
             call = {"skill": f"{s.planner}/move", "arguments": {"action": actions[0], "count": _run_length(actions)}}
+        return call, await self._run_skill(call)
+
+    async def _run_skill(self, call: dict[str, Any]) -> Any:
+        """One motion skill call: steps counted, e-stop ends the task, refusals recorded and survived."""
         started = time.perf_counter()
         try:
             result = await self._call(call["skill"], call["arguments"])
@@ -136,13 +227,13 @@ class Runner:
             if exc.code == "estop":
                 raise TaskEnded(TaskState.CANCELLED, "estop") from None
             self.results.append(f"{call['skill']} failed: {exc.code}")
-            return call, {"error": exc.code, "detail": exc.detail}
+            return {"error": exc.code, "detail": exc.detail}
         self.last_dispatch_s = time.perf_counter() - started
         self.task.steps += int(result.get("steps", result.get("executed", 0)))
         if result.get("reason") == "estop":
             raise TaskEnded(TaskState.CANCELLED, "estop")
         self.results.append(f"{call['skill']}: {result.get('reason')}")
-        return call, result
+        return result
 
 
 def _run_length(actions: list[str]) -> int:

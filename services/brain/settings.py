@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, SecretStr
 from pydantic_settings import SettingsConfigDict
 
 from agentvln.shared.config import ServiceSettings
@@ -13,8 +13,14 @@ from agentvln.shared.config import ServiceSettings
 class BrainSettings(ServiceSettings):
     model_config = SettingsConfigDict(env_prefix="AGENTVLN_BRAIN_", extra="ignore", populate_by_name=True)
 
-    backend: Literal["oracle", "replay"] = Field(default="oracle", description="the policy (more arrive with issue #6)")
-    dialect: Literal["agentvln"] = "agentvln"
+    backend: Literal["oracle", "replay", "openai"] = Field(default="oracle", description="the policy")
+    dialect: Literal["agentvln", "tools"] = Field(default="agentvln", description="prompt and output grammar")
+    qd_rounds: int = Field(default=2, ge=0, le=8, description="tools dialect: perception questions per decision")
+    openai_base_url: str = Field(default="http://127.0.0.1:8000/v1", description="OpenAI-compatible server")
+    openai_model: str = Field(default="agentvln", description="model name the server knows")
+    openai_api_key: SecretStr | None = None
+    openai_timeout_s: float = Field(default=60.0, gt=0)
+    openai_retries: int = Field(default=3, ge=0, le=10)
     body: str = "sim"
     perception: str = "perception"
     planner: str = "planner"

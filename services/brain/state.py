@@ -10,6 +10,7 @@ from collections.abc import AsyncIterator
 import zenoh
 
 from agentvln.services.brain.backends.base import Policy
+from agentvln.services.brain.backends.openai import OpenAIPolicy
 from agentvln.services.brain.backends.oracle import OraclePolicy
 from agentvln.services.brain.backends.replay import ReplayPolicy
 from agentvln.services.brain.dialects.agentvln import PromptBuilder
@@ -32,8 +33,12 @@ class BrainState:
 
     def policy_for(self, task: Task) -> Policy:
         """A task with scripted outputs replays them, whatever the configured backend."""
-        if task.options.replay is not None or self.settings.backend == "replay":
+        s = self.settings
+        if task.options.replay is not None or s.backend == "replay":
             return ReplayPolicy(task.options.replay or [])
+        if s.backend == "openai":
+            key = s.openai_api_key.get_secret_value() if s.openai_api_key else None
+            return OpenAIPolicy(s.openai_base_url, s.openai_model, key, s.openai_timeout_s, s.openai_retries)
         return OraclePolicy()
 
     async def cancel(self, task: Task) -> None:

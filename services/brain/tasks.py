@@ -10,7 +10,7 @@ import asyncio
 import time
 import uuid
 from collections import OrderedDict
-from typing import Any
+from typing import Any, Literal
 
 import zenoh
 from pydantic import BaseModel, Field
@@ -23,6 +23,7 @@ class TaskOptions(BaseModel):
     max_steps: int | None = Field(default=None, ge=1, le=100_000)
     max_seconds: float | None = Field(default=None, gt=0, le=86_400)
     replay: list[str] | None = Field(default=None, max_length=1000, description="scripted outputs (replay backend)")
+    dialect: Literal["agentvln", "tools"] | None = Field(default=None, description="override the service's dialect")
 
 
 class Task(BaseModel):

@@ -22,6 +22,8 @@ class DecisionInput:
     client: SkillClient  # privileged backends (oracle) may ask the simulator; VLM backends never do
     body: str = "sim"
     results: list[str] = field(default_factory=list)  # what earlier calls returned, as text
+    system: str | None = None  # a system message (the tools dialect has one; the official prompt none)
+    tools: list[dict] | None = None  # OpenAI tools (the tools dialect)
 
 
 class Policy(Protocol):
