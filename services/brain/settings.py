@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, SecretStr
@@ -13,7 +14,7 @@ from agentvln.shared.config import ServiceSettings
 class BrainSettings(ServiceSettings):
     model_config = SettingsConfigDict(env_prefix="AGENTVLN_BRAIN_", extra="ignore", populate_by_name=True)
 
-    backend: Literal["oracle", "replay", "openai"] = Field(default="oracle", description="the policy")
+    backend: Literal["oracle", "replay", "openai", "transformers"] = Field(default="oracle", description="the policy")
     dialect: Literal["agentvln", "tools"] = Field(default="agentvln", description="prompt and output grammar")
     qd_rounds: int = Field(default=2, ge=0, le=8, description="tools dialect: perception questions per decision")
     openai_base_url: str = Field(default="http://127.0.0.1:8000/v1", description="OpenAI-compatible server")
@@ -21,6 +22,9 @@ class BrainSettings(ServiceSettings):
     openai_api_key: SecretStr | None = None
     openai_timeout_s: float = Field(default=60.0, gt=0)
     openai_retries: int = Field(default=3, ge=0, le=10)
+    model_path: Path | None = Field(default=None, description="transformers: a local Qwen2.5-VL / Qwen3-VL folder")
+    device: str = Field(default="auto", description="transformers: auto, cpu, cuda, cuda:1, ...")
+    history_max_pixels: int = Field(default=128 * 28 * 28, ge=28 * 28, description="transformers: per history frame")
     body: str = "sim"
     perception: str = "perception"
     planner: str = "planner"

@@ -30,12 +30,21 @@ class BrainState:
         self.queue = TaskQueue(settings.max_queued, settings.keep_finished)
         self.events = EventPublisher(session, settings.keys)
         self.builder = PromptBuilder()  # one per service: its conjunction draws continue across tasks
+        self._vlm: Policy | None = None
 
     def policy_for(self, task: Task) -> Policy:
         """A task with scripted outputs replays them, whatever the configured backend."""
         s = self.settings
         if task.options.replay is not None or s.backend == "replay":
             return ReplayPolicy(task.options.replay or [])
+        if s.backend == "transformers":
+            if self._vlm is None:  # loaded once, kept for every task
+                from agentvln.services.brain.backends.transformers_vlm import TransformersPolicy
+
+                if s.model_path is None:
+                    raise ValueError("the transformers backend needs AGENTVLN_BRAIN_MODEL_PATH")
+                self._vlm = TransformersPolicy(s.model_path, s.device, history_max_pixels=s.history_max_pixels)
+            return self._vlm
         if s.backend == "openai":
             key = s.openai_api_key.get_secret_value() if s.openai_api_key else None
             return OpenAIPolicy(s.openai_base_url, s.openai_model, key, s.openai_timeout_s, s.openai_retries)
@@ -58,7 +67,14 @@ class BrainState:
                 continue
             self.queue.running = task_id
             try:
-                runner = Runner(task, self.policy_for(task), self.client, self.settings, self.events, self.builder,
+                try:
+                    policy = self.policy_for(task)
+                except Exception as exc:  # a model that cannot load fails the task, not the brain
+                    log.exception("no policy for task %s", task_id)
+                    task.state, task.reason = TaskState.FAILED, f"error: backend: {exc}"
+                    self.events.publish(task, "state", task.reason)
+                    continue
+                runner = Runner(task, policy, self.client, self.settings, self.events, self.builder,
                                 is_cancelled=lambda tid=task_id: tid in self.queue.cancelled)
                 await runner.run()
             finally:
