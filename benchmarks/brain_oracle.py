@@ -83,6 +83,7 @@ async def run(endpoint: str, episodes: list) -> tuple[list[dict], list[float]]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--backend", default="oracle", help="oracle | rules")
     args = parser.parse_args()
     per_scene = 5
     scenes = (args.episodes + per_scene - 1) // per_scene
@@ -93,7 +94,7 @@ def main() -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     agentvln = str(Path(sys.executable).parent / "agentvln")
     env = {**os.environ, "AGENTVLN_ZENOH_CONNECT": endpoint, "AGENTVLN_ROBOT": "bench", "AGENTVLN_LOG_LEVEL": "WARNING",
-           "AGENTVLN_SIM_EPISODES_FILE": str(path), "AGENTVLN_BRAIN_BACKEND": "oracle"}
+           "AGENTVLN_SIM_EPISODES_FILE": str(path), "AGENTVLN_BRAIN_BACKEND": args.backend}
     procs = [subprocess.Popen([agentvln, "router", "--listen", endpoint], env=env)]
     time.sleep(1.0)
     procs += [subprocess.Popen([agentvln, "serve", name], env=env) for name in ("sim", "perception", "planner", "brain")]
@@ -109,7 +110,7 @@ def main() -> None:
             p.wait(15)
     sr = np.mean([r["success"] for r in records])
     spl = np.mean([r["spl"] for r in records])
-    print(f"\noracle brain on {len(records)} val_unseen episodes ({platform.machine()}, {os.cpu_count()} cores)")
+    print(f"\n{args.backend} brain on {len(records)} val_unseen episodes ({platform.machine()}, {os.cpu_count()} cores)")
     print(f"SR  {sr * 100:.1f} %  (target >= 90 %)")
     print(f"SPL {spl * 100:.1f} %")
     print(f"mean steps {np.mean([r['steps'] for r in records]):.1f}, decisions {np.mean([r['decisions'] for r in records]):.1f}, "

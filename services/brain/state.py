@@ -13,6 +13,7 @@ from agentvln.services.brain.backends.base import Policy
 from agentvln.services.brain.backends.openai import OpenAIPolicy
 from agentvln.services.brain.backends.oracle import OraclePolicy
 from agentvln.services.brain.backends.replay import ReplayPolicy
+from agentvln.services.brain.backends.rules import RulesPolicy
 from agentvln.services.brain.dialects.agentvln import PromptBuilder
 from agentvln.services.brain.loop import Runner
 from agentvln.services.brain.settings import BrainSettings
@@ -35,9 +36,10 @@ class BrainState:
     def policy_for(self, task: Task) -> Policy:
         """A task with scripted outputs replays them, whatever the configured backend."""
         s = self.settings
-        if task.options.replay is not None or s.backend == "replay":
+        backend = task.options.backend or s.backend
+        if task.options.replay is not None or backend == "replay":
             return ReplayPolicy(task.options.replay or [])
-        if s.backend == "transformers":
+        if backend == "transformers":
             if self._vlm is None:  # loaded once, kept for every task
                 from agentvln.services.brain.backends.transformers_vlm import TransformersPolicy
 
@@ -45,9 +47,11 @@ class BrainState:
                     raise ValueError("the transformers backend needs AGENTVLN_BRAIN_MODEL_PATH")
                 self._vlm = TransformersPolicy(s.model_path, s.device, history_max_pixels=s.history_max_pixels)
             return self._vlm
-        if s.backend == "openai":
+        if backend == "openai":
             key = s.openai_api_key.get_secret_value() if s.openai_api_key else None
             return OpenAIPolicy(s.openai_base_url, s.openai_model, key, s.openai_timeout_s, s.openai_retries)
+        if backend == "rules":
+            return RulesPolicy(perception=s.perception)
         return OraclePolicy()
 
     async def cancel(self, task: Task) -> None:

@@ -24,6 +24,8 @@ class TaskOptions(BaseModel):
     max_seconds: float | None = Field(default=None, gt=0, le=86_400)
     replay: list[str] | None = Field(default=None, max_length=1000, description="scripted outputs (replay backend)")
     dialect: Literal["agentvln", "tools"] | None = Field(default=None, description="override the service's dialect")
+    backend: Literal["rules", "oracle", "replay", "openai", "transformers"] | None = Field(
+        default=None, description="override the service's backend (evaluation compares brains this way)")
 
 
 class Task(BaseModel):

@@ -79,6 +79,26 @@ async def test_the_oracle_brain_completes_episodes(client: SkillClient, episodes
     assert decisions[-1].data["parsed"]["kind"] == "stop"
 
 
+async def test_the_rules_brain_looks_around_and_explores(client: SkillClient, episodes, session: zenoh.Session,
+                                                        network: Network) -> None:
+    _, eps = episodes
+    events: list[TaskEvent] = []
+    sub = session.declare_subscriber(network.keys.all_task_events,
+                                     lambda s: events.append(TaskEvent.model_validate_json(s.payload.to_bytes())))
+    try:
+        await asyncio.sleep(0.3)
+        await client.call("sim/reset", {"episode_id": eps[0].episode_id}, timeout=20)
+        task = await client.call("brain/submit", {"instruction": eps[0].instruction.instruction_text,
+                                                  "options": {"backend": "rules", "max_steps": 120}}, timeout=10)
+        done = await _finish(client, task["task_id"])
+        await asyncio.sleep(0.3)
+    finally:
+        sub.undeclare()
+    assert done["reason"] in ("stop", "budget: steps"), done["reason"]
+    raws = [e.data["raw"] for e in events if e.task_id == task["task_id"] and e.kind == "decision"]
+    assert raws[:6] == ["<action> TURN_LEFT TURN_LEFT TURN_LEFT TURN_LEFT"] * 6 or raws[-1] == "STOP"
+
+
 async def test_replayed_outputs_drive_every_stage(client: SkillClient) -> None:
     await client.call("sim/reset", {"scene_id": "apt1-000002"}, timeout=20)
     script = ["<action> TURN_LEFT TURN_LEFT", "complete nonsense", "<frontiers_coord> (1, 1)", "STOP"]
