@@ -6,6 +6,7 @@ camera frame x right, y down, z forward; a pose maps its child frame into the wo
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from enum import Enum
@@ -205,6 +206,24 @@ class BodyState(BaseModel):
     collided: bool = Field(default=False, description="the last motion was blocked")
     scene_id: str | None = None
     episode_id: str | None = None
+
+
+def estop_payload(engaged: bool) -> str:
+    """The JSON published on ``<ns>/<robot>/safety/estop`` (latched: it holds until the opposite is sent)."""
+    return json.dumps({"engaged": engaged})
+
+
+def parse_estop(payload: bytes) -> bool:
+    """Whether an e-stop message engages; ``{"engaged": bool}`` or a bare JSON boolean. ValueError otherwise."""
+    try:
+        value = json.loads(payload)
+    except ValueError:
+        raise ValueError(f"e-stop message is not JSON: {payload[:100]!r}") from None
+    if isinstance(value, dict) and isinstance(value.get("engaged"), bool):
+        return value["engaged"]
+    if isinstance(value, bool):
+        return value
+    raise ValueError(f'e-stop message must be {{"engaged": true|false}}, got {payload[:100]!r}')
 
 
 class TaskState(str, Enum):

@@ -76,3 +76,36 @@ def run_cli(*args: str, env: dict[str, str] | None = None, timeout: float = 60.0
             stdin: bytes | None = None) -> subprocess.CompletedProcess[str]:
     return subprocess.run([AGENTVLN, *args], env={**os.environ, **(env or {})}, capture_output=True,
                           text=True, timeout=timeout, cwd=REPO, input=stdin.decode() if stdin else None)
+
+
+async def wait_task(client, task_id: str, timeout: float = 120.0) -> dict:  # noqa: ANN001 - a SkillClient
+    """Poll the brain until a task is no longer queued or running."""
+    import asyncio
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        task = await client.call("brain/get", {"task_id": task_id}, timeout=10)
+        if task["state"] not in ("queued", "running"):
+            return task
+        await asyncio.sleep(0.2)
+    raise TimeoutError(f"task {task_id} did not finish in {timeout} s")
+
+
+class TaskEvents:
+    """Collects every task event of a robot while in use: ``with TaskEvents(session, keys) as events:``."""
+
+    def __init__(self, session, keys) -> None:  # noqa: ANN001 - zenoh.Session, Keys
+        self.session, self.keys = session, keys
+        self.events: list = []
+
+    def __enter__(self) -> list:
+        from agentvln.shared.messages import TaskEvent
+
+        self._sub = self.session.declare_subscriber(
+            self.keys.all_task_events, lambda s: self.events.append(TaskEvent.model_validate_json(s.payload.to_bytes())))
+        time.sleep(0.3)  # let the subscription reach the router
+        return self.events
+
+    def __exit__(self, *exc: object) -> None:
+        time.sleep(0.3)  # the last events in flight
+        self._sub.undeclare()

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import json
 import math
 import time
 from typing import Any, Literal
@@ -15,7 +14,7 @@ from agentvln.services.planner.follower import PurePursuit, VertexFollower
 from agentvln.services.planner.search import Grid, astar, in_keepout, nearest_passable, smooth, weights
 from agentvln.services.planner.state import PlannerState
 from agentvln.shared.arrays import array_from_wire
-from agentvln.shared.messages import BodyState
+from agentvln.shared.messages import BodyState, estop_payload
 from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
 
 skills = SkillSet("planner")
@@ -319,7 +318,7 @@ async def stop(request: StopRequest, ctx: SkillContext) -> StopResult:
     if request.estop is not None:
         engaged = request.estop == "engage"
         state.estop = engaged
-        state.session.put(state.settings.keys.estop, json.dumps({"engaged": engaged}), encoding="application/json")
+        state.session.put(state.settings.keys.estop, estop_payload(engaged), encoding="application/json")
     if state.settings.body_mode == "velocity":
         try:
             await state.body("drive", {"v": 0.0, "omega": 0.0}, timeout=2.0)

@@ -13,7 +13,7 @@ import zenoh
 from pydantic import ValidationError
 
 from agentvln.services.planner.settings import PlannerSettings
-from agentvln.shared.messages import BodyState
+from agentvln.shared.messages import BodyState, parse_estop
 from agentvln.shared.skills import SkillCallError, SkillClient, SkillContext, SkillError
 
 log = logging.getLogger(__name__)
@@ -35,10 +35,9 @@ class PlannerState:
 
     def on_estop(self, sample: zenoh.Sample) -> None:
         try:
-            value = json.loads(sample.payload.to_bytes())
-            engaged = bool(value.get("engaged")) if isinstance(value, dict) else bool(value)
-        except (ValueError, AttributeError):
-            log.warning("ignoring malformed e-stop message")
+            engaged = parse_estop(sample.payload.to_bytes())
+        except ValueError as exc:
+            log.warning("ignoring %s", exc)
             return
         self.estop = engaged
         if engaged and self.active is not None:

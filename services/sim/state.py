@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
 import math
 import time
@@ -18,7 +17,7 @@ from agentvln.services.sim.mjcf import CameraSpec
 from agentvln.services.sim.settings import SimSettings
 from agentvln.services.sim.world import SimWorld
 from agentvln.shared.codec import Encoding, encode
-from agentvln.shared.messages import BodyState
+from agentvln.shared.messages import BodyState, parse_estop
 from agentvln.shared.skills import SkillError
 
 log = logging.getLogger(__name__)
@@ -48,10 +47,9 @@ class SimState:
     def on_estop(self, sample: zenoh.Sample) -> None:
         """Latched e-stop from ``<ns>/<robot>/safety/estop``: JSON {"engaged": bool} (or true/false)."""
         try:
-            value = json.loads(sample.payload.to_bytes())
-            engaged = bool(value.get("engaged")) if isinstance(value, dict) else bool(value)
-        except (ValueError, AttributeError):
-            log.warning("ignoring malformed e-stop message %r", sample.payload.to_bytes()[:100])
+            engaged = parse_estop(sample.payload.to_bytes())
+        except ValueError as exc:
+            log.warning("ignoring %s", exc)
             return
         self.estop = engaged
         if engaged:

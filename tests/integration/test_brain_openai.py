@@ -2,19 +2,16 @@
 
 from __future__ import annotations
 
-import asyncio
 import json
 import threading
-import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
 import zenoh
 
-from agentvln.shared.messages import TaskEvent
 from agentvln.shared.skills import SkillClient
 from tests.conftest import Network, start_service
-from tests.support import free_port
+from tests.support import TaskEvents, free_port, wait_task
 
 
 class ScriptedModelServer:
@@ -77,14 +74,6 @@ def stack(network: Network, session: zenoh.Session, model_server: ScriptedModelS
 pytestmark = pytest.mark.usefixtures("stack")
 
 
-async def _finish(client: SkillClient, task_id: str) -> dict:
-    deadline = time.monotonic() + 90
-    while time.monotonic() < deadline:
-        task = await client.call("brain/get", {"task_id": task_id}, timeout=10)
-        if task["state"] not in ("queued", "running"):
-            return task
-        await asyncio.sleep(0.2)
-    pytest.fail("task did not finish")
 
 
 async def test_agentvln_dialect_over_openai(client: SkillClient, model_server: ScriptedModelServer) -> None:
@@ -95,7 +84,7 @@ async def test_agentvln_dialect_over_openai(client: SkillClient, model_server: S
                            {"role": "assistant", "content": "<action> FORWARD"},
                            {"role": "assistant", "content": "STOP"}]
     task = await client.call("brain/submit", {"instruction": "Turn left and stop."}, timeout=10)
-    done = await _finish(client, task["task_id"])
+    done = await wait_task(client, task["task_id"])
     assert done["state"] == "succeeded" and done["decisions"] == 3 and done["steps"] == 3
     assert len(model_server.requests) == 4
     last = model_server.requests[-1]
@@ -118,17 +107,10 @@ async def test_tools_dialect_with_a_qd_pcot_round(client: SkillClient, model_ser
     model_server.script = [call("perception__measure", {"question": "How much free space is ahead?"}),
                            call("planner__move", {"action": "right", "count": 2}),
                            call("done", {})]
-    events: list[TaskEvent] = []
-    sub = session.declare_subscriber(network.keys.all_task_events,
-                                     lambda s: events.append(TaskEvent.model_validate_json(s.payload.to_bytes())))
-    try:
-        await asyncio.sleep(0.3)
+    with TaskEvents(session, network.keys) as events:
         task = await client.call("brain/submit", {"instruction": "Turn right and stop.",
                                                   "options": {"dialect": "tools"}}, timeout=10)
-        done = await _finish(client, task["task_id"])
-        await asyncio.sleep(0.3)
-    finally:
-        sub.undeclare()
+        done = await wait_task(client, task["task_id"])
     assert done["state"] == "succeeded" and done["decisions"] == 2 and done["steps"] == 2
     first = model_server.requests[0]
     names = [t["function"]["name"] for t in first["tools"]]
@@ -146,7 +128,7 @@ async def test_a_model_server_that_is_down_fails_the_task_clearly(client: SkillC
     model_server.failures_first = 10  # more than the retries
     try:
         task = await client.call("brain/submit", {"instruction": "Anything."}, timeout=10)
-        done = await _finish(client, task["task_id"])
+        done = await wait_task(client, task["task_id"])
     finally:
         model_server.failures_first = 0
     assert done["state"] == "failed" and "model server failed" in done["reason"]

@@ -5,16 +5,15 @@ from __future__ import annotations
 import asyncio
 
 import signal
-import time
 from pathlib import Path
 
 import pytest
 import zenoh
 
 from agentvln.services.sim.episodes import generate_split, save_episodes
-from agentvln.shared.messages import TaskEvent
 from agentvln.shared.skills import SkillClient, SkillInputRejected, SkillReplyError
 from tests.conftest import Network, start_service
+from tests.support import TaskEvents, wait_task
 
 
 @pytest.fixture(scope="module")
@@ -41,35 +40,20 @@ def stack(network: Network, session: zenoh.Session, episodes, tmp_path_factory) 
 pytestmark = pytest.mark.usefixtures("stack")
 
 
-async def _finish(client: SkillClient, task_id: str, timeout: float = 120) -> dict:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        task = await client.call("brain/get", {"task_id": task_id}, timeout=10)
-        if task["state"] not in ("queued", "running"):
-            return task
-        await asyncio.sleep(0.2)
-    pytest.fail(f"task {task_id} did not finish in {timeout} s")
 
 
 async def test_the_oracle_brain_completes_episodes(client: SkillClient, episodes, session: zenoh.Session,
                                                    network: Network) -> None:
     _, eps = episodes
-    events: list[TaskEvent] = []
-    sub = session.declare_subscriber(network.keys.all_task_events,
-                                     lambda s: events.append(TaskEvent.model_validate_json(s.payload.to_bytes())))
     successes = 0
-    try:
-        await asyncio.sleep(0.3)
+    with TaskEvents(session, network.keys) as events:
         for episode in eps:
             await client.call("sim/reset", {"episode_id": episode.episode_id}, timeout=20)
             task = await client.call("brain/submit", {"instruction": episode.instruction.instruction_text,
                                                       "episode_id": str(episode.episode_id)}, timeout=10)
-            done = await _finish(client, task["task_id"])
+            done = await wait_task(client, task["task_id"])
             truth = await client.call("sim/truth", {}, timeout=20)
             successes += done["state"] == "succeeded" and done["reason"] == "stop" and truth["within_success"]
-        await asyncio.sleep(0.5)
-    finally:
-        sub.undeclare()
     assert successes >= len(eps) - 1, successes
     mine = [e for e in events if e.task_id == task["task_id"]]
     assert [e.seq for e in mine] == list(range(len(mine)))
@@ -82,18 +66,11 @@ async def test_the_oracle_brain_completes_episodes(client: SkillClient, episodes
 async def test_the_rules_brain_looks_around_and_explores(client: SkillClient, episodes, session: zenoh.Session,
                                                         network: Network) -> None:
     _, eps = episodes
-    events: list[TaskEvent] = []
-    sub = session.declare_subscriber(network.keys.all_task_events,
-                                     lambda s: events.append(TaskEvent.model_validate_json(s.payload.to_bytes())))
-    try:
-        await asyncio.sleep(0.3)
+    with TaskEvents(session, network.keys) as events:
         await client.call("sim/reset", {"episode_id": eps[0].episode_id}, timeout=20)
         task = await client.call("brain/submit", {"instruction": eps[0].instruction.instruction_text,
                                                   "options": {"backend": "rules", "max_steps": 120}}, timeout=10)
-        done = await _finish(client, task["task_id"])
-        await asyncio.sleep(0.3)
-    finally:
-        sub.undeclare()
+        done = await wait_task(client, task["task_id"])
     assert done["reason"] in ("stop", "budget: steps"), done["reason"]
     raws = [e.data["raw"] for e in events if e.task_id == task["task_id"] and e.kind == "decision"]
     assert raws[:6] == ["<action> TURN_LEFT TURN_LEFT TURN_LEFT TURN_LEFT"] * 6 or raws[-1] == "STOP"
@@ -104,7 +81,7 @@ async def test_replayed_outputs_drive_every_stage(client: SkillClient) -> None:
     script = ["<action> TURN_LEFT TURN_LEFT", "complete nonsense", "<frontiers_coord> (1, 1)", "STOP"]
     task = await client.call("brain/submit", {"instruction": "Look around, then stop.", "options": {"replay": script}},
                              timeout=10)
-    done = await _finish(client, task["task_id"])
+    done = await wait_task(client, task["task_id"])
     assert done["state"] == "succeeded" and done["decisions"] == 4
     assert done["steps"] >= 3  # two turns and the fallback FORWARD, plus whatever navigate did
 
@@ -117,8 +94,8 @@ async def test_tasks_queue_and_cancel(client: SkillClient) -> None:
     await asyncio.sleep(1.0)
     assert (await client.call("brain/get", {"task_id": second["task_id"]}, timeout=10))["state"] == "queued"
     await client.call("brain/cancel", {"task_id": first["task_id"]}, timeout=10)
-    assert (await _finish(client, first["task_id"]))["state"] == "cancelled"
-    assert (await _finish(client, second["task_id"]))["state"] == "succeeded"
+    assert (await wait_task(client, first["task_id"]))["state"] == "cancelled"
+    assert (await wait_task(client, second["task_id"]))["state"] == "succeeded"
     listed = await client.call("brain/list", {}, timeout=10)
     assert {first["task_id"], second["task_id"]} <= {t["task_id"] for t in listed["tasks"]}
 
@@ -141,8 +118,8 @@ async def test_a_skill_dying_mid_task_ends_it_and_the_brain_serves_on(client: Sk
                              timeout=10)
     await asyncio.sleep(1.5)
     stack["planner"].popen.send_signal(signal.SIGKILL)
-    done = await _finish(client, task["task_id"], timeout=60)
+    done = await wait_task(client, task["task_id"], timeout=60)
     assert done["state"] == "failed" and "planner/move" in done["reason"] and "did not answer" in done["reason"]
     after = await client.call("brain/submit", {"instruction": "stop", "options": {"replay": ["STOP"]}}, timeout=10)
-    assert (await _finish(client, after["task_id"]))["state"] == "succeeded"
+    assert (await wait_task(client, after["task_id"]))["state"] == "succeeded"
     assert stack["brain"].alive()

@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import asyncio
-import time
 
 import pytest
 import zenoh
 
-from agentvln.shared.messages import TaskEvent
 from agentvln.shared.skills import SkillClient
 from tests.conftest import Network, start_service
+from tests.support import TaskEvents, wait_task
 
 
 
@@ -35,22 +33,10 @@ pytestmark = pytest.mark.usefixtures("stack")
 async def test_a_task_runs_decisions_with_the_tiny_model(client: SkillClient, session: zenoh.Session,
                                                          network: Network) -> None:
     await client.call("sim/reset", {"scene_id": "apt1-000002"}, timeout=20)
-    events: list[TaskEvent] = []
-    sub = session.declare_subscriber(network.keys.all_task_events,
-                                     lambda s: events.append(TaskEvent.model_validate_json(s.payload.to_bytes())))
-    try:
-        await asyncio.sleep(0.3)
+    with TaskEvents(session, network.keys) as events:
         task = await client.call("brain/submit", {"instruction": "Walk past the sofa and stop by the plant."},
                                  timeout=10)
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            done = await client.call("brain/get", {"task_id": task["task_id"]}, timeout=10)
-            if done["state"] not in ("queued", "running"):
-                break
-            await asyncio.sleep(0.3)
-        await asyncio.sleep(0.3)
-    finally:
-        sub.undeclare()
+        done = await wait_task(client, task["task_id"])
     assert done["decisions"] >= 1 and done["reason"] in ("stop", "budget: decisions")
     decisions = [e for e in events if e.task_id == task["task_id"] and e.kind == "decision"]
     assert decisions and all(isinstance(e.data["raw"], str) for e in decisions)

@@ -92,3 +92,20 @@ def test_candidate_and_task_event() -> None:
     event = TaskEvent(task_id="t1", seq=0, kind="state", state=TaskState.RUNNING)
     assert TaskEvent.model_validate_json(event.model_dump_json()).state is TaskState.RUNNING
     assert TaskState.CANCELLED.terminal and not TaskState.RUNNING.terminal
+
+
+@pytest.mark.parametrize(("payload", "engaged"), [(b'{"engaged": true}', True), (b'{"engaged": false}', False),
+                                                   (b"true", True), (b"false", False)])
+def test_estop_messages(payload: bytes, engaged: bool) -> None:
+    from agentvln.shared.messages import estop_payload, parse_estop
+
+    assert parse_estop(payload) is engaged
+    assert parse_estop(estop_payload(engaged).encode()) is engaged
+
+
+@pytest.mark.parametrize("payload", [b"", b"{", b'{"engaged": "yes"}', b"1", b'{"stop": true}', b"[true]"])
+def test_malformed_estop_messages_are_refused(payload: bytes) -> None:
+    from agentvln.shared.messages import parse_estop
+
+    with pytest.raises(ValueError):
+        parse_estop(payload)
