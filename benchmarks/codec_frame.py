@@ -8,7 +8,6 @@ Justifies shared/msgpack_fast.py: the same bytes on the wire, fewer copies of th
 from __future__ import annotations
 
 import sys
-import time
 from pathlib import Path
 
 import msgpack
@@ -19,6 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from agentvln.shared import msgpack_fast  # noqa: E402
 from agentvln.shared.codec import _msgpack_default  # noqa: E402
 from agentvln.shared.messages import CameraIntrinsics, Pose, RGBDFrame  # noqa: E402
+from benchmarks.timing import median_ms  # noqa: E402
 
 
 def frame() -> RGBDFrame:
@@ -28,27 +28,19 @@ def frame() -> RGBDFrame:
                      depth=rng.random((480, 640), dtype=np.float32))
 
 
-def median_ms(fn, n: int = 200) -> float:
-    for _ in range(10):
-        fn()
-    samples = []
-    for _ in range(n):
-        t = time.perf_counter()
-        fn()
-        samples.append(time.perf_counter() - t)
-    return float(np.median(samples) * 1e3)
-
-
 def main() -> None:
     value = frame().model_dump(mode="python")
     plain = msgpack.packb(value, default=_msgpack_default, use_bin_type=True)
     fast = msgpack_fast.packb(value, default=_msgpack_default)
     assert plain == fast, "the fast path must produce the same bytes"
+    def timed(fn) -> float:  # noqa: ANN001
+        return median_ms(fn, 200, warmup=10)
+
     rows = [
-        ("pack: msgpack.packb", median_ms(lambda: msgpack.packb(value, default=_msgpack_default, use_bin_type=True))),
-        ("pack: msgpack_fast.packb", median_ms(lambda: msgpack_fast.packb(value, default=_msgpack_default))),
-        ("unpack: msgpack.unpackb", median_ms(lambda: msgpack.unpackb(plain, raw=False))),
-        ("unpack: msgpack_fast.unpackb", median_ms(lambda: msgpack_fast.unpackb(plain))),
+        ("pack: msgpack.packb", timed(lambda: msgpack.packb(value, default=_msgpack_default, use_bin_type=True))),
+        ("pack: msgpack_fast.packb", timed(lambda: msgpack_fast.packb(value, default=_msgpack_default))),
+        ("unpack: msgpack.unpackb", timed(lambda: msgpack.unpackb(plain, raw=False))),
+        ("unpack: msgpack_fast.unpackb", timed(lambda: msgpack_fast.unpackb(plain))),
     ]
     print(f"RGB-D frame, {len(plain):,} B of msgpack")
     for name, ms in rows:

@@ -15,7 +15,6 @@ import heapq
 import math
 import platform
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from agentvln.services.planner.search import Grid, astar, smooth, weights  # noqa: E402
 from agentvln.services.sim.generator import generate  # noqa: E402
 from agentvln.services.sim.navigation import NavGrid  # noqa: E402
+from benchmarks.timing import median_ms  # noqa: E402
 
 
 def costmap() -> np.ndarray:
@@ -79,16 +79,6 @@ def scipy_graph(w: np.ndarray) -> tuple[csr_matrix, np.ndarray]:
     n = int(ok.sum())
     g = csr_matrix((np.concatenate(cost), (np.concatenate(src), np.concatenate(dst))), shape=(n, n))
     return g, index
-
-
-def median_ms(fn, n: int) -> float:
-    fn()
-    samples = []
-    for _ in range(n):
-        t = time.perf_counter()
-        fn()
-        samples.append(time.perf_counter() - t)
-    return float(np.median(samples) * 1e3)
 
 
 def main() -> None:

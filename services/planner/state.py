@@ -29,7 +29,6 @@ class PlannerState:
         self.active: SkillContext | None = None
         self.body_state: BodyState | None = None
         self.candidates: dict[str, Any] | None = None
-        self.loop: asyncio.AbstractEventLoop | None = None
 
     # -- inputs -------------------------------------------------------------------------------
 
@@ -73,9 +72,8 @@ class PlannerState:
     async def body(self, skill: str, request: dict[str, Any], timeout: float = 10.0) -> Any:
         try:
             return await self.client.call(f"{self.settings.body}/{skill}", request, timeout=timeout)
-        except SkillCallError as exc:
-            code = getattr(exc, "code", "body_unavailable")
-            raise SkillError(code if code == "estop" else "body_error", str(exc)) from None
+        except SkillCallError as exc:  # the body's own e-stop refusal keeps its code; anything else is body_error
+            raise SkillError("estop" if getattr(exc, "code", None) == "estop" else "body_error", str(exc)) from None
 
     async def pose(self) -> BodyState:
         """The body's latest state (from its topic; asked for when none has arrived)."""
@@ -94,7 +92,6 @@ class PlannerState:
 @contextlib.asynccontextmanager
 async def planner_lifespan(settings: PlannerSettings, session: zenoh.Session) -> AsyncIterator[PlannerState]:
     state = PlannerState(settings, session)
-    state.loop = asyncio.get_running_loop()
     keys = settings.keys
     subs = [session.declare_subscriber(keys.estop, zenoh.handlers.Callback(state.on_estop, indirect=False)),
             session.declare_subscriber(keys.body_state, zenoh.handlers.Callback(state.on_body_state, indirect=False)),
