@@ -10,6 +10,7 @@ from typing import Annotated, Any
 import typer
 import zenoh
 from rich.console import Console
+from rich.markup import escape
 
 from agentvln.shared.config import ZenohSettings
 
@@ -46,7 +47,9 @@ def open_cli_session(settings: ZenohSettings) -> zenoh.Session:
 
 
 def fail(message: str, code: int = 1) -> typer.Exit:  # type: ignore[return]
-    err_console.print(f"[bold red]error:[/] {message}", highlight=False)
+    # soft_wrap: an error line is never broken (people and scripts grep it); escape: a message
+    # quoting user input such as "[1, 2]" must not be read as rich markup.
+    err_console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
     raise typer.Exit(code)
 
 
