@@ -6,7 +6,7 @@ from typing import Annotated
 
 import typer
 
-from agentvln.cli import episodes, router, serve, skills
+from agentvln.cli import episodes, navigate, router, serve, skills, up
 from agentvln.shared import __version__
 
 app = typer.Typer(
@@ -15,6 +15,8 @@ app = typer.Typer(
 )
 app.command("router")(router.router)
 app.command("serve")(serve.serve)
+app.command("up")(up.up)
+app.command("navigate")(navigate.navigate)
 app.add_typer(skills.app, name="skills")
 app.add_typer(episodes.app, name="episodes")
 

@@ -61,11 +61,14 @@ def load_service(target: str) -> Service:
 
 
 def serve(
-    service: Annotated[str, typer.Argument(help="sim | perception | planner | brain | path/file.py:NAME")],
+    service: Annotated[str, typer.Argument(help="sim | perception | planner | brain | gateway | path/file.py:NAME")],
     log_level: Annotated[str | None, typer.Option(help="DEBUG, INFO, WARNING [env AGENTVLN_LOG_LEVEL]")] = None,
 ) -> None:
     """Run one service in the foreground until SIGTERM / SIGINT."""
     setup_logging(log_level)
+    if service == "gateway":  # an HTTP server, not a skill service
+        _serve_gateway(log_level)
+        return
     try:
         spec = load_service(service)
     except LookupError as exc:
@@ -75,3 +78,15 @@ def serve(
     except ValueError as exc:
         fail(f"bad configuration for {spec.name}: {exc}", code=2)
     run_service(spec, settings)
+
+
+def _serve_gateway(log_level: str | None) -> None:
+    from agentvln.services.gateway.main import serve_gateway
+    from agentvln.services.gateway.settings import GatewaySettings
+
+    try:
+        settings = GatewaySettings()
+        settings.resolve_token()
+    except (ValueError, OSError) as exc:
+        fail(f"bad configuration for gateway: {exc}", code=2)
+    serve_gateway(settings, log_level=log_level or "info")

@@ -250,6 +250,33 @@ class TaskEvent(BaseModel):
     data: dict[str, Any] = Field(default_factory=dict)
 
 
+class TaskOptions(BaseModel):
+    """Per-task overrides of the brain's budgets, dialect and backend."""
+
+    max_steps: int | None = Field(default=None, ge=1, le=100_000)
+    max_seconds: float | None = Field(default=None, gt=0, le=86_400)
+    replay: list[str] | None = Field(default=None, max_length=1000, description="scripted outputs (replay backend)")
+    dialect: Literal["agentvln", "tools"] | None = Field(default=None, description="override the service's dialect")
+    backend: Literal["rules", "oracle", "replay", "openai", "transformers"] | None = Field(
+        default=None, description="override the service's backend (evaluation compares brains this way)")
+
+
+class Task(BaseModel):
+    """A navigation task as the brain holds it (and the gateway records it)."""
+
+    task_id: str
+    instruction: str
+    state: TaskState = TaskState.QUEUED
+    reason: str | None = Field(default=None, description="why it ended: stop, budget, cancelled, error: ...")
+    created: float = Field(default_factory=time.time)
+    started: float | None = None
+    finished: float | None = None
+    steps: int = 0
+    decisions: int = 0
+    options: TaskOptions = Field(default_factory=TaskOptions)
+    episode_id: str | None = None
+
+
 class SkillCall(BaseModel):
     """A skill invocation as the policy emits it: the request envelope of the brain's loop."""
 

@@ -8,16 +8,21 @@ to one FORWARD, as the official code does.
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import json
+import math
 import logging
 import time
 from typing import Any
 
+import cv2
+import numpy as np
+
 from agentvln.services.brain.backends.base import DecisionInput, Policy
 from agentvln.services.brain.dialects import agentvln
 from agentvln.services.brain.dialects import tools as tools_dialect
-from agentvln.services.perception.overlay import MarkerStyle, draw_candidates
+from agentvln.services.perception.overlay import MarkerStyle, draw_candidates, encode_image
 from agentvln.services.brain.settings import BrainSettings
 from agentvln.services.brain.tasks import EventPublisher, Task
 from agentvln.shared.messages import CandidateWaypoint, RGBDFrame, SkillCall, TaskState
@@ -111,7 +116,9 @@ class Runner:
         record["latency"] = {"observe_s": ta - t0, "perceive_s": tc - tb, "policy_s": self.policy_s,
                              "skill_s": self.last_dispatch_s, "brain_s": total - skill_s - self.policy_s}
         self.events.publish(self.task, "decision", record["stage"], decision=self.task.decisions,
-                            candidates=[list(c.pixel) for c in candidates], steps=self.task.steps, **record)
+                            candidates=[list(c.pixel) for c in candidates], steps=self.task.steps,
+                            pose=_planar_pose(frame), image_size=[frame.intrinsics.width, frame.intrinsics.height],
+                            frame_jpeg=_thumbnail(frame.rgb, s.event_frame_width), **record)
         if record["stage"] == "stop":
             raise TaskEnded(TaskState.SUCCEEDED, "stop")
 
@@ -234,6 +241,21 @@ class Runner:
             raise TaskEnded(TaskState.CANCELLED, "estop")
         self.results.append(f"{call['skill']}: {result.get('reason')}")
         return result
+
+
+def _planar_pose(frame: RGBDFrame) -> dict[str, float]:
+    """Where the camera stood, as a person reads a map: x, y and heading of the optical axis."""
+    rotation, t = frame.pose.rotation, frame.pose.translation
+    return {"x": float(t[0]), "y": float(t[1]), "yaw": math.atan2(float(rotation[1, 2]), float(rotation[0, 2]))}
+
+
+def _thumbnail(rgb: np.ndarray, width: int) -> str | None:
+    """The frame the decision was made on, as a small base64 JPEG (what the dashboard shows)."""
+    if width <= 0:
+        return None
+    height = max(1, round(rgb.shape[0] * width / rgb.shape[1]))
+    small = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
+    return base64.b64encode(encode_image(small, "jpeg", quality=75)).decode("ascii")
 
 
 def _run_length(actions: list[str]) -> int:

@@ -36,3 +36,6 @@ class BrainSettings(ServiceSettings):
     history_frames: int = Field(default=8, ge=0, le=32)
     skill_timeout_s: float = Field(default=120.0, gt=0)
     keep_finished: int = Field(default=1000, ge=1, description="finished tasks kept for `get`")
+    keep_event_tasks: int = Field(default=64, ge=1, le=10_000, description="tasks whose events `events` can replay")
+    event_frame_width: int = Field(default=320, ge=0, le=1920,
+                                   description="decision events carry the frame as a JPEG this wide (0: none)")

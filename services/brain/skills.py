@@ -6,6 +6,7 @@ from pydantic import BaseModel, Field
 
 from agentvln.services.brain.state import BrainState
 from agentvln.services.brain.tasks import Task, TaskOptions
+from agentvln.shared.messages import TaskEvent
 from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
 
 skills = SkillSet("brain")
@@ -56,6 +57,29 @@ async def cancel(request: TaskRef, ctx: SkillContext) -> Task:
     if not task.state.terminal:
         await state.cancel(task)
     return task
+
+
+class EventsRequest(BaseModel):
+    task_id: str = Field(min_length=1, max_length=64)
+    after: int = Field(default=-1, ge=-1, description="return events with seq greater than this")
+    limit: int = Field(default=1000, ge=1, le=10_000)
+
+
+class EventList(BaseModel):
+    task: Task
+    events: list[TaskEvent]
+    more: bool = Field(description="more events follow the last one returned")
+
+
+@skills.skill(tau=Tau.PERCEPTION)
+async def events(request: EventsRequest, ctx: SkillContext) -> EventList:
+    """A task's events after a sequence number: how a subscriber that was away catches up."""
+    state = _state(ctx)
+    task = state.queue.tasks.get(request.task_id)
+    found = state.events.since(request.task_id, request.after)
+    if task is None or found is None:
+        raise SkillError("unknown_task", f"no events kept for task {request.task_id!r}")
+    return EventList(task=task, events=found[:request.limit], more=len(found) > request.limit)
 
 
 class ListRequest(BaseModel):

@@ -29,7 +29,7 @@ class BrainState:
         self.settings = settings
         self.client = SkillClient(session, settings.keys)
         self.queue = TaskQueue(settings.max_queued, settings.keep_finished)
-        self.events = EventPublisher(session, settings.keys)
+        self.events = EventPublisher(session, settings.keys, settings.keep_event_tasks)
         self.builder = PromptBuilder()  # one per service: its conjunction draws continue across tasks
         self._vlm: Policy | None = None
 

@@ -7,56 +7,48 @@ One task moves the body at a time. Others wait in FIFO order, up to ``max_queued
 from __future__ import annotations
 
 import asyncio
-import time
 import uuid
 from collections import OrderedDict
-from typing import Any, Literal
+from typing import Any
 
 import zenoh
-from pydantic import BaseModel, Field
 
 from agentvln.shared.keys import Keys
-from agentvln.shared.messages import TaskEvent, TaskState
+from agentvln.shared.messages import Task, TaskEvent, TaskOptions, TaskState
 
-
-class TaskOptions(BaseModel):
-    max_steps: int | None = Field(default=None, ge=1, le=100_000)
-    max_seconds: float | None = Field(default=None, gt=0, le=86_400)
-    replay: list[str] | None = Field(default=None, max_length=1000, description="scripted outputs (replay backend)")
-    dialect: Literal["agentvln", "tools"] | None = Field(default=None, description="override the service's dialect")
-    backend: Literal["rules", "oracle", "replay", "openai", "transformers"] | None = Field(
-        default=None, description="override the service's backend (evaluation compares brains this way)")
-
-
-class Task(BaseModel):
-    task_id: str
-    instruction: str
-    state: TaskState = TaskState.QUEUED
-    reason: str | None = Field(default=None, description="why it ended: stop, budget, cancelled, error: ...")
-    created: float = Field(default_factory=time.time)
-    started: float | None = None
-    finished: float | None = None
-    steps: int = 0
-    decisions: int = 0
-    options: TaskOptions = Field(default_factory=TaskOptions)
-    episode_id: str | None = None
+__all__ = ["EventPublisher", "Task", "TaskOptions", "TaskQueue"]
 
 
 class EventPublisher:
-    """Numbered events on ``<ns>/<robot>/task/<id>/event``."""
+    """Numbered events on ``<ns>/<robot>/task/<id>/event``, kept for the last ``keep_tasks`` tasks.
 
-    def __init__(self, session: zenoh.Session | None, keys: Keys) -> None:
+    The log is what lets a subscriber that was away (a restarted gateway) fetch what it missed
+    through the `events` skill: pub/sub alone drops whatever nobody was listening to.
+    """
+
+    def __init__(self, session: zenoh.Session | None, keys: Keys, keep_tasks: int = 64) -> None:
         self.session = session
         self.keys = keys
-        self._seq: dict[str, int] = {}
+        self.keep_tasks = keep_tasks
+        self.log: OrderedDict[str, list[TaskEvent]] = OrderedDict()
 
     def publish(self, task: Task, kind: str, message: str = "", **data: Any) -> TaskEvent:
-        seq = self._seq.get(task.task_id, 0)
-        self._seq[task.task_id] = seq + 1
-        event = TaskEvent(task_id=task.task_id, seq=seq, kind=kind, state=task.state, message=message, data=data)
+        events = self.log.get(task.task_id)
+        if events is None:
+            events = self.log[task.task_id] = []
+            while len(self.log) > self.keep_tasks:
+                self.log.popitem(last=False)
+        event = TaskEvent(task_id=task.task_id, seq=len(events), kind=kind, state=task.state, message=message,
+                          data=data)
+        events.append(event)
         if self.session is not None:
             self.session.put(self.keys.task_event(task.task_id), event.model_dump_json(), encoding="application/json")
         return event
+
+    def since(self, task_id: str, after: int) -> list[TaskEvent] | None:
+        """Events with ``seq > after``; None when the task's log is not (or no longer) kept."""
+        events = self.log.get(task_id)
+        return None if events is None else events[max(0, after + 1):]
 
 
 class TaskQueue:

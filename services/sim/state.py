@@ -54,6 +54,8 @@ class SimState:
         self.estop = engaged
         if engaged:
             self.stop_velocity()
+        if self.session is not None:  # at once: whoever engaged it watches body/state for the stop
+            self.session.put(self.keys.body_state, self.body_state().model_dump_json(), encoding="application/json")
         log.warning("e-stop %s", "ENGAGED" if engaged else "released")
 
     def refuse_if_estopped(self) -> None:

@@ -1,0 +1,156 @@
+"""``agentvln up``: the embedded default on one machine, one process per service.
+
+The router, sim, perception, planner, brain and gateway run as the same commands the
+docker-compose containers run (``agentvln router``, ``agentvln serve <service>``), wired to one
+local router by environment variables. Ctrl-C (or SIGTERM) stops them in reverse order.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Annotated
+
+import httpx
+import typer
+
+from agentvln.cli.common import err_console, fail, out_console
+
+SERVICES = ("sim", "perception", "planner", "brain", "gateway")
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen[bytes] | None = None
+    log: IO[bytes] | None = field(default=None, repr=False)
+
+    def start(self, env: dict[str, str]) -> None:
+        self.log = self.log_path.open("ab")
+        # own process group: a Ctrl-C reaches `up` alone, which then stops the children in order
+        self.proc = subprocess.Popen(self.argv, stdout=self.log, stderr=subprocess.STDOUT, env=env,
+                                     stdin=subprocess.DEVNULL, start_new_session=True)
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def tail(self, lines: int = 15) -> str:
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
+        except OSError:
+            return ""
+
+    def stop(self, timeout: float) -> None:
+        if self.proc is None:
+            return
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        if self.log is not None:
+            self.log.close()
+
+
+def up(
+    port: Annotated[int, typer.Option(envvar="AGENTVLN_GATEWAY_PORT", help="gateway HTTP port")] = 8080,
+    host: Annotated[str, typer.Option(envvar="AGENTVLN_GATEWAY_HOST",
+                                      help="gateway bind address (non-loopback needs AGENTVLN_GATEWAY_TOKEN)")] = "127.0.0.1",
+    router_port: Annotated[int, typer.Option(min=1, max=65535, help="local Zenoh router port")] = 7447,
+    backend: Annotated[str | None, typer.Option(help="brain backend [env AGENTVLN_BRAIN_BACKEND, default rules]")] = None,
+    data_dir: Annotated[Path | None, typer.Option(envvar="AGENTVLN_GATEWAY_DATA_DIR", help="database, token and logs")] = None,
+    ready_timeout: Annotated[float, typer.Option(help="seconds to wait for every service")] = 180.0,
+) -> None:
+    """Start router, sim, perception, planner, brain and gateway; print the dashboard URL; stop on Ctrl-C."""
+    from agentvln.services.gateway.settings import GatewaySettings
+
+    overrides: dict[str, object] = {"host": host, "port": port}
+    if data_dir is not None:
+        overrides["data_dir"] = data_dir
+    try:
+        settings = GatewaySettings(**overrides)  # type: ignore[arg-type]
+        token = settings.resolve_token()
+    except (ValueError, OSError) as exc:
+        fail(f"bad gateway configuration: {exc}", code=2)
+    env = dict(os.environ)
+    env.update(AGENTVLN_ZENOH_CONNECT=f"tcp/127.0.0.1:{router_port}", AGENTVLN_GATEWAY_PORT=str(port),
+               AGENTVLN_GATEWAY_HOST=host, AGENTVLN_GATEWAY_DATA_DIR=str(settings.data_dir),
+               AGENTVLN_GATEWAY_TOKEN=token)
+    env["AGENTVLN_BRAIN_BACKEND"] = backend or env.get("AGENTVLN_BRAIN_BACKEND", "rules")
+    logs = settings.data_dir / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    exe = [sys.executable, "-m", "agentvln.cli"]
+    children = [Child("router", [*exe, "router", "--listen", f"tcp/127.0.0.1:{router_port}"], logs / "router.log")]
+    children += [Child(name, [*exe, "serve", name], logs / f"{name}.log") for name in SERVICES]
+
+    stopping = False
+
+    def on_signal(signum: int, _frame: object) -> None:
+        nonlocal stopping
+        stopping = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    base = f"http://{'127.0.0.1' if host in ('0.0.0.0', '::') else host}:{port}"
+    code = 0
+    try:
+        for child in children:
+            child.start(env)
+            if child.name == "router":
+                time.sleep(0.5)
+        err_console.print(f"starting {', '.join(c.name for c in children)} (logs in {logs}) ...")
+        code = _wait_ready(children, base, ready_timeout, lambda: stopping)
+        if code == 0:
+            out_console.print(f"[bold green]AgentVLN is up[/]: dashboard {base}/#token={token}", soft_wrap=True)
+            out_console.print(f"  token (mutating requests): {token}", soft_wrap=True)
+            out_console.print("  try: agentvln navigate \"walk to the sofa and stop\"   (Ctrl-C stops everything)",
+                              soft_wrap=True)
+            while not stopping:
+                dead = [c for c in children if not c.alive()]
+                if dead:
+                    err_console.print(f"[bold red]{dead[0].name} exited[/] ({dead[0].proc.returncode}); its log:\n"
+                                      f"{dead[0].tail()}", highlight=False, markup=False)
+                    code = 1
+                    break
+                time.sleep(0.5)
+    finally:
+        err_console.print("stopping ...")
+        for child in reversed(children):
+            child.stop(timeout=10)
+        err_console.print("stopped")
+    raise typer.Exit(code)
+
+
+def _wait_ready(children: list[Child], base: str, timeout: float, stopping: object) -> int:
+    """0 when /readyz says every service is live; 1 when a child died or time ran out."""
+    deadline = time.monotonic() + timeout
+    last = ""
+    with httpx.Client(timeout=2.0) as http:
+        while time.monotonic() < deadline:
+            if stopping():  # type: ignore[operator]
+                return 130
+            for child in children:
+                if not child.alive():
+                    err_console.print(f"[bold red]{child.name} exited during start[/]; its log:", highlight=False)
+                    err_console.print(child.tail(), highlight=False, markup=False)
+                    return 1
+            try:
+                reply = http.get(f"{base}/readyz")
+                if reply.status_code == 200:
+                    return 0
+                missing = [k for k, v in reply.json().get("services", {}).items() if not v]
+                last = f"waiting for {', '.join(missing) or 'the router'}"
+            except (httpx.HTTPError, ValueError):
+                last = "waiting for the gateway"
+            time.sleep(0.5)
+    err_console.print(f"[bold red]not ready after {timeout:.0f} s[/]: {last}", highlight=False)
+    return 1

@@ -1,0 +1,296 @@
+"""Where Zenoh meets the HTTP side: task events into SQLite, catching up, e-stop, body state.
+
+Events arrive on ``<ns>/*/task/*/event`` from every robot's brain. Pub/sub drops what nobody
+heard, so the hub also asks the brain (`brain/events`) for whatever it missed: gaps in a task's
+sequence numbers, tasks left unfinished across a gateway restart, tasks submitted elsewhere.
+A brain that vanishes (its liveliness token goes) fails its unfinished tasks after a grace period.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections.abc import AsyncIterator
+from typing import Any
+
+import zenoh
+from pydantic import ValidationError
+
+from agentvln.services.gateway.metrics import Metrics
+from agentvln.services.gateway.settings import GatewaySettings
+from agentvln.services.gateway.store import TaskStore
+from agentvln.shared.keys import Keys
+from agentvln.shared.messages import BodyState, Task, TaskEvent, TaskState, estop_payload
+from agentvln.shared.skills import SkillCallError, SkillClient, SkillReplyError
+
+log = logging.getLogger(__name__)
+GAP_WAIT_S = 3.0  # how long a follower waits for a missing event before moving past it
+
+
+class EventHub:
+    def __init__(self, settings: GatewaySettings, session: zenoh.Session, store: TaskStore, metrics: Metrics) -> None:
+        self.settings = settings
+        self.session = session
+        self.store = store
+        self.metrics = metrics
+        self.ns = settings.namespace
+        self.body_states: dict[str, BodyState] = {}
+        self.brains: dict[str, bool] = {}  # robot -> brain alive
+        self._brain_lost: dict[str, float] = {}
+        self._signals: dict[str, asyncio.Event] = {}
+        self._clients: dict[str, SkillClient] = {}
+        self._backfilling: set[str] = set()
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self._declared: list[Any] = []
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self._started = time.time()
+
+    # -- lifecycle -----------------------------------------------------------------------------
+
+    async def start(self) -> None:
+        self.loop = asyncio.get_running_loop()
+        cb = zenoh.handlers.Callback
+        self._declared = [
+            self.session.declare_subscriber(f"{self.ns}/*/task/*/event", cb(self._on_event_sample, indirect=False)),
+            self.session.declare_subscriber(f"{self.ns}/*/body/state", cb(self._on_body_sample, indirect=False)),
+            self.session.liveliness().declare_subscriber(f"{self.ns}/*/alive/brain/submit",
+                                                         cb(self._on_brain_sample, indirect=False), history=True),
+        ]
+        for row in self.store.estops():  # the latch survives a gateway restart
+            if row.engaged:
+                self.publish_estop(row.robot, True)
+        self._spawn(self._sync_forever())
+        self._spawn(self._estop_heartbeat())
+
+    async def stop(self) -> None:
+        for task in list(self._tasks):
+            task.cancel()
+        for task in list(self._tasks):
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+        for declared in self._declared:
+            with contextlib.suppress(Exception):
+                declared.undeclare()
+
+    def _spawn(self, coro: Any) -> None:
+        task = asyncio.ensure_future(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    def client(self, robot: str) -> SkillClient:
+        if robot not in self._clients:
+            self._clients[robot] = SkillClient(self.session, Keys(self.ns, robot))
+        return self._clients[robot]
+
+    # -- zenoh callbacks (zenoh's threads) -------------------------------------------------------
+
+    def _on_event_sample(self, sample: zenoh.Sample) -> None:
+        robot = str(sample.key_expr).split("/")[1]
+        payload = sample.payload.to_bytes()
+        assert self.loop is not None
+        self.loop.call_soon_threadsafe(self._ingest_raw, robot, payload)
+
+    def _on_body_sample(self, sample: zenoh.Sample) -> None:
+        robot = str(sample.key_expr).split("/")[1]
+        try:
+            state = BodyState.model_validate_json(sample.payload.to_bytes())
+        except ValidationError:
+            return
+        self.body_states[robot] = state
+
+    def _on_brain_sample(self, sample: zenoh.Sample) -> None:
+        robot = str(sample.key_expr).split("/")[1]
+        alive = sample.kind == zenoh.SampleKind.PUT
+        assert self.loop is not None
+        self.loop.call_soon_threadsafe(self._brain_changed, robot, alive)
+
+    # -- events ----------------------------------------------------------------------------------
+
+    def _ingest_raw(self, robot: str, payload: bytes) -> None:
+        try:
+            event = TaskEvent.model_validate_json(payload)
+        except ValidationError as exc:
+            self.metrics.bad_events.inc()
+            log.warning("ignoring a malformed task event from %s: %s", robot, exc.errors()[:1])
+            return
+        self.ingest(event, robot, live=True)
+
+    def ingest(self, event: TaskEvent, robot: str, live: bool = False) -> bool:
+        row = self.store.get(event.task_id)
+        if not self.settings.keep_frames:
+            event.data.pop("frame_jpeg", None)
+        if not self.store.add_event(event, robot):
+            return False
+        self.metrics.observe_event(event, robot, live)
+        if row is None or not row.task.instruction:
+            self._spawn(self._fetch_record(robot, event.task_id))
+        if row is not None and event.seq > row.last_seq + 1:
+            self._spawn(self.backfill(robot, event.task_id))
+        self.notify(event.task_id)
+        return True
+
+    def notify(self, task_id: str) -> None:
+        signal = self._signals.pop(task_id, None)
+        if signal is not None:
+            signal.set()
+
+    def signal(self, task_id: str) -> asyncio.Event:
+        """An event set at the next change of this task (take it before reading the store)."""
+        return self._signals.setdefault(task_id, asyncio.Event())
+
+    async def _fetch_record(self, robot: str, task_id: str) -> None:
+        with contextlib.suppress(SkillCallError):
+            task = await self.client(robot).call("brain/get", {"task_id": task_id}, output=Task,
+                                                 timeout=self.settings.skill_timeout_s)
+            self.store.upsert_task(task, robot)
+            self.notify(task_id)
+
+    async def backfill(self, robot: str, task_id: str) -> None:
+        """Fetch the events of a task the store lacks from the brain's log."""
+        if task_id in self._backfilling:
+            return
+        self._backfilling.add(task_id)
+        try:
+            while True:
+                seqs = self.store.event_seqs(task_id)
+                after = _contiguous_end(seqs)
+                try:
+                    reply = await self.client(robot).call("brain/events", {"task_id": task_id, "after": after},
+                                                          timeout=self.settings.skill_timeout_s)
+                except SkillReplyError as exc:
+                    if exc.code == "unknown_task":
+                        self._orphan(robot, task_id, "error: the brain no longer knows this task (it restarted)")
+                    return
+                for raw in reply["events"]:
+                    self.ingest(TaskEvent.model_validate(raw), robot)
+                self.store.upsert_task(Task.model_validate(reply["task"]), robot)
+                self.notify(task_id)
+                if not reply.get("more"):
+                    return
+        except SkillCallError as exc:
+            log.info("cannot catch up task %s yet: %s", task_id, exc)
+        finally:
+            self._backfilling.discard(task_id)
+
+    def _orphan(self, robot: str, task_id: str, reason: str) -> None:
+        """End a task whose brain is gone, with an event of the gateway's own (data.source = gateway)."""
+        row = self.store.get(task_id)
+        if row is None or row.task.state.terminal:
+            return
+        event = TaskEvent(task_id=task_id, seq=row.last_seq + 1, kind="state", state=TaskState.FAILED,
+                          message=reason, data={"source": "gateway"})
+        self.ingest(event, robot)
+        log.warning("task %s failed: %s", task_id, reason)
+
+    # -- reconciliation ------------------------------------------------------------------------
+
+    async def sync_once(self) -> None:
+        for robot, alive in list(self.brains.items()):
+            if alive:
+                await self._discover(robot)
+        now = time.time()
+        for row in self.store.unfinished():
+            if self.brains.get(row.robot):
+                await self.backfill(row.robot, row.task.task_id)
+            elif now - self._brain_lost.get(row.robot, self._started) > self.settings.brain_grace_s:
+                self._orphan(row.robot, row.task.task_id, f"error: the brain of {row.robot} went away")
+
+    async def _discover(self, robot: str) -> None:
+        """Tasks the brain has that the store does not (submitted while the gateway was away)."""
+        try:
+            reply = await self.client(robot).call("brain/list", {"limit": 100}, timeout=self.settings.skill_timeout_s)
+        except SkillCallError:
+            return
+        for raw in reply.get("tasks", []):
+            task = Task.model_validate(raw)
+            row = self.store.get(task.task_id)
+            if row is None or (not row.task.state.terminal and task.state.terminal) or not row.task.instruction:
+                self.store.upsert_task(task, robot)
+                await self.backfill(robot, task.task_id)
+
+    async def _sync_forever(self) -> None:
+        while True:
+            try:
+                await self.sync_once()
+            except Exception:  # reconciliation must never stop
+                log.exception("task reconciliation failed")
+            await asyncio.sleep(self.settings.sync_interval_s)
+
+    def _brain_changed(self, robot: str, alive: bool) -> None:
+        self.brains[robot] = alive
+        if alive:
+            self._brain_lost.pop(robot, None)
+            self._spawn(self._discover(robot))
+        else:
+            self._brain_lost[robot] = time.time()
+
+    # -- e-stop ----------------------------------------------------------------------------------
+
+    def publish_estop(self, robot: str, engaged: bool) -> None:
+        self.session.put(Keys(self.ns, robot).estop, estop_payload(engaged), encoding="application/json")
+
+    async def _estop_heartbeat(self) -> None:
+        """Zenoh does not latch: re-send an engaged e-stop so a body that (re)starts late gets it too."""
+        while True:
+            await asyncio.sleep(self.settings.estop_repeat_s)
+            for row in self.store.estops():
+                if row.engaged:
+                    self.publish_estop(row.robot, True)
+
+    # -- following -------------------------------------------------------------------------------
+
+    async def follow(self, task_id: str, after: int, *, live: bool = True,
+                     idle_s: float = 15.0) -> AsyncIterator[TaskEvent | None]:
+        """A task's events in order after ``after``, then live ones until it ends.
+
+        Yields None after ``idle_s`` without events (the caller sends a keep-alive). A missing
+        event is waited for ``GAP_WAIT_S`` (the backfill usually brings it) before moving on.
+        """
+        gap_since: float | None = None
+        while True:
+            signal = self.signal(task_id)
+            events = self.store.events_after(task_id, after)
+            wait_s = idle_s
+            if events and events[0].seq != after + 1:
+                gap_since = gap_since or time.monotonic()
+                waited = time.monotonic() - gap_since
+                ready, wait_s = (events, idle_s) if waited >= GAP_WAIT_S else ([], GAP_WAIT_S - waited)
+            else:
+                ready = _contiguous_prefix(events, after)
+            if ready:
+                gap_since = None
+                for event in ready:
+                    yield event
+                    after = event.seq
+                    if event.kind == "state" and event.state is not None and event.state.terminal:
+                        return
+                continue
+            row = self.store.get(task_id)
+            if row is None or (not events and (not live or (row.task.state.terminal and row.last_seq <= after))):
+                return
+            try:
+                await asyncio.wait_for(signal.wait(), timeout=wait_s)
+            except asyncio.TimeoutError:
+                if not events:
+                    yield None
+
+
+def _contiguous_prefix(events: list[TaskEvent], after: int) -> list[TaskEvent]:
+    out = []
+    for event in events:
+        if event.seq != after + 1 + len(out):
+            break
+        out.append(event)
+    return out
+
+
+def _contiguous_end(seqs: list[int]) -> int:
+    """The last seq of the unbroken run 0, 1, 2, ... (-1 when 0 is missing)."""
+    end = -1
+    for seq in seqs:
+        if seq != end + 1:
+            break
+        end = seq
+    return end

@@ -1,0 +1,1 @@
+"""One module per concern of the HTTP API; app.py includes each router."""

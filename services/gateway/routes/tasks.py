@@ -1,0 +1,162 @@
+"""Tasks: submit, list, read, cancel, and their events as SSE and WebSocket."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+from typing import Annotated
+
+from fastapi import APIRouter, Header, HTTPException, Path, Query, Response, WebSocket, WebSocketDisconnect, status
+from sse_starlette import EventSourceResponse
+
+from agentvln.services.gateway.deps import GatewayState, Mutating, Reading, StateDep, websocket_allowed
+from agentvln.services.gateway.models import ErrorBody, TaskCreate, TaskLinks, TaskPublic, TasksPublic
+from agentvln.services.gateway.store import TaskRow
+from agentvln.shared.messages import Task, TaskEvent, TaskState
+
+router = APIRouter(prefix="/v1/tasks", tags=["tasks"])
+TaskId = Annotated[str, Path(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_\-.]+$")]
+ERRORS = {401: {"model": ErrorBody}, 404: {"model": ErrorBody}, 503: {"model": ErrorBody}}
+
+
+def public(row: TaskRow) -> TaskPublic:
+    base = f"/v1/tasks/{row.task.task_id}"
+    return TaskPublic(**row.task.model_dump(), robot=row.robot, last_seq=row.last_seq,
+                      links=TaskLinks(self=base, events=f"{base}/events", websocket=f"{base}/ws"))
+
+
+def _row(state: GatewayState, task_id: str) -> TaskRow:
+    row = state.store.get(task_id)
+    if row is None:
+        raise HTTPException(404, f"no task {task_id!r}")
+    return row
+
+
+@router.post("", status_code=status.HTTP_202_ACCEPTED, dependencies=Mutating, response_model=TaskPublic,
+             responses={**ERRORS, 422: {"model": ErrorBody}, 429: {"model": ErrorBody}})
+async def create_task(body: TaskCreate, state: StateDep, response: Response) -> TaskPublic:
+    """Queue a navigation instruction for a robot's brain; follow it at links.events."""
+    s = state.settings
+    if len(body.instruction) > s.max_instruction_chars:
+        raise HTTPException(422, f"instruction is longer than {s.max_instruction_chars} characters")
+    robot = body.robot or s.robot
+    if not state.hub.brains.get(robot):
+        raise HTTPException(404 if robot not in state.hub.brains else 503, f"no brain serves robot {robot!r}")
+    request = {"instruction": body.instruction, "episode_id": body.episode_id,
+               "options": body.options.model_dump(exclude_none=True)}
+    task = await state.hub.client(robot).call("brain/submit", request, output=Task, timeout=s.skill_timeout_s)
+    state.store.upsert_task(task, robot)
+    state.metrics.submitted.labels(robot).inc()
+    row = state.store.get(task.task_id)
+    assert row is not None
+    response.headers["Location"] = f"/v1/tasks/{task.task_id}"
+    return public(row)
+
+
+@router.get("", dependencies=Reading, response_model=TasksPublic)
+async def read_tasks(state: StateDep, limit: Annotated[int, Query(ge=1, le=500)] = 50,
+                     offset: Annotated[int, Query(ge=0, le=10_000_000)] = 0,
+                     task_state: Annotated[TaskState | None, Query(alias="state")] = None,
+                     robot: Annotated[str | None, Query(max_length=64)] = None) -> TasksPublic:
+    """Task records, newest first."""
+    rows, count = state.store.list(limit=limit, offset=offset, state=task_state, robot=robot)
+    return TasksPublic(data=[public(r) for r in rows], count=count, limit=limit, offset=offset)
+
+
+@router.get("/{task_id}", dependencies=Reading, response_model=TaskPublic, responses=ERRORS)
+async def read_task(task_id: TaskId, state: StateDep) -> TaskPublic:
+    """One task record: state, reason, steps, decisions, times."""
+    return public(_row(state, task_id))
+
+
+@router.delete("/{task_id}", status_code=status.HTTP_202_ACCEPTED, dependencies=Mutating, response_model=TaskPublic,
+               responses={**ERRORS, 409: {"model": ErrorBody}})
+async def cancel_task(task_id: TaskId, state: StateDep) -> TaskPublic:
+    """Cancel a queued or running task; a running one stops the body."""
+    row = _row(state, task_id)
+    if row.task.state.terminal:
+        raise HTTPException(409, f"task {task_id} already ended ({row.task.state.value})")
+    task = await state.hub.client(row.robot).call("brain/cancel", {"task_id": task_id}, output=Task,
+                                                  timeout=state.settings.skill_timeout_s)
+    state.store.upsert_task(task, row.robot)
+    updated = state.store.get(task_id)
+    assert updated is not None
+    return public(updated)
+
+
+def _start_after(after: int | None, last_event_id: str | None) -> int:
+    if last_event_id is not None:
+        try:
+            return max(-1, int(last_event_id.strip()))
+        except ValueError:
+            raise HTTPException(422, "Last-Event-ID must be an event sequence number") from None
+    return -1 if after is None else after
+
+
+def _sse(event: TaskEvent) -> dict[str, str]:
+    return {"id": str(event.seq), "event": event.kind, "data": event.model_dump_json()}
+
+
+@router.get("/{task_id}/events", dependencies=Reading, responses={
+    **ERRORS, 200: {"content": {"text/event-stream": {}}, "description": "the task's events"}})
+async def stream_events(task_id: TaskId, state: StateDep,
+                        after: Annotated[int | None, Query(ge=-1, le=10_000_000)] = None,
+                        follow: Annotated[bool, Query(description="keep streaming until the task ends")] = True,
+                        last_event_id: Annotated[str | None, Header(max_length=32)] = None) -> EventSourceResponse:
+    """The task's events as Server-Sent Events (id = seq); the stream ends with the task."""
+    _row(state, task_id)
+    start = _start_after(after, last_event_id)
+
+    async def events():  # noqa: ANN202
+        async for event in state.hub.follow(task_id, start, live=follow):
+            if event is not None:
+                yield _sse(event)
+
+    return EventSourceResponse(events(), ping=10, headers={"Cache-Control": "no-store"})
+
+
+@router.get("/{task_id}/frames/{seq}.jpg", dependencies=Reading, responses={
+    **ERRORS, 200: {"content": {"image/jpeg": {}}, "description": "the frame of a decision"}})
+async def read_frame(task_id: TaskId, seq: Annotated[int, Path(ge=0, le=10_000_000)], state: StateDep) -> Response:
+    """The camera frame a decision was made on (as the brain sent it, downscaled)."""
+    jpeg = state.store.frame(task_id, seq)
+    if jpeg is None:
+        raise HTTPException(404, f"no frame for event {seq} of task {task_id!r}")
+    return Response(jpeg, media_type="image/jpeg", headers={"Cache-Control": "max-age=86400, immutable"})
+
+
+@router.websocket("/{task_id}/ws")
+async def task_websocket(websocket: WebSocket, task_id: str, after: int = -1) -> None:
+    """The same events as /events, one JSON text message each; closes with the task."""
+    state: GatewayState = websocket.app.state.gateway
+    if not websocket_allowed(websocket, state):
+        await websocket.close(code=1008, reason="missing or wrong bearer token")
+        return
+    if state.store.get(task_id) is None:
+        await websocket.close(code=4404, reason=f"no task {task_id!r}")
+        return
+    await websocket.accept()
+    sender = asyncio.ensure_future(_send_events(websocket, state, task_id, after))
+    receiver = asyncio.ensure_future(_drain(websocket))
+    done, pending = await asyncio.wait({sender, receiver}, return_when=asyncio.FIRST_COMPLETED)
+    for task in pending:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await task
+    if sender in done and sender.exception() is None:
+        with contextlib.suppress(Exception):
+            await websocket.close(code=1000, reason="task ended")
+
+
+async def _send_events(websocket: WebSocket, state: GatewayState, task_id: str, after: int) -> None:
+    async for event in state.hub.follow(task_id, after):
+        message = {"type": "ping"} if event is None else json.loads(event.model_dump_json())
+        await websocket.send_text(json.dumps(message))
+
+
+async def _drain(websocket: WebSocket) -> None:
+    """Read (and ignore) what the client sends, to notice it leaving."""
+    with contextlib.suppress(WebSocketDisconnect):
+        while True:
+            await websocket.receive_text()

@@ -1,0 +1,242 @@
+"""Task records, their events and decision frames, and the e-stop latch, in one SQLite file.
+
+Every call runs on the gateway's event loop: statements are small, WAL mode keeps commits cheap
+(no fsync per event), and one connection means no locking between writers.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import json
+import sqlite3
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from agentvln.shared.messages import Task, TaskEvent, TaskOptions, TaskState
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS tasks (
+    task_id TEXT PRIMARY KEY,
+    robot TEXT NOT NULL,
+    instruction TEXT NOT NULL DEFAULT '',
+    state TEXT NOT NULL,
+    reason TEXT,
+    created REAL NOT NULL,
+    started REAL,
+    finished REAL,
+    steps INTEGER NOT NULL DEFAULT 0,
+    decisions INTEGER NOT NULL DEFAULT 0,
+    options TEXT NOT NULL DEFAULT '{}',
+    episode_id TEXT,
+    last_seq INTEGER NOT NULL DEFAULT -1,
+    updated REAL NOT NULL
+);
+CREATE INDEX IF NOT EXISTS tasks_by_created ON tasks (created);
+CREATE INDEX IF NOT EXISTS tasks_by_state ON tasks (state);
+CREATE TABLE IF NOT EXISTS events (
+    task_id TEXT NOT NULL,
+    seq INTEGER NOT NULL,
+    stamp REAL NOT NULL,
+    received REAL NOT NULL,
+    kind TEXT NOT NULL,
+    state TEXT,
+    message TEXT NOT NULL,
+    data TEXT NOT NULL,
+    PRIMARY KEY (task_id, seq)
+) WITHOUT ROWID;
+CREATE TABLE IF NOT EXISTS frames (
+    task_id TEXT NOT NULL,
+    seq INTEGER NOT NULL,
+    jpeg BLOB NOT NULL,
+    PRIMARY KEY (task_id, seq)
+) WITHOUT ROWID;
+CREATE TABLE IF NOT EXISTS estop (
+    robot TEXT PRIMARY KEY,
+    engaged INTEGER NOT NULL,
+    changed REAL NOT NULL,
+    reason TEXT NOT NULL DEFAULT ''
+);
+"""
+
+_RANK = {TaskState.QUEUED: 0, TaskState.RUNNING: 1}  # terminal states rank 2
+
+
+def _rank(state: TaskState) -> int:
+    return _RANK.get(state, 2)
+
+
+@dataclass
+class TaskRow:
+    task: Task
+    robot: str
+    last_seq: int
+    updated: float
+
+
+@dataclass
+class EstopRow:
+    robot: str
+    engaged: bool
+    changed: float
+    reason: str
+
+
+class TaskStore:
+    def __init__(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self.db = sqlite3.connect(path, check_same_thread=False, isolation_level=None)
+        self.db.row_factory = sqlite3.Row
+        self.db.execute("PRAGMA journal_mode=WAL")
+        self.db.execute("PRAGMA synchronous=NORMAL")
+        self.db.executescript(SCHEMA)
+
+    def close(self) -> None:
+        self.db.close()
+
+    # -- tasks ---------------------------------------------------------------------------------
+
+    def upsert_task(self, task: Task, robot: str) -> None:
+        """Record a snapshot from the brain without moving a task back (events may be newer)."""
+        row = self.get(task.task_id)
+        now = time.time()
+        if row is None:
+            self.db.execute(
+                "INSERT INTO tasks (task_id, robot, instruction, state, reason, created, started, finished, steps,"
+                " decisions, options, episode_id, updated) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                (task.task_id, robot, task.instruction, task.state.value, task.reason, task.created, task.started,
+                 task.finished, task.steps, task.decisions, task.options.model_dump_json(exclude_none=True),
+                 task.episode_id, now))
+            return
+        old = row.task
+        newer = (_rank(task.state), task.decisions) >= (_rank(old.state), old.decisions) and not old.state.terminal
+        merged = task if newer else old.model_copy(update={"instruction": task.instruction or old.instruction})
+        self.db.execute(
+            "UPDATE tasks SET instruction=?, state=?, reason=?, created=?, started=?, finished=?, steps=?, decisions=?,"
+            " options=?, episode_id=?, updated=? WHERE task_id=?",
+            (task.instruction or old.instruction, merged.state.value, merged.reason, task.created,
+             merged.started or old.started, merged.finished, max(merged.steps, old.steps),
+             max(merged.decisions, old.decisions), task.options.model_dump_json(exclude_none=True),
+             task.episode_id, now, task.task_id))
+
+    def placeholder(self, task_id: str, robot: str, stamp: float) -> None:
+        """A task first seen through an event (submitted elsewhere); the brain fills in the rest."""
+        self.db.execute("INSERT OR IGNORE INTO tasks (task_id, robot, state, created, updated) VALUES (?,?,?,?,?)",
+                        (task_id, robot, TaskState.QUEUED.value, stamp, time.time()))
+
+    def get(self, task_id: str) -> TaskRow | None:
+        found = self.db.execute("SELECT * FROM tasks WHERE task_id=?", (task_id,)).fetchone()
+        return None if found is None else _task_row(found)
+
+    def list(self, *, limit: int, offset: int, state: TaskState | None = None,
+             robot: str | None = None) -> tuple[list[TaskRow], int]:
+        where, args = _filters(state, robot)
+        total = self.db.execute(f"SELECT COUNT(*) FROM tasks{where}", args).fetchone()[0]
+        rows = self.db.execute(f"SELECT * FROM tasks{where} ORDER BY created DESC, task_id LIMIT ? OFFSET ?",
+                               (*args, limit, offset)).fetchall()
+        return [_task_row(r) for r in rows], int(total)
+
+    def unfinished(self) -> list[TaskRow]:
+        rows = self.db.execute("SELECT * FROM tasks WHERE state IN ('queued', 'running')").fetchall()
+        return [_task_row(r) for r in rows]
+
+    def counts(self) -> dict[str, int]:
+        return {r[0]: r[1] for r in self.db.execute("SELECT state, COUNT(*) FROM tasks GROUP BY state")}
+
+    # -- events --------------------------------------------------------------------------------
+
+    def add_event(self, event: TaskEvent, robot: str) -> bool:
+        """Store an event once (a replayed duplicate is ignored) and fold it into the task record."""
+        data = dict(event.data)
+        jpeg = data.pop("frame_jpeg", None)
+        if jpeg:
+            data["frame_url"] = f"/v1/tasks/{event.task_id}/frames/{event.seq}.jpg"
+        self.placeholder(event.task_id, robot, event.stamp)
+        cur = self.db.execute(
+            "INSERT OR IGNORE INTO events (task_id, seq, stamp, received, kind, state, message, data)"
+            " VALUES (?,?,?,?,?,?,?,?)",
+            (event.task_id, event.seq, event.stamp, time.time(), event.kind,
+             event.state.value if event.state else None, event.message, json.dumps(data)))
+        if cur.rowcount == 0:
+            return False
+        if isinstance(jpeg, str):
+            jpeg = _b64(jpeg)
+        if jpeg:
+            self.db.execute("INSERT OR IGNORE INTO frames VALUES (?,?,?)", (event.task_id, event.seq, jpeg))
+        self._fold(event)
+        return True
+
+    def _fold(self, event: TaskEvent) -> None:
+        sets, args = ["last_seq = MAX(last_seq, ?)", "updated = ?"], [event.seq, time.time()]
+        data = event.data
+        if event.state is not None:
+            row = self.get(event.task_id)
+            if row is not None and not row.task.state.terminal and row.last_seq < event.seq:
+                sets.append("state = ?")
+                args.append(event.state.value)
+                if event.state.terminal:
+                    sets += ["reason = ?", "finished = ?"]
+                    args += [event.message, event.stamp]
+            if event.kind == "state" and event.message == "started":
+                sets.append("started = COALESCE(started, ?)")
+                args.append(event.stamp)
+        for field in ("steps", "decisions"):
+            value = data.get(field, data.get("decision") if field == "decisions" else None)
+            if isinstance(value, int):
+                sets.append(f"{field} = MAX({field}, ?)")
+                args.append(value)
+        self.db.execute(f"UPDATE tasks SET {', '.join(sets)} WHERE task_id = ?", (*args, event.task_id))
+
+    def events_after(self, task_id: str, after: int, limit: int = 500) -> list[TaskEvent]:
+        rows = self.db.execute("SELECT * FROM events WHERE task_id=? AND seq>? ORDER BY seq LIMIT ?",
+                               (task_id, after, limit)).fetchall()
+        return [TaskEvent(task_id=r["task_id"], seq=r["seq"], stamp=r["stamp"], kind=r["kind"],
+                          state=TaskState(r["state"]) if r["state"] else None, message=r["message"],
+                          data=json.loads(r["data"])) for r in rows]
+
+    def event_seqs(self, task_id: str) -> list[int]:
+        return [r[0] for r in self.db.execute("SELECT seq FROM events WHERE task_id=? ORDER BY seq", (task_id,))]
+
+    def frame(self, task_id: str, seq: int) -> bytes | None:
+        found = self.db.execute("SELECT jpeg FROM frames WHERE task_id=? AND seq=?", (task_id, seq)).fetchone()
+        return None if found is None else bytes(found[0])
+
+    # -- e-stop --------------------------------------------------------------------------------
+
+    def set_estop(self, robot: str, engaged: bool, reason: str) -> EstopRow:
+        row = EstopRow(robot, engaged, time.time(), reason)
+        self.db.execute("INSERT OR REPLACE INTO estop VALUES (?,?,?,?)", (robot, int(engaged), row.changed, reason))
+        return row
+
+    def estops(self) -> list[EstopRow]:
+        return [EstopRow(r["robot"], bool(r["engaged"]), r["changed"], r["reason"])
+                for r in self.db.execute("SELECT * FROM estop ORDER BY robot")]
+
+
+def _b64(text: str) -> bytes | None:
+    try:
+        return base64.b64decode(text, validate=True)
+    except (ValueError, binascii.Error):
+        return None
+
+
+def _filters(state: TaskState | None, robot: str | None) -> tuple[str, tuple[Any, ...]]:
+    clauses, args = [], []
+    if state is not None:
+        clauses.append("state = ?")
+        args.append(state.value)
+    if robot is not None:
+        clauses.append("robot = ?")
+        args.append(robot)
+    return (" WHERE " + " AND ".join(clauses) if clauses else ""), tuple(args)
+
+
+def _task_row(r: sqlite3.Row) -> TaskRow:
+    task = Task(task_id=r["task_id"], instruction=r["instruction"], state=TaskState(r["state"]), reason=r["reason"],
+                created=r["created"], started=r["started"], finished=r["finished"], steps=r["steps"],
+                decisions=r["decisions"], options=TaskOptions.model_validate_json(r["options"]),
+                episode_id=r["episode_id"])
+    return TaskRow(task=task, robot=r["robot"], last_seq=r["last_seq"], updated=r["updated"])
