@@ -1,31 +1,38 @@
-# docker compose up: the AgentVLN system. Each service is one process of the same image,
-# running the same `agentvln ...` command the embedded default and the tests run locally.
+# docker compose up: the AgentVLN system. zenohd (the eclipse/zenoh image) is the router; every
+# AgentVLN service is one process of the same image, running the same `agentvln ...` command that
+# `agentvln up` and the tests run as local processes.
 #
-# Zenoh shared memory needs one /dev/shm for all processes: every service joins the router's
-# IPC namespace. Probe skills from the host with
+#   export AGENTVLN_GATEWAY_TOKEN=$(python3 -c 'import secrets; print(secrets.token_urlsafe(24))')
+#   docker compose up -d            # profile "sim" (the simulator body) comes from .env
+#   open http://127.0.0.1:8080/     # dashboard; POST /v1/tasks with the token
 #   agentvln skills list --connect tcp/127.0.0.1:7447
 #
-# The gateway joins this file as their issues land (see
-# services/<name>/README.md). `--profile demo` adds the framework's demo skill service.
+# Wiring is explicit: every process connects to tcp/router:7447 (no multicast scouting, which
+# Docker bridge networks drop). Zenoh shared memory needs one /dev/shm, so every service joins
+# the router's IPC namespace. The body is a profile: `sim` today; a real robot's service joins
+# under its own profile and AGENTVLN_BODY names it (services/robot/, issue #10).
 
 x-agentvln: &agentvln
   image: agentvln:latest
   build: .
   restart: unless-stopped
   ipc: "service:router"
-  environment:
+  environment: &env
     AGENTVLN_ZENOH_CONNECT: tcp/router:7447
     AGENTVLN_ROBOT: ${AGENTVLN_ROBOT:-robot0}
     AGENTVLN_LOG_LEVEL: ${AGENTVLN_LOG_LEVEL:-INFO}
+    AGENTVLN_BRAIN_BODY: ${AGENTVLN_BODY:-sim}
+    AGENTVLN_PLANNER_BODY: ${AGENTVLN_BODY:-sim}
+    AGENTVLN_PERCEPTION_BODY: ${AGENTVLN_BODY:-sim}
+    AGENTVLN_GATEWAY_BODY: ${AGENTVLN_BODY:-sim}
   depends_on:
     - router
 
 services:
   router:
-    image: agentvln:latest
-    build: .
+    image: eclipse/zenoh:1.10.2
     restart: unless-stopped
-    command: ["router", "--listen", "tcp/0.0.0.0:7447"]
+    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
     ports:
       - "127.0.0.1:7447:7447"
     ipc: shareable
@@ -33,27 +40,88 @@ services:
 
   sim:
     <<: *agentvln
+    profiles: ["sim"]
     command: ["serve", "sim"]
     environment:
-      AGENTVLN_ZENOH_CONNECT: tcp/router:7447
-      AGENTVLN_ROBOT: ${AGENTVLN_ROBOT:-robot0}
-      AGENTVLN_LOG_LEVEL: ${AGENTVLN_LOG_LEVEL:-INFO}
+      <<: *env
       AGENTVLN_SIM_SCENE: ${AGENTVLN_SIM_SCENE:-apt1-000000}
+      AGENTVLN_SIM_EPISODES_FILE: ${AGENTVLN_SIM_EPISODES_FILE:-}
       MUJOCO_GL: ${MUJOCO_GL:-egl}
+    volumes:
+      - ./episodes:/opt/agentvln/episodes:ro
+    healthcheck:
+      test: ["CMD", "agentvln", "skills", "describe", "sim/observe"]
+      interval: 10s
+      timeout: 5s
+      retries: 6
+      start_period: 30s
 
   perception:
     <<: *agentvln
     command: ["serve", "perception"]
+    healthcheck:
+      test: ["CMD", "agentvln", "skills", "describe", "perception/perceive"]
+      interval: 10s
+      timeout: 5s
+      retries: 6
+      start_period: 20s
 
   planner:
     <<: *agentvln
     command: ["serve", "planner"]
+    healthcheck:
+      test: ["CMD", "agentvln", "skills", "describe", "planner/navigate"]
+      interval: 10s
+      timeout: 5s
+      retries: 6
+      start_period: 20s
 
   brain:
     <<: *agentvln
     command: ["serve", "brain"]
+    environment:
+      <<: *env
+      AGENTVLN_BRAIN_BACKEND: ${AGENTVLN_BRAIN_BACKEND:-rules}
+      AGENTVLN_BRAIN_OPENAI_BASE_URL: ${AGENTVLN_BRAIN_OPENAI_BASE_URL:-http://host.docker.internal:8000/v1}
+      AGENTVLN_BRAIN_MODEL_PATH: ${AGENTVLN_BRAIN_MODEL_PATH:-}
+    volumes:
+      - ./models:/opt/agentvln/models:ro
+    healthcheck:
+      test: ["CMD", "agentvln", "skills", "describe", "brain/submit"]
+      interval: 10s
+      timeout: 5s
+      retries: 6
+      start_period: 20s
+
+  gateway:
+    <<: *agentvln
+    command: ["serve", "gateway"]
+    environment:
+      <<: *env
+      AGENTVLN_GATEWAY_HOST: 0.0.0.0
+      AGENTVLN_GATEWAY_PORT: "8080"
+      AGENTVLN_GATEWAY_DATA_DIR: /data
+      AGENTVLN_GATEWAY_TOKEN: ${AGENTVLN_GATEWAY_TOKEN:?set AGENTVLN_GATEWAY_TOKEN (a long random string; see README)}
+    ports:
+      - "${AGENTVLN_GATEWAY_PUBLISH:-127.0.0.1:8080}:8080"
+    volumes:
+      - agentvln-data:/data
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8080/healthz', timeout=3)"]
+      interval: 10s
+      timeout: 5s
+      retries: 6
+      start_period: 10s
+    depends_on:
+      router:
+        condition: service_started
+      brain:
+        condition: service_healthy
 
   demo:
     <<: *agentvln
     profiles: ["demo"]
     command: ["serve", "examples/demo_service.py:SERVICE"]
+
+volumes:
+  agentvln-data:  # the gateway's SQLite task records and decision frames

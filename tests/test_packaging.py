@@ -43,8 +43,13 @@ def test_dockerfile_copies_every_package_folder() -> None:
 def test_compose_commands_are_runnable_here() -> None:
     """Each container runs `agentvln <command>`; the same command must resolve in this checkout."""
     compose = yaml.safe_load(COMPOSE.read_text())
+    assert compose["services"]["router"]["image"].startswith("eclipse/zenoh:1.10.")
     for name, service in compose["services"].items():
+        if name == "router":
+            continue
         command = service["command"]
+        if command == ["serve", "gateway"]:
+            continue  # not a skill service; tests/gateway runs this very command
         if command[0] == "serve":
             target = command[1]
             if ":" in target and target.split(":")[0].endswith(".py"):
@@ -57,13 +62,39 @@ def test_compose_commands_are_runnable_here() -> None:
             assert compose["services"][target]["command"] == ["serve", target]
 
 
+def test_compose_runs_what_agentvln_up_runs() -> None:
+    """`agentvln up` (and so the end-to-end tests) start the same services with the same commands."""
+    from agentvln.cli.up import SERVICES as UP_SERVICES
+
+    compose = yaml.safe_load(COMPOSE.read_text())
+    for name in UP_SERVICES:
+        service = compose["services"][name]
+        assert service["command"] == ["serve", name]
+        assert service.get("healthcheck", {}).get("test"), f"{name} has no healthcheck"
+        assert service["restart"] == "unless-stopped"
+        assert service["environment"]["AGENTVLN_ZENOH_CONNECT"] == "tcp/router:7447"  # explicit, no scouting
+    assert compose["services"]["sim"]["profiles"] == ["sim"]
+    assert "COMPOSE_PROFILES=sim" in (REPO / ".env").read_text()
+    assert "agentvln-data:/data" in compose["services"]["gateway"]["volumes"]
+
+
 def test_compose_file_validates() -> None:
     tool = shutil.which("docker-compose")
     if tool is None:
         if os.environ.get("CI"):
             pytest.fail("docker-compose is missing; .ci/run installs it")
         pytest.skip("docker-compose (Debian package) is not installed here")
+    env = {**os.environ, "AGENTVLN_GATEWAY_TOKEN": "a-token"}
     for profile in ([], ["--profile", "demo"]):
         done = subprocess.run([tool, "-f", str(COMPOSE), *profile, "config", "-q"], capture_output=True, text=True,
-                              timeout=60, cwd=REPO)
+                              timeout=60, cwd=REPO, env=env)
         assert done.returncode == 0, done.stderr
+    rendered = subprocess.run([tool, "-f", str(COMPOSE), "config"], capture_output=True, text=True, timeout=60,
+                              cwd=REPO, env=env)
+    services = yaml.safe_load(rendered.stdout)["services"]
+    assert {"router", "sim", "perception", "planner", "brain", "gateway"} <= services.keys()
+    assert services["demo"]["profiles"] == ["demo"]  # (compose 1.29's `config` lists every profile)
+    no_token = {k: v for k, v in env.items() if k != "AGENTVLN_GATEWAY_TOKEN"}
+    refused = subprocess.run([tool, "-f", str(COMPOSE), "config", "-q"], capture_output=True, text=True, timeout=60,
+                             cwd=REPO, env=no_token)
+    assert refused.returncode != 0 and "AGENTVLN_GATEWAY_TOKEN" in refused.stderr
