@@ -45,7 +45,6 @@ services:
     environment:
       <<: *env
       AGENTVLN_SIM_SCENE: ${AGENTVLN_SIM_SCENE:-apt1-000000}
-      AGENTVLN_SIM_EPISODES_FILE: ${AGENTVLN_SIM_EPISODES_FILE:-}
       MUJOCO_GL: ${MUJOCO_GL:-egl}
     volumes:
       - ./episodes:/opt/agentvln/episodes:ro
@@ -83,7 +82,6 @@ services:
       <<: *env
       AGENTVLN_BRAIN_BACKEND: ${AGENTVLN_BRAIN_BACKEND:-rules}
       AGENTVLN_BRAIN_OPENAI_BASE_URL: ${AGENTVLN_BRAIN_OPENAI_BASE_URL:-http://host.docker.internal:8000/v1}
-      AGENTVLN_BRAIN_MODEL_PATH: ${AGENTVLN_BRAIN_MODEL_PATH:-}
     volumes:
       - ./models:/opt/agentvln/models:ro
     healthcheck:

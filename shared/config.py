@@ -37,7 +37,7 @@ def _split_endpoints(value: Any) -> Any:
 class ZenohSettings(BaseSettings):
     """How a process joins the Zenoh network."""
 
-    model_config = SettingsConfigDict(env_prefix="AGENTVLN_", env_ignore_empty=True, extra="ignore", populate_by_name=True)
+    model_config = SettingsConfigDict(env_prefix="AGENTVLN_", extra="ignore", populate_by_name=True)
 
     zenoh_mode: Literal["client", "peer", "router"] = Field(default="client", validation_alias=_common("zenoh_mode"))
     zenoh_connect: Annotated[list[str], NoDecode] = Field(

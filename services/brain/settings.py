@@ -12,7 +12,7 @@ from agentvln.shared.config import ServiceSettings
 
 
 class BrainSettings(ServiceSettings):
-    model_config = SettingsConfigDict(env_prefix="AGENTVLN_BRAIN_", env_ignore_empty=True, extra="ignore", populate_by_name=True)
+    model_config = SettingsConfigDict(env_prefix="AGENTVLN_BRAIN_", extra="ignore", populate_by_name=True)
 
     backend: Literal["rules", "oracle", "replay", "openai", "transformers"] = Field(default="oracle",
                                                                                      description="the policy")

@@ -22,7 +22,7 @@ def default_data_dir() -> Path:
 
 
 class GatewaySettings(ServiceSettings):
-    model_config = SettingsConfigDict(env_prefix="AGENTVLN_GATEWAY_", env_ignore_empty=True, extra="ignore", populate_by_name=True)
+    model_config = SettingsConfigDict(env_prefix="AGENTVLN_GATEWAY_", extra="ignore", populate_by_name=True)
 
     host: str = Field(default="127.0.0.1", description="bind address; anything but loopback needs a token")
     port: int = Field(default=8080, ge=0, le=65535)

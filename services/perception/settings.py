@@ -9,7 +9,7 @@ from agentvln.shared.config import ServiceSettings
 
 
 class PerceptionSettings(ServiceSettings):
-    model_config = SettingsConfigDict(env_prefix="AGENTVLN_PERCEPTION_", env_ignore_empty=True, extra="ignore", populate_by_name=True)
+    model_config = SettingsConfigDict(env_prefix="AGENTVLN_PERCEPTION_", extra="ignore", populate_by_name=True)
 
     body: str = Field(default="sim", description="service whose `observe` skill gives frames")
     frame_max_age_s: float = Field(default=0.5, gt=0, description="older topic frames are refreshed via observe")

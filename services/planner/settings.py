@@ -11,7 +11,7 @@ from agentvln.shared.config import ServiceSettings
 
 
 class PlannerSettings(ServiceSettings):
-    model_config = SettingsConfigDict(env_prefix="AGENTVLN_PLANNER_", env_ignore_empty=True, extra="ignore", populate_by_name=True)
+    model_config = SettingsConfigDict(env_prefix="AGENTVLN_PLANNER_", extra="ignore", populate_by_name=True)
 
     body: str = Field(default="sim", description="service with the body skills (act, drive, observe)")
     perception: str = Field(default="perception", description="service with perceive / map / pixel_to_world")

@@ -12,7 +12,7 @@ from agentvln.shared.config import ServiceSettings
 
 
 class SimSettings(ServiceSettings):
-    model_config = SettingsConfigDict(env_prefix="AGENTVLN_SIM_", env_ignore_empty=True, extra="ignore", populate_by_name=True)
+    model_config = SettingsConfigDict(env_prefix="AGENTVLN_SIM_", extra="ignore", populate_by_name=True)
 
     scene: str = Field(default="apt1-000000", description="scene loaded at start (until a reset)")
     episodes_file: Path | None = Field(default=None, description="R2R-CE episode file that `reset` reads ids from")

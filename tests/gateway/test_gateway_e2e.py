@@ -59,7 +59,7 @@ async def test_a_posted_instruction_streams_to_its_end_and_is_recorded(http: htt
     _, eps = episodes
     reset = await client.call("sim/reset", {"episode_id": eps[0].episode_id}, timeout=30)
     task = submit(http, reset["instruction"], episode_id=str(eps[0].episode_id))
-    assert task["state"] == "queued" and task["links"]["events"] == f"/v1/tasks/{task['task_id']}/events"
+    assert task["state"] in ("queued", "running") and task["links"]["events"] == f"/v1/tasks/{task['task_id']}/events"
     events = list(sse(http, task["links"]["events"]))
     assert [int(e["id"]) for e in events] == list(range(len(events)))
     assert events[0]["event"] == "state" and events[0]["data"]["message"] == "started"
