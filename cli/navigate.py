@@ -154,8 +154,8 @@ def _reset_episode(episode: str, episodes_file: str | None, instruction: str | N
     settings = zenoh_settings(connect, robot, namespace)
     session = open_cli_session(settings)
     request: dict[str, Any] = {"episode_id": int(episode) if episode.isdigit() else episode}
-    if episodes_file:
-        request["episodes_file"] = episodes_file
+    if episodes_file:  # a file here is sent as an absolute path: the sim's working directory differs
+        request["episodes_file"] = str(Path(episodes_file).resolve()) if Path(episodes_file).exists() else episodes_file
     try:
         result = asyncio.run(SkillClient(session, settings.keys).call("sim/reset", request, timeout=60))
     except SkillCallError as exc:

@@ -113,6 +113,23 @@ def _line_cheap(w: np.ndarray, a: tuple[int, int], b: tuple[int, int], max_weigh
     return bool((w[rows, cols] <= max_weight).all())
 
 
+def reachable_from(w: np.ndarray, cell: tuple[int, int]) -> np.ndarray | None:
+    """The passable cells connected to ``cell`` (8-connected), or None when it is not passable itself."""
+    from scipy import ndimage
+
+    if not (0 <= cell[0] < w.shape[0] and 0 <= cell[1] < w.shape[1]):
+        return None
+    passable = np.isfinite(w)
+    labels, _ = ndimage.label(passable, structure=np.ones((3, 3), bool))
+    start = labels[cell]
+    if start == 0:
+        snapped = nearest_passable(w, cell, 5)  # the robot's own cell may sit in the inflation
+        if snapped is None:
+            return None
+        start = labels[snapped]
+    return labels == start
+
+
 def nearest_passable(w: np.ndarray, cell: tuple[int, int], max_cells: int) -> tuple[int, int] | None:
     """The passable cell nearest ``cell`` within ``max_cells``, or None."""
     if np.isfinite(w[cell]):

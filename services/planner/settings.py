@@ -26,6 +26,8 @@ class PlannerSettings(ServiceSettings):
     progress_epsilon: float = Field(default=0.1, gt=0, le=2.0, description="metres that count as progress")
     forward_step: float = Field(default=0.25, gt=0, le=1.0)
     turn_step_deg: float = Field(default=15.0, gt=0, le=90)
+    dock_radius: float = Field(default=1.0, ge=0, le=3.0,
+                               description="a pixel goal on an obstacle docks at the nearest free cell this near")
     goal_snap: float = Field(default=0.3, ge=0, le=2.0, description="a goal in inflated space moves this far at most")
     max_v: float = Field(default=0.4, gt=0, le=2.0)
     max_omega: float = Field(default=1.0, gt=0, le=4.0)

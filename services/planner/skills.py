@@ -11,7 +11,15 @@ import numpy as np
 from pydantic import BaseModel, Field, model_validator
 
 from agentvln.services.planner.follower import PurePursuit, VertexFollower
-from agentvln.services.planner.search import Grid, astar, in_keepout, nearest_passable, smooth, weights
+from agentvln.services.planner.search import (
+    Grid,
+    astar,
+    in_keepout,
+    nearest_passable,
+    reachable_from,
+    smooth,
+    weights,
+)
 from agentvln.services.planner.state import PlannerState
 from agentvln.shared.arrays import array_from_wire
 from agentvln.shared.messages import BodyState, estop_payload
@@ -107,6 +115,25 @@ def _plan(state: PlannerState, grid: Grid, start: tuple[float, float], goal: tup
     return [grid.center(r, c) for r, c in smooth(cells, w)[1:]] + [goal]
 
 
+def _dock(state: PlannerState, grid: Grid, target: tuple[float, float],
+          start: tuple[float, float]) -> tuple[float, float]:
+    """A pixel usually lands on the object itself (local target localization): dock beside it.
+
+    The goal becomes the cell nearest the object point, within ``dock_radius``, that the robot
+    can reach from where it stands (not the far side of a wall); a point with no such cell is
+    left as is (and refused as ``goal_in_obstacle``, or ends ``no_path``).
+    """
+    r, c = grid.cell(*target)
+    if not grid.inside(r, c) or grid.cost[r, c] < 253:
+        return target
+    w = weights(grid, allow_unknown=False, keepout=state.settings.keepout)
+    reach = reachable_from(w, grid.cell(*start))
+    if reach is None:
+        return target
+    cell = nearest_passable(np.where(reach, w, np.inf), (r, c), int(state.settings.dock_radius / grid.resolution))
+    return target if cell is None else grid.center(*cell)
+
+
 def _check_goal(state: PlannerState, grid: Grid, goal: tuple[float, float]) -> None:
     if in_keepout(goal, state.settings.keepout):
         raise SkillError("goal_in_keepout", f"goal ({goal[0]:.2f}, {goal[1]:.2f}) is inside a keep-out zone")
@@ -124,6 +151,9 @@ async def navigate(request: NavigateRequest, ctx: SkillContext) -> NavigateResul
     settings = state.settings
     goal, toward_unknown = await _resolve_goal(state, request)
     grid = await _grid(state)
+    if request.pixel is not None:
+        pose = await state.pose()
+        goal = _dock(state, grid, goal, (pose.x, pose.y))
     _check_goal(state, grid, goal)
     async with state.exclusive(ctx):
         runner = _Runner(state, ctx, goal, toward_unknown, request.goal_radius or settings.goal_radius,

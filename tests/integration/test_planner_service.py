@@ -112,6 +112,31 @@ async def test_a_goal_on_an_obstacle_is_refused(client: SkillClient) -> None:
     assert exc.value.code == "goal_in_obstacle"
 
 
+async def test_a_pixel_on_an_object_docks_beside_it(client: SkillClient) -> None:
+    """Local target localization: the VLM points at the object; the planner docks next to it."""
+    await client.call("sim/reset", {"scene_id": "apt1-000002"}, timeout=20)
+    await client.call("perception/perceive", {"reset_map": True}, timeout=30)
+    seen = (await client.call("perception/detect", {}, timeout=30))["objects"]
+    grid = await client.call("perception/map", {"raw": True, "png": False}, timeout=30)
+    import numpy as np
+
+    cost = np.frombuffer(grid["costmap"]["data"], np.uint8).reshape(grid["costmap"]["shape"])
+
+    def lethal(world: list[float]) -> bool:
+        col = int((world[0] - grid["origin"][0]) / grid["resolution"])
+        row = int((world[1] - grid["origin"][1]) / grid["resolution"])
+        return 0 <= row < cost.shape[0] and 0 <= col < cost.shape[1] and cost[row, col] >= 253
+
+    on_obstacle = [d for d in seen if d["distance"] < 4.0 and lethal(d["world"])]
+    assert on_obstacle, seen
+    target = on_obstacle[0]
+    result = await client.call("planner/navigate", {"pixel": target["pixel"]}, timeout=60)
+    assert result["reason"] == "reached", result
+    docked = result["goal"]
+    assert 0 < np.hypot(docked[0] - target["world"][0], docked[1] - target["world"][1]) <= 1.0 + grid["resolution"]
+    assert not lethal(docked)
+
+
 async def _start_long_navigation(client: SkillClient) -> tuple[asyncio.Task, list]:
     await client.call("sim/reset", {"scene_id": "apt1-000002"}, timeout=20)
     perceived = await client.call("perception/perceive", {"reset_map": True}, timeout=30)

@@ -55,8 +55,17 @@ class RulesPolicy:
         self.visited: list[tuple[float, float]] = []
         self.scan_left = 0
         self.scan_origin: tuple[float, float] | None = None
+        self.last_text = ""
 
     async def decide(self, inp: DecisionInput) -> str:
+        text = await self._decide(inp)
+        last = inp.results[-1] if inp.results else ""
+        if text == self.last_text and (" failed: " in last or last.endswith((": no_path", ": blocked"))):
+            text = actions_text(["left"] * 2)  # the same refused call again would loop: change the view
+        self.last_text = text
+        return text
+
+    async def _decide(self, inp: DecisionInput) -> str:
         if self.goal is None:
             names = mentioned_objects(inp.instruction)
             self.goal = names[-1] if names else ""
