@@ -6,7 +6,7 @@ from typing import Annotated
 
 import typer
 
-from agentvln.cli import episodes, navigate, router, serve, skills, up
+from agentvln.cli import episodes, eval, navigate, router, serve, skills, up  # noqa: A004
 from agentvln.shared import __version__
 
 app = typer.Typer(
@@ -19,6 +19,7 @@ app.command("up")(up.up)
 app.command("navigate")(navigate.navigate)
 app.add_typer(skills.app, name="skills")
 app.add_typer(episodes.app, name="episodes")
+app.add_typer(eval.app, name="eval")
 
 
 def _version(value: bool) -> None:

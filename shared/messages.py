@@ -257,8 +257,13 @@ class TaskOptions(BaseModel):
     max_seconds: float | None = Field(default=None, gt=0, le=86_400)
     replay: list[str] | None = Field(default=None, max_length=1000, description="scripted outputs (replay backend)")
     dialect: Literal["agentvln", "tools"] | None = Field(default=None, description="override the service's dialect")
-    backend: Literal["rules", "oracle", "replay", "openai", "transformers"] | None = Field(
+    backend: Literal["rules", "oracle", "random", "replay", "openai", "transformers"] | None = Field(
         default=None, description="override the service's backend (evaluation compares brains this way)")
+    map_source: Literal["depth", "truth"] | None = Field(
+        default=None, description="candidates from the depth-built map (default) or the simulator's privileged one")
+    ablations: list[Literal["self_correction", "queries"]] | None = Field(
+        default=None, max_length=2, description="rules backend: switch off fine-grained actions / perception queries")
+    seed: int | None = Field(default=None, ge=0, le=2**31 - 1, description="random backend: its seed")
 
 
 class Task(BaseModel):

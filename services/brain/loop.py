@@ -98,7 +98,10 @@ class Runner:
         ta = time.perf_counter()
         frame = RGBDFrame.model_validate(observed["frame"])
         tb = time.perf_counter()
-        perceived = await self._call(f"{s.perception}/perceive", {"frame": frame})
+        request: dict[str, Any] = {"frame": frame}
+        if self.task.options.map_source:
+            request["source"] = self.task.options.map_source
+        perceived = await self._call(f"{s.perception}/perceive", request)
         tc = time.perf_counter()
         candidates = [CandidateWaypoint.model_validate(c) for c in perceived["candidates"]]
         shown = agentvln.sample_history(len(self.history), s.history_frames)

@@ -14,7 +14,7 @@ from agentvln.shared.config import ServiceSettings
 class BrainSettings(ServiceSettings):
     model_config = SettingsConfigDict(env_prefix="AGENTVLN_BRAIN_", extra="ignore", populate_by_name=True)
 
-    backend: Literal["rules", "oracle", "replay", "openai", "transformers"] = Field(default="oracle",
+    backend: Literal["rules", "oracle", "random", "replay", "openai", "transformers"] = Field(default="oracle",
                                                                                      description="the policy")
     dialect: Literal["agentvln", "tools"] = Field(default="agentvln", description="prompt and output grammar")
     qd_rounds: int = Field(default=2, ge=0, le=8, description="tools dialect: perception questions per decision")

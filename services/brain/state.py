@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import zlib
 from collections.abc import AsyncIterator
 
 import zenoh
@@ -12,6 +13,7 @@ import zenoh
 from agentvln.services.brain.backends.base import Policy
 from agentvln.services.brain.backends.openai import OpenAIPolicy
 from agentvln.services.brain.backends.oracle import OraclePolicy
+from agentvln.services.brain.backends.random import RandomPolicy
 from agentvln.services.brain.backends.replay import ReplayPolicy
 from agentvln.services.brain.backends.rules import RulesPolicy
 from agentvln.services.brain.dialects.agentvln import PromptBuilder
@@ -51,7 +53,9 @@ class BrainState:
             key = s.openai_api_key.get_secret_value() if s.openai_api_key else None
             return OpenAIPolicy(s.openai_base_url, s.openai_model, key, s.openai_timeout_s, s.openai_retries)
         if backend == "rules":
-            return RulesPolicy(perception=s.perception)
+            return RulesPolicy(perception=s.perception, ablations=frozenset(task.options.ablations or ()))
+        if backend == "random":
+            return RandomPolicy(task.options.seed if task.options.seed is not None else zlib.crc32(task.task_id.encode()))
         return OraclePolicy()
 
     async def cancel(self, task: Task) -> None:

@@ -157,7 +157,8 @@ class EventHub:
                 seqs = self.store.event_seqs(task_id)
                 after = _contiguous_end(seqs)
                 try:
-                    reply = await self.client(robot).call("brain/events", {"task_id": task_id, "after": after},
+                    reply = await self.client(robot).call("brain/events",
+                                                          {"task_id": task_id, "after": after, "limit": 200},
                                                           timeout=self.settings.skill_timeout_s)
                 except SkillReplyError as exc:
                     if exc.code == "unknown_task":
@@ -193,7 +194,8 @@ class EventHub:
         now = time.time()
         for row in self.store.unfinished():
             if self.brains.get(row.robot):
-                await self.backfill(row.robot, row.task.task_id)
+                if now - row.updated > self.settings.sync_interval_s:  # quiet: something may have been missed
+                    await self.backfill(row.robot, row.task.task_id)
             elif now - self._brain_lost.get(row.robot, self._started) > self.settings.brain_grace_s:
                 self._orphan(row.robot, row.task.task_id, f"error: the brain of {row.robot} went away")
 
@@ -217,6 +219,16 @@ class EventHub:
             except Exception:  # reconciliation must never stop
                 log.exception("task reconciliation failed")
             await asyncio.sleep(self.settings.sync_interval_s)
+
+    async def brain_alive(self, robot: str) -> bool:
+        """Known alive, or found alive now (the liveliness history may not have arrived yet)."""
+        if self.brains.get(robot):
+            return True
+        refs = await self.client(robot).list_skills(timeout=0.5)
+        alive = any(ref.service == "brain" and ref.name == "submit" for ref in refs)
+        if alive:
+            self.brains[robot] = True
+        return alive
 
     def _brain_changed(self, robot: str, alive: bool) -> None:
         self.brains[robot] = alive

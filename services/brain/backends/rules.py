@@ -46,8 +46,11 @@ def mentioned_objects(instruction: str) -> list[str]:
 class RulesPolicy:
     name = "rules"
 
-    def __init__(self, perception: str = "perception", scan_turns: int = 6, scan_spacing: float = 1.5) -> None:
+    def __init__(self, perception: str = "perception", scan_turns: int = 6, scan_spacing: float = 1.5,
+                 ablations: frozenset[str] = frozenset()) -> None:
         self.perception = perception
+        self.self_correction = "self_correction" not in ablations  # fine-grained actions: look around, face
+        self.queries = "queries" not in ablations  # ask perception what is in view (detect)
         self.scan_turns = scan_turns
         self.scan_spacing = scan_spacing
         self.goal: str | None = None
@@ -59,6 +62,8 @@ class RulesPolicy:
 
     async def decide(self, inp: DecisionInput) -> str:
         text = await self._decide(inp)
+        if not self.self_correction and text.startswith("<action>"):
+            text = self._explore(inp) if inp.candidates else "STOP"
         last = inp.results[-1] if inp.results else ""
         if text == self.last_text and (" failed: " in last or last.endswith((": no_path", ": blocked"))):
             text = actions_text(["left"] * 2)  # the same refused call again would loop: change the view
@@ -72,7 +77,7 @@ class RulesPolicy:
             self.landmarks = names[:-1]
         x, y = inp.frame.pose.position[0], inp.frame.pose.position[1]
         self.visited.append((x, y))
-        detected = (await inp.client.call(f"{self.perception}/detect", {}, timeout=20))["objects"]
+        detected = (await inp.client.call(f"{self.perception}/detect", {}, timeout=20))["objects"] if self.queries else []
         goal = [d for d in detected if self.goal and d["label"] == self.goal]
         if goal:
             best = min(goal, key=lambda d: d["distance"])
@@ -80,7 +85,7 @@ class RulesPolicy:
             if best["distance"] <= STOP_WITHIN:
                 return "STOP"
             return self._approach(inp, best)
-        if self._should_scan(x, y):
+        if self.self_correction and self._should_scan(x, y):
             return actions_text(["left"] * 4)
         for landmark in self.landmarks:
             seen = [d for d in detected if d["label"] == landmark]
@@ -90,9 +95,13 @@ class RulesPolicy:
                 self.landmarks.remove(landmark)
                 return waypoint_text(cand.pixel)
         if inp.candidates:
-            cand = max(inp.candidates, key=lambda c: min(math.dist(c.world[:2], v) for v in self.visited))
-            return waypoint_text(cand.pixel)
+            return self._explore(inp)
         return actions_text(["left"] * 4)
+
+    def _explore(self, inp: DecisionInput) -> str:
+        """The candidate farthest from everywhere it has been."""
+        cand = max(inp.candidates, key=lambda c: min(math.dist(c.world[:2], v) for v in self.visited))
+        return waypoint_text(cand.pixel)
 
     def _should_scan(self, x: float, y: float) -> bool:
         """A full circle of looks at every new place (over ``scan_spacing`` from where the last one began)."""

@@ -41,7 +41,7 @@ async def create_task(body: TaskCreate, state: StateDep, response: Response) -> 
     if len(body.instruction) > s.max_instruction_chars:
         raise HTTPException(422, f"instruction is longer than {s.max_instruction_chars} characters")
     robot = body.robot or s.robot
-    if not state.hub.brains.get(robot):
+    if not await state.hub.brain_alive(robot):
         raise HTTPException(404 if robot not in state.hub.brains else 503, f"no brain serves robot {robot!r}")
     request = {"instruction": body.instruction, "episode_id": body.episode_id,
                "options": body.options.model_dump(exclude_none=True)}

@@ -1,0 +1,181 @@
+"""``agentvln eval``: VLN metrics from real runs of the services; ``agentvln eval compare`` for tables.
+
+    agentvln eval --split val_unseen --scenes 20 --per-scene 5 --brain oracle --out runs/oracle
+    agentvln eval --episodes my_r2r.json.gz --brain rules --workers 2 --out runs/rules
+    agentvln eval compare runs/oracle runs/rules runs/random
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from agentvln.cli.common import ConnectOpt, NamespaceOpt, err_console, fail, out_console
+
+app = typer.Typer(help="Evaluate a brain on episodes (VLN-CE metrics); compare runs.")
+
+Ablation = Annotated[list[str] | None, typer.Option("--ablate", help="rules brain: self_correction and/or queries")]
+
+
+@app.callback(invoke_without_command=True)
+def evaluate(
+    ctx: typer.Context,
+    brain: Annotated[str, typer.Option(help="rules | oracle | random | openai | transformers")] = "oracle",
+    episodes: Annotated[Path | None, typer.Option(help="R2R-CE / RxR-CE episode file (.json or .json.gz)")] = None,
+    split: Annotated[str, typer.Option(help="without --episodes: generate this split of the simulator")] = "val_unseen",
+    scenes: Annotated[int, typer.Option(min=1, max=10_000, help="with --split: scenes")] = 20,
+    per_scene: Annotated[int, typer.Option(min=1, max=100, help="with --split: episodes per scene")] = 5,
+    limit: Annotated[int | None, typer.Option(min=1, help="the first N episodes only")] = None,
+    workers: Annotated[int, typer.Option(min=1, max=16, help="robots (one full stack each) run in parallel")] = 1,
+    out: Annotated[Path, typer.Option(help="output folder; a rerun resumes what it holds")] = Path("runs/eval"),
+    map_source: Annotated[str, typer.Option(help="depth (built from depth) | truth (privileged, sim)")] = "depth",
+    ablate: Ablation = None,
+    max_steps: Annotated[int, typer.Option(min=1, max=100_000)] = 500,
+    seed: Annotated[int, typer.Option(min=0, help="the random brain's seed")] = 0,
+    episode_timeout: Annotated[float, typer.Option(min=1, help="seconds per episode")] = 900.0,
+    plots: Annotated[int, typer.Option(min=0, help="top-down trajectory pictures to keep")] = 12,
+    label: Annotated[str, typer.Option(help="the run's name in tables")] = "",
+    connect: ConnectOpt = None,
+    robots: Annotated[str | None, typer.Option(help="with --connect: robots to use, comma separated")] = None,
+    namespace: NamespaceOpt = None,
+) -> None:
+    """Run every episode through the services (started here unless --connect) and write the results."""
+    if ctx.invoked_subcommand is not None:
+        return
+    from agentvln.evaluation.runner import RunConfig
+
+    if map_source not in ("depth", "truth"):
+        fail(f"--map-source must be depth or truth, not {map_source!r}", code=2)
+    bad = [a for a in ablate or [] if a not in ("self_correction", "queries")]
+    if bad:
+        fail(f"unknown ablation {bad[0]!r}: use self_correction or queries", code=2)
+    out.mkdir(parents=True, exist_ok=True)
+    episode_file, loaded = _episodes(episodes, split, scenes, per_scene, out)
+    loaded = loaded[:limit] if limit else loaded
+    try:
+        config = RunConfig(brain=brain, episodes_file=str(episode_file), map_source=map_source,  # type: ignore[arg-type]
+                           ablations=sorted(set(ablate or [])), max_steps=max_steps, seed=seed,  # type: ignore[arg-type]
+                           episode_timeout_s=episode_timeout, label=label)
+    except ValueError as exc:
+        fail(f"bad options: {exc}", code=2)
+    summary = asyncio.run(_run(config, loaded, episode_file, out, workers, plots, connect, robots, namespace))
+    from agentvln.evaluation.report import markdown
+
+    out_console.print(markdown([summary]), highlight=False, markup=False, soft_wrap=True)
+    err_console.print(f"wrote {out}/results.json, episodes.csv, summary.md, plots/", highlight=False)
+
+
+def _episodes(episodes: Path | None, split: str, scenes: int, per_scene: int, out: Path) -> tuple[Path, list]:
+    from agentvln.services.sim.episodes import generate_split, load_episodes, save_episodes
+
+    if episodes is not None:
+        try:
+            return episodes.resolve(), load_episodes(episodes)
+        except (OSError, ValueError) as exc:
+            fail(f"cannot use {episodes}: {exc}", code=2)
+    if split not in ("train", "val_seen", "val_unseen"):
+        fail(f"unknown split {split!r}: use train, val_seen or val_unseen", code=2)
+    path = (out / f"{split}-{scenes}x{per_scene}.json.gz").resolve()
+    if not path.exists():
+        with Progress(TextColumn("generating {task.description}"), BarColumn(), MofNCompleteColumn(),
+                      console=err_console, transient=True) as progress:
+            bar = progress.add_task(split, total=scenes)
+            found = []
+            for _, eps in generate_split(split, scenes, per_scene):  # type: ignore[arg-type]
+                found += eps
+                progress.advance(bar)
+        save_episodes(path, found)
+    return path, load_episodes(path)
+
+
+async def _run(config, episodes: list, episode_file: Path, out: Path, workers: int, plots: int,  # noqa: ANN001
+               connect: str | None, robots: str | None, namespace: str | None) -> dict:
+    from agentvln.evaluation.launch import LocalStack
+    from agentvln.evaluation.report import write_outputs
+    from agentvln.evaluation.runner import ResultLog, run_all
+    from agentvln.shared.config import ZenohSettings
+    from agentvln.shared.keys import Keys
+    from agentvln.shared.skills import SkillClient
+    from agentvln.shared.zenoh_session import open_session
+
+    try:
+        results = ResultLog(out, config)
+    except ValueError as exc:
+        fail(str(exc), code=2)
+    todo = [e for e in episodes if str(e.episode_id) not in results.records]
+    if len(todo) < len(episodes):
+        err_console.print(f"resuming: {len(episodes) - len(todo)} of {len(episodes)} episodes already done")
+    stack = None
+    if connect:
+        endpoints, names = connect, (robots or "robot0").split(",")
+    else:
+        env = {"AGENTVLN_BRAIN_BACKEND": config.brain, "AGENTVLN_SIM_EPISODES_FILE": str(episode_file),
+               "AGENTVLN_BRAIN_MAX_SECONDS": str(config.episode_timeout_s)}
+        stack = LocalStack(workers, out / "logs", env).__enter__()
+        endpoints, names = stack.endpoint, stack.robots
+    settings = ZenohSettings(zenoh_connect=endpoints, **({"namespace": namespace} if namespace else {}))
+    session = open_session(settings)
+    started = time.monotonic()
+    try:
+        clients = {r: SkillClient(session, Keys(settings.namespace, r)) for r in names}
+        await _wait_live(clients, stack)
+        columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                   TimeRemainingColumn())
+        with Progress(*columns, console=err_console) as progress:
+            bar = progress.add_task(config.name, total=len(episodes), completed=len(episodes) - len(todo))
+
+            def done(record) -> None:  # noqa: ANN001
+                scored = [r for r in results.records.values() if r.metrics]
+                sr = sum(r.metrics.sr for r in scored) / max(1, len(scored))
+                progress.update(bar, advance=1, description=f"{config.name}: SR {sr * 100:.0f} %")
+
+            async def before(robot: str) -> None:
+                if stack is not None and stack.revive(robot):
+                    await _wait_live({robot: clients[robot]}, stack)
+
+            await run_all(clients, todo, config, episode_file, results, plots, done, before)
+    finally:
+        session.close()
+        if stack is not None:
+            stack.__exit__(None, None, None)
+    wanted = {str(e.episode_id) for e in episodes}
+    records = [r for k, r in results.records.items() if k in wanted]
+    return write_outputs(out, config, records, time.monotonic() - started if todo else None)
+
+
+async def _wait_live(clients: dict, stack, timeout: float = 120.0) -> None:  # noqa: ANN001
+    """Until every robot's brain, sim, perception and planner answer (a fresh stack takes seconds)."""
+    deadline = time.monotonic() + timeout
+    need = {"sim", "perception", "planner", "brain"}
+    for robot, client in clients.items():
+        while True:
+            live = {ref.service for ref in await client.list_skills(timeout=1.0)}
+            if need <= live:
+                break
+            if time.monotonic() > deadline:
+                fail(f"robot {robot}: {', '.join(sorted(need - live))} not live after {timeout:.0f} s"
+                     + (f" (logs in {stack.logs})" if stack else ""), code=1)
+            await asyncio.sleep(0.5)
+
+
+@app.command()
+def compare(
+    runs: Annotated[list[Path], typer.Argument(help="output folders of agentvln eval")],
+    plot: Annotated[Path | None, typer.Option(help="write metric bars of all runs to this PNG")] = None,
+) -> None:
+    """One table (Markdown) of several runs: brains side by side, ablations against their base."""
+    from agentvln.evaluation.report import bars, load_summary, markdown
+
+    try:
+        summaries = [load_summary(folder) for folder in runs]
+    except ValueError as exc:
+        fail(str(exc), code=2)
+    out_console.print(markdown(summaries), highlight=False, markup=False, soft_wrap=True)
+    if plot is not None:
+        bars(plot, summaries)
+        err_console.print(f"wrote {plot}")

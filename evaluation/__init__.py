@@ -1,0 +1,1 @@
+"""Evaluation: VLN metrics on real runs of the services, reports, plots, comparisons."""

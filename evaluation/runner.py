@@ -1,0 +1,252 @@
+"""Runs episodes through the real services and records what happened.
+
+Per episode, on one robot: `sim/reset` to the episode, `sim/truth` for the shortest geodesic,
+`brain/submit` the instruction, wait for the task to end (`brain/get`), `brain/events` for every
+decision, `sim/truth` with the trajectory and the geodesic of each of its points, an optional
+top-down picture. Whatever goes wrong ends that episode with a recorded reason; the run goes on.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import logging
+import math
+import time
+import zlib
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, Field
+
+from agentvln.evaluation.metrics import EpisodeMetrics, episode_metrics
+from agentvln.services.sim.episodes import Episode
+from agentvln.shared.skills import SkillCallError, SkillClient
+
+log = logging.getLogger(__name__)
+TERMINAL = ("succeeded", "failed", "cancelled")
+
+
+class RunConfig(BaseModel):
+    """What defines a run: two runs with the same config and episodes give the same records."""
+
+    brain: str = Field(description="the brain backend: rules, oracle, random, openai, transformers, ...")
+    episodes_file: str
+    map_source: Literal["depth", "truth"] = "depth"
+    ablations: list[Literal["self_correction", "queries"]] = Field(default_factory=list)
+    max_steps: int = 500
+    seed: int = 0
+    episode_timeout_s: float = 900.0
+    label: str = Field(default="", description="how tables name this run (default: brain + options)")
+
+    @property
+    def name(self) -> str:
+        if self.label:
+            return self.label
+        parts = [self.brain] + [f"no-{a.replace('_', '-')}" for a in self.ablations]
+        if self.map_source == "truth":
+            parts.append("privileged-map")
+        return " ".join(parts)
+
+
+class EpisodeRecord(BaseModel):
+    episode_id: str
+    scene_id: str
+    instruction: str
+    robot: str
+    outcome: str = Field(description="the task's reason (stop, budget: steps, ...) or what failed")
+    task_state: str | None = None
+    metrics: EpisodeMetrics | None = Field(default=None, description="None when the episode could not run")
+    shortest: float | None = None
+    steps: int = 0
+    decisions: int = 0
+    vlm_calls: int = 0
+    parse_failures: int = 0
+    collisions: int = 0
+    wall_s: float = 0.0
+    trajectory: list[tuple[float, float]] = Field(default_factory=list)
+    reference: list[tuple[float, float]] = Field(default_factory=list)
+    goal: tuple[float, float] | None = None
+    decision_log: list[dict[str, Any]] = Field(default_factory=list)
+    plot: str | None = None
+
+
+async def run_episode(client: SkillClient, robot: str, episode: Episode, config: RunConfig, episodes_file: Path,
+                      plot_dir: Path | None) -> EpisodeRecord:
+    started = time.monotonic()
+    record = EpisodeRecord(episode_id=str(episode.episode_id), scene_id=episode.scene_id,
+                           instruction=episode.instruction.instruction_text, robot=robot, outcome="")
+    try:
+        await _run(client, episode, config, episodes_file, plot_dir, record)
+    except SkillCallError as exc:
+        record.outcome = f"error: {exc}"
+    except Exception as exc:  # a harness bug must cost one episode, not the run
+        log.exception("episode %s", episode.episode_id)
+        record.outcome = f"error: {type(exc).__name__}: {exc}"
+    record.wall_s = time.monotonic() - started
+    return record
+
+
+async def _run(client: SkillClient, episode: Episode, config: RunConfig, episodes_file: Path,
+               plot_dir: Path | None, record: EpisodeRecord) -> None:
+    try:
+        await client.call("sim/reset", {"episode_id": episode.episode_id, "episodes_file": str(episodes_file)},
+                          timeout=120)
+    except SkillCallError as exc:
+        record.outcome = f"reset failed: {exc}"
+        return
+    before = await client.call("sim/truth", {}, timeout=60)
+    shortest = before.get("geodesic_to_goal")
+    record.shortest = shortest
+    options: dict[str, Any] = {"backend": config.brain, "max_steps": config.max_steps,
+                               "max_seconds": config.episode_timeout_s}
+    if config.map_source != "depth":
+        options["map_source"] = config.map_source
+    if config.ablations:
+        options["ablations"] = config.ablations
+    if config.brain == "random":
+        options["seed"] = (config.seed * 1_000_003 + zlib.crc32(record.episode_id.encode())) % (2**31 - 1)
+    task = await client.call("brain/submit", {"instruction": record.instruction, "episode_id": record.episode_id,
+                                              "options": options}, timeout=30)
+    task = await _wait(client, task["task_id"], config.episode_timeout_s + 60)
+    record.task_state, record.steps, record.decisions = task["state"], task["steps"], task["decisions"]
+    record.outcome = task["reason"] or task["state"]
+    await _decisions(client, task["task_id"], record)
+    truth = await client.call("sim/truth", {"trajectory": True}, timeout=60)
+    trajectory = [tuple(p) for p in truth.get("trajectory") or []] or [tuple(truth["position"])]
+    geodesics = await _geodesics(client, trajectory)
+    record.trajectory = trajectory  # type: ignore[assignment]
+    record.reference = [tuple(p) for p in truth.get("reference_path") or []]  # type: ignore[misc]
+    record.goal = tuple(truth["goal"]) if truth.get("goal") else None  # type: ignore[assignment]
+    record.collisions = int(truth.get("collisions", 0))
+    final = truth.get("geodesic_to_goal")
+    if final is None or not math.isfinite(final):
+        final = truth.get("euclidean_to_goal") or math.inf
+    if record.goal is not None and shortest is not None:
+        record.metrics = episode_metrics(trajectory=trajectory, geodesics=geodesics, goal=record.goal,
+                                         reference=record.reference, shortest=float(shortest),
+                                         stopped=task["reason"] == "stop", final_geodesic=float(final))
+    if plot_dir is not None:
+        record.plot = await _plot(client, plot_dir, record.episode_id)
+
+
+async def _wait(client: SkillClient, task_id: str, timeout: float) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout
+    while True:
+        task = await client.call("brain/get", {"task_id": task_id}, timeout=30)
+        if task["state"] in TERMINAL:
+            return task
+        if time.monotonic() > deadline:
+            await client.call("brain/cancel", {"task_id": task_id}, timeout=30)
+            continue
+        await asyncio.sleep(0.25)
+
+
+async def _decisions(client: SkillClient, task_id: str, record: EpisodeRecord) -> None:
+    """Every decision, without the frames (results.json stays readable)."""
+    after = -1
+    while True:
+        reply = await client.call("brain/events", {"task_id": task_id, "after": after, "limit": 500}, timeout=60)
+        for event in reply["events"]:
+            after = event["seq"]
+            if event["kind"] != "decision":
+                continue
+            d = event["data"]
+            parsed = d.get("parsed") or {}
+            record.vlm_calls += 1 + len(d.get("queries") or [])
+            record.parse_failures += int(d.get("parsed") is None or parsed.get("kind") == "fail")
+            record.decision_log.append({k: d.get(k) for k in ("decision", "stage", "raw", "parsed", "call", "queries",
+                                                              "latency", "pose", "steps")}
+                                       | {"result": _short(d.get("result"))})
+        if not reply.get("more"):
+            return
+
+
+def _short(result: Any) -> Any:
+    if isinstance(result, dict):
+        return {k: v for k, v in result.items() if k in ("reason", "steps", "error", "detail", "final_distance",
+                                                         "executed", "collisions")}
+    return result
+
+
+async def _geodesics(client: SkillClient, points: list[tuple[float, float]]) -> list[float | None]:
+    out: list[float | None] = []
+    for i in range(0, len(points), 1000):
+        reply = await client.call("sim/truth", {"points": [list(p) for p in points[i:i + 1000]]}, timeout=120)
+        out += reply.get("point_geodesics") or [None] * len(points[i:i + 1000])
+    return out
+
+
+async def _plot(client: SkillClient, plot_dir: Path, episode_id: str) -> str | None:
+    try:
+        reply = await client.call("sim/topdown", {"reference": True, "trajectory": True, "pixels_per_metre": 40},
+                                  timeout=60)
+    except SkillCallError:
+        return None
+    png = reply["png"]
+    data = base64.b64decode(png) if isinstance(png, str) else bytes(png)
+    path = plot_dir / f"episode-{episode_id}.png"
+    path.write_bytes(data)
+    return path.name
+
+
+class ResultLog:
+    """``episodes.jsonl`` in the output folder: one record per finished episode, appended as it ends.
+
+    What is already there is not run again, so an interrupted run resumes where it stopped.
+    """
+
+    def __init__(self, folder: Path, config: RunConfig) -> None:
+        self.folder = folder
+        self.path = folder / "episodes.jsonl"
+        folder.mkdir(parents=True, exist_ok=True)
+        config_path = folder / "config.json"
+        if config_path.exists():
+            old = RunConfig.model_validate_json(config_path.read_text())
+            if old.model_dump(exclude={"episodes_file"}) != config.model_dump(exclude={"episodes_file"}):
+                raise ValueError(f"{folder} holds a run with another configuration ({old.name}); use another --out")
+        config_path.write_text(config.model_dump_json(indent=2))
+        self.records: dict[str, EpisodeRecord] = {}
+        if self.path.exists():
+            for line in self.path.read_text().splitlines():
+                if line.strip():
+                    rec = EpisodeRecord.model_validate_json(line)
+                    self.records[rec.episode_id] = rec
+
+    def add(self, record: EpisodeRecord) -> None:
+        self.records[record.episode_id] = record
+        with self.path.open("a") as fh:
+            fh.write(record.model_dump_json() + "\n")
+
+
+async def run_all(clients: dict[str, SkillClient], episodes: list[Episode], config: RunConfig, episodes_file: Path,
+                  results: ResultLog, plots: int, on_done: Callable[[EpisodeRecord], None],
+                  before_episode: Callable[[str], Awaitable[None]] | None = None) -> None:
+    """Each robot takes the next waiting episode until none is left."""
+    waiting = asyncio.Queue[Episode]()
+    for ep in episodes:
+        if str(ep.episode_id) not in results.records:
+            waiting.put_nowait(ep)
+    plot_dir = results.folder / "plots"
+    plot_dir.mkdir(exist_ok=True)
+    plotted = sum(1 for r in results.records.values() if r.plot)
+
+    async def worker(robot: str, client: SkillClient) -> None:
+        nonlocal plotted
+        while not waiting.empty():
+            ep = waiting.get_nowait()
+            if before_episode is not None:
+                await before_episode(robot)
+            want_plot = plotted < plots
+            plotted += want_plot
+            record = await run_episode(client, robot, ep, config, episodes_file, plot_dir if want_plot else None)
+            results.add(record)
+            on_done(record)
+
+    await asyncio.gather(*(worker(robot, client) for robot, client in clients.items()))
+
+
+def dump_json(path: Path, value: Any) -> None:
+    path.write_text(json.dumps(value, indent=2, default=str))
