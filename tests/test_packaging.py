@@ -12,6 +12,7 @@ import pytest
 import yaml
 
 import agentvln.cli
+import agentvln.evaluation
 import agentvln.services
 import agentvln.shared
 from agentvln.cli.serve import SERVICES, load_service
@@ -24,6 +25,7 @@ def test_folders_map_onto_the_agentvln_import_root() -> None:
     assert Path(agentvln.shared.__file__).parent == REPO / "shared"
     assert Path(agentvln.services.__file__).parent == REPO / "services"
     assert Path(agentvln.cli.__file__).parent == REPO / "cli"
+    assert Path(agentvln.evaluation.__file__).parent == REPO / "evaluation"
 
 
 def test_every_service_folder_has_a_readme() -> None:

@@ -1,0 +1,66 @@
+"""The evaluation benchmark of docs/benchmarks.md: brains, ablations and the map-fidelity ratio.
+
+    .venv/bin/python benchmarks/eval_suite.py [--scenes 20] [--per-scene 5] [--out runs/bench]
+
+Runs `agentvln eval` on the same val_unseen episodes for: oracle (depth-built map), oracle with the
+simulator's privileged map, rules, rules without self-correction, rules without perception queries,
+and the random floor; then prints `agentvln eval compare` of all of them, the fidelity ratio
+SR_depth / SR_privileged (target >= 0.97), and episodes per minute. Each run resumes if interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+BIN = Path(sys.executable).parent / "agentvln"
+RUNS = [
+    ("oracle", ["--brain", "oracle"]),
+    ("oracle-privileged-map", ["--brain", "oracle", "--map-source", "truth"]),
+    ("rules", ["--brain", "rules"]),
+    ("rules-no-self-correction", ["--brain", "rules", "--ablate", "self_correction"]),
+    ("rules-no-queries", ["--brain", "rules", "--ablate", "queries"]),
+    ("random", ["--brain", "random", "--seed", "0"]),
+]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenes", type=int, default=20)
+    parser.add_argument("--per-scene", type=int, default=5)
+    parser.add_argument("--out", type=Path, default=Path("runs/bench"))
+    parser.add_argument("--only", nargs="*", help="run names to run (default: all)")
+    args = parser.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    from agentvln.services.sim.episodes import generate_split, save_episodes
+
+    episodes = (args.out / f"val_unseen-{args.scenes}x{args.per_scene}.json.gz").resolve()
+    if not episodes.exists():
+        save_episodes(episodes, [e for _, es in generate_split("val_unseen", args.scenes, args.per_scene) for e in es])
+    minutes = {}
+    for name, flags in RUNS:
+        if args.only and name not in args.only:
+            continue
+        started = time.monotonic()
+        subprocess.run([str(BIN), "eval", "--episodes", str(episodes), "--out", str(args.out / name), "--label", name,
+                        *flags], check=True)
+        minutes[name] = (time.monotonic() - started) / 60
+    folders = [str(args.out / name) for name, _ in RUNS if (args.out / name / "results.json").exists()]
+    table = subprocess.run([str(BIN), "eval", "compare", *folders, "--plot", str(args.out / "metrics.png")],
+                           check=True, capture_output=True, text=True).stdout
+    print(table)
+    summary = {Path(f).name: json.loads((Path(f) / "results.json").read_text())["summary"] for f in folders}
+    if "oracle" in summary and "oracle-privileged-map" in summary:
+        ratio = summary["oracle"]["sr"] / max(1e-9, summary["oracle-privileged-map"]["sr"])
+        print(f"skill-layer fidelity SR_depth / SR_privileged = {ratio:.3f} (target >= 0.97)")
+    for name, s in summary.items():
+        rate = s.get("episodes_per_minute")
+        print(f"{name}: {s['episodes']} episodes, {rate:.1f} episodes/min" if rate else f"{name}: resumed")
+
+
+if __name__ == "__main__":
+    main()
