@@ -23,12 +23,14 @@ COPY shared/__init__.py shared/__init__.py
 COPY services/__init__.py services/__init__.py
 COPY cli/__init__.py cli/__init__.py
 COPY evaluation/__init__.py evaluation/__init__.py
+COPY dataset/__init__.py dataset/__init__.py
 RUN pip install ".${EXTRAS}"
 
 COPY shared shared
 COPY services services
 COPY cli cli
 COPY evaluation evaluation
+COPY dataset dataset
 COPY examples examples
 RUN pip install --no-deps . && agentvln --version
 

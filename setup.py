@@ -10,6 +10,7 @@ FOLDER_TO_PACKAGE = {
     "shared": "agentvln.shared",
     "services": "agentvln.services",
     "cli": "agentvln.cli",
+    "dataset": "agentvln.dataset",
     "evaluation": "agentvln.evaluation",
 }
 

@@ -6,7 +6,7 @@ from typing import Annotated
 
 import typer
 
-from agentvln.cli import episodes, eval, navigate, router, serve, skills, up  # noqa: A004
+from agentvln.cli import dataset, episodes, eval, navigate, router, serve, skills, up  # noqa: A004
 from agentvln.shared import __version__
 
 app = typer.Typer(
@@ -20,6 +20,7 @@ app.command("navigate")(navigate.navigate)
 app.add_typer(skills.app, name="skills")
 app.add_typer(episodes.app, name="episodes")
 app.add_typer(eval.app, name="eval")
+app.add_typer(dataset.app, name="dataset")
 
 
 def _version(value: bool) -> None:

@@ -99,3 +99,23 @@ def test_dtw_properties(a: list, b: list) -> None:
     assert dtw(a, a) == 0.0
     assert 0.0 < ndtw(a, b) <= 1.0
     assert path_length(a) >= 0
+
+
+def test_rxr_ce_episodes_are_accepted(tmp_path) -> None:  # noqa: ANN001
+    """RxR-CE's extra fields (language, timed instructions, ...) are kept, not required."""
+    import json
+
+    from agentvln.services.sim.episodes import load_episodes
+
+    rxr = {"episodes": [{
+        "episode_id": "1", "trajectory_id": 4, "scene_id": "mp3d/zsNo4HB9uLZ/zsNo4HB9uLZ.glb",
+        "start_position": [1.0, 0.1, 2.0], "start_rotation": [0, 0.7, 0, 0.7],
+        "goals": [{"position": [3.0, 0.1, 5.0], "radius": 3.0}], "reference_path": [[1, 0.1, 2], [3, 0.1, 5]],
+        "instruction": {"instruction_id": "7", "instruction_text": "Walk to the stairs.", "language": "en-US",
+                        "annotator_id": "2", "edit_distance": 0.1, "timed_instruction": [{"word": "Walk"}]},
+        "info": {"geodesic_distance": 3.6}}]}
+    path = tmp_path / "rxr.json"
+    path.write_text(json.dumps(rxr))
+    (ep,) = load_episodes(path)
+    assert ep.scene_key == "zsNo4HB9uLZ" and ep.instruction.instruction_text == "Walk to the stairs."
+    assert ep.goal == (3.0, -5.0) and len(ep.reference) == 2

@@ -1,0 +1,134 @@
+"""``agentvln dataset``: build AgentVLN-Instruct from expert rollouts; validate, audit, export it."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from agentvln.cli.common import err_console, fail, out_console
+
+app = typer.Typer(help="AgentVLN-Instruct: build (expert rollouts), validate, audit, export.", no_args_is_help=True)
+
+
+@app.command()
+def build(
+    out: Annotated[Path, typer.Option(help="dataset folder (a rerun resumes it)")] = Path("data/agentvln-instruct"),
+    episodes: Annotated[Path | None, typer.Option(help="R2R-CE episode file (default: generate --split)")] = None,
+    split: Annotated[str, typer.Option(help="train | val_seen | val_unseen")] = "train",
+    scenes: Annotated[int, typer.Option(min=1, max=100_000)] = 10,
+    per_scene: Annotated[int, typer.Option(min=1, max=1000)] = 10,
+    workers: Annotated[int, typer.Option(min=1, max=64, help="processes, each owning whole scenes")] = 1,
+    noise: Annotated[float, typer.Option(min=0, max=1, help="actuation noise factor (sim)")] = 0.0,
+    perturb: Annotated[float, typer.Option(min=0, max=0.5, help="share of steps executed off the expert's action")] = 0.05,
+    max_steps: Annotated[int, typer.Option(min=1, max=5000)] = 500,
+    quality: Annotated[int, typer.Option(min=10, max=100, help="JPEG quality")] = 85,
+) -> None:
+    """Expert rollouts over the episodes, written as schema v3 (columnar JSON + one LMDB per scene)."""
+    from agentvln.dataset.build import build as run_build
+    from agentvln.dataset.build import done_tasks
+    from agentvln.dataset.schema import GenerationConfig, audit
+    from agentvln.services.sim.episodes import generate_split, load_episodes
+
+    if episodes is not None:
+        try:
+            eps = load_episodes(episodes)
+        except ValueError as exc:
+            fail(str(exc), code=2)
+    else:
+        if split not in ("train", "val_seen", "val_unseen"):
+            fail(f"unknown split {split!r}: use train, val_seen or val_unseen", code=2)
+        eps = [e for _, es in generate_split(split, scenes, per_scene) for e in es]  # type: ignore[arg-type]
+    config = GenerationConfig(actuation_noise_factor=noise, perturbation_rate=perturb, max_steps=max_steps)
+    already = len([e for e in eps if str(e.episode_id) in done_tasks(out)])
+    if already:
+        err_console.print(f"resuming: {already} of {len(eps)} tasks already built")
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+               TimeRemainingColumn())
+    with Progress(*columns, console=err_console) as progress:
+        bar = progress.add_task("rollouts", total=len(eps), completed=already)
+        data = run_build(out, eps, config, workers=workers, quality=quality,
+                         on_task=lambda t: progress.update(bar, advance=1, description=f"rollouts ({t['scene_id']})"))
+    report = audit(data)
+    out_console.print_json(json.dumps(report))
+    err_console.print(f"wrote {out}/exploration_data.json(.gz) and {len({t['scene_id'] for t in data['tasks']})} LMDBs")
+
+
+@app.command()
+def validate(dataset: Annotated[Path, typer.Argument(help="dataset folder or exploration_data.json(.gz)")]) -> None:
+    """Check the official contract (column lengths, action codes, one STOP ending each success, ...)."""
+    from agentvln.dataset.build import load
+    from agentvln.dataset.schema import validate as check
+
+    try:
+        data = load(dataset)
+    except ValueError as exc:
+        fail(str(exc), code=2)
+    errors = check(data)
+    for line in errors[:50]:
+        err_console.print(line, highlight=False, markup=False)
+    if errors:
+        fail(f"{len(errors)} contract violation(s) in {len(data['tasks'])} tasks", code=1)
+    out_console.print(f"valid: {len(data['tasks'])} tasks, schema v{data.get('schema_version')}")
+
+
+@app.command("audit")
+def audit_cmd(dataset: Annotated[Path, typer.Argument(help="dataset folder or exploration_data.json(.gz)")]) -> None:
+    """Label counts per mode, candidate recall@5, and label conflicts (identical frames, different labels)."""
+    from agentvln.dataset.build import frame, load
+    from agentvln.dataset.schema import audit, samples
+
+    try:
+        data = load(dataset)
+    except ValueError as exc:
+        fail(str(exc), code=2)
+    report = audit(data)
+    root = dataset if dataset.is_dir() else dataset.parent
+    seen: dict[bytes, str] = {}
+    conflicts = 0
+    for task in data["tasks"]:
+        for s in samples(task):
+            jpeg = frame(root, task["scene_id"], task["task_id"], s["step"])
+            if jpeg is None:
+                continue
+            key = jpeg
+            text = json.dumps({k: v for k, v in s.items() if k != "step"})
+            conflicts += key in seen and seen[key] != text
+            seen.setdefault(key, text)
+    report["label_conflicts"] = conflicts
+    out_console.print_json(json.dumps(report))
+
+
+@app.command()
+def export(
+    dataset: Annotated[Path, typer.Argument(help="dataset folder")],
+    out: Annotated[Path, typer.Option(help="output folder: train.jsonl + images/")] = Path("data/agentvln-chat"),
+    dialect: Annotated[str, typer.Option(help="agentvln | tools")] = "agentvln",
+    export_format: Annotated[str, typer.Option("--format", help="qwen (chat messages with image files)")] = "qwen",
+    history: Annotated[int, typer.Option(min=0, max=32)] = 8,
+) -> None:
+    """Chat-format JSONL for generic trainers, prompts from the brain's own builders."""
+    from agentvln.dataset.build import load
+    from agentvln.dataset.export import export as run_export
+
+    if export_format != "qwen":
+        fail(f"unknown format {export_format!r}: qwen is the one there is", code=2)
+    if dialect not in ("agentvln", "tools"):
+        fail(f"unknown dialect {dialect!r}: agentvln or tools", code=2)
+    try:
+        data = load(dataset)
+    except ValueError as exc:
+        fail(str(exc), code=2)
+    out.mkdir(parents=True, exist_ok=True)
+    n = 0
+    with (out / "train.jsonl").open("w") as fh:
+        try:
+            for record in run_export(dataset, data, out, dialect=dialect, history=history):  # type: ignore[arg-type]
+                fh.write(json.dumps(record) + "\n")
+                n += 1
+        except ValueError as exc:
+            fail(str(exc), code=1)
+    err_console.print(f"wrote {n} samples to {out}/train.jsonl")
