@@ -24,6 +24,7 @@ COPY services/__init__.py services/__init__.py
 COPY cli/__init__.py cli/__init__.py
 COPY evaluation/__init__.py evaluation/__init__.py
 COPY dataset/__init__.py dataset/__init__.py
+COPY training/__init__.py training/__init__.py
 RUN pip install ".${EXTRAS}"
 
 COPY shared shared
@@ -31,6 +32,7 @@ COPY services services
 COPY cli cli
 COPY evaluation evaluation
 COPY dataset dataset
+COPY training training
 COPY examples examples
 RUN pip install --no-deps . && agentvln --version
 

@@ -11,6 +11,7 @@ FOLDER_TO_PACKAGE = {
     "services": "agentvln.services",
     "cli": "agentvln.cli",
     "dataset": "agentvln.dataset",
+    "training": "agentvln.training",
     "evaluation": "agentvln.evaluation",
 }
 

@@ -6,7 +6,7 @@ from typing import Annotated
 
 import typer
 
-from agentvln.cli import dataset, episodes, eval, navigate, router, serve, skills, up  # noqa: A004
+from agentvln.cli import dataset, episodes, eval, navigate, router, serve, skills, train, up  # noqa: A004
 from agentvln.shared import __version__
 
 app = typer.Typer(
@@ -17,6 +17,7 @@ app.command("router")(router.router)
 app.command("serve")(serve.serve)
 app.command("up")(up.up)
 app.command("navigate")(navigate.navigate)
+app.command("train")(train.train)
 app.add_typer(skills.app, name="skills")
 app.add_typer(episodes.app, name="episodes")
 app.add_typer(eval.app, name="eval")

@@ -1,0 +1,237 @@
+"""Fine-tunes Qwen2.5-VL (or Qwen3-VL) on the chat export of AgentVLN-Instruct.
+
+The paper's recipe: the vision encoder and the multimodal projector (merger) frozen, AdamW, cosine
+schedule, peak lr 2e-5, warmup ratio 0.03, effective batch 128 by gradient accumulation, 8 history
+frames (the export's). Where the paper is silent, the official code's choices: weight decay only
+on matrices (not biases or norms), a separate lr for the embeddings/LM head, loss only on the
+assistant response. bf16 and gradient checkpointing on a GPU, fp32 on the CPU; resumable;
+multi-GPU by ``accelerate launch`` (the loop runs under an ``Accelerator``); optional LoRA (peft).
+
+The model is loaded and prompted exactly as the brain's transformers backend does (same loader,
+same image budgets, same chat template), and saved as a folder that backend loads as is.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import random
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, Field
+
+log = logging.getLogger(__name__)
+
+
+class TrainConfig(BaseModel):
+    model: Path = Field(description="a local Qwen2.5-VL / Qwen3-VL folder (never a hub id)")
+    data: Path = Field(description="an `agentvln dataset export --format qwen` folder (train.jsonl + images/)")
+    out: Path
+    lr: float = Field(default=2e-5, gt=0)
+    embedding_lr: float | None = Field(default=None, gt=0, description="embeddings and LM head (default: lr)")
+    weight_decay: float = Field(default=0.0, ge=0)
+    warmup_ratio: float = Field(default=0.03, ge=0, lt=1)
+    batch_size: int = Field(default=128, ge=1, description="effective batch (gradient accumulation)")
+    micro_batch: int = Field(default=1, ge=1, le=1, description="samples per forward (1: no padding)")
+    epochs: float = Field(default=1.0, gt=0)
+    max_steps: int | None = Field(default=None, ge=1, description="optimizer steps (overrides epochs)")
+    grad_clip: float = Field(default=1.0, gt=0)
+    seed: int = 0
+    save_every: int = Field(default=50, ge=1, description="optimizer steps between resumable checkpoints")
+    current_max_pixels: int = 640 * 480
+    history_max_pixels: int = 128 * 28 * 28
+    lora_rank: int | None = Field(default=None, ge=1, le=256, description="train LoRA adapters instead (merged at save)")
+    gradient_checkpointing: bool | None = Field(default=None, description="default: on for GPUs")
+
+
+def read_samples(data: Path) -> list[dict[str, Any]]:
+    path = data / "train.jsonl"
+    try:
+        lines = path.read_text().splitlines()
+    except OSError as exc:
+        raise ValueError(f"cannot read {path}: {exc.strerror}") from None
+    out = []
+    for n, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+            messages = record["messages"]
+            ok = (isinstance(messages, list) and len(messages) >= 2 and messages[-1].get("role") == "assistant"
+                  and isinstance(messages[-1].get("content"), str))
+        except (ValueError, KeyError, AttributeError, TypeError):
+            ok = False
+        if not ok:
+            raise ValueError(f"{path}:{n} is not a chat record with an assistant answer")
+        out.append(record)
+    if not out:
+        raise ValueError(f"{path} holds no samples")
+    return out
+
+
+def model_messages(record: dict[str, Any], root: Path, current_max_pixels: int,
+                   history_max_pixels: int) -> list[dict[str, Any]]:
+    """File images become PIL images with the inference budgets (the last image is the current frame)."""
+    from PIL import Image
+
+    from agentvln.services.brain.backends.transformers_vlm import fit_pixels
+
+    messages = []
+    for m in record["messages"]:
+        if isinstance(m["content"], str):
+            messages.append(m)
+            continue
+        images = [c for c in m["content"] if c["type"] == "image"]
+        content = []
+        for c in m["content"]:
+            if c["type"] == "image":
+                import numpy as np
+
+                budget = current_max_pixels if c is images[-1] else history_max_pixels
+                try:
+                    with Image.open(root / c["image"]) as im:
+                        content.append({"type": "image", "image": fit_pixels(np.asarray(im.convert("RGB")), budget)})
+                except OSError as exc:
+                    raise ValueError(f"sample {record.get('id')}: cannot read image {c['image']}: {exc}") from None
+            else:
+                content.append(c)
+        messages.append({**m, "content": content})
+    return messages
+
+
+def encode(processor: Any, messages: list[dict[str, Any]]) -> dict[str, Any]:
+    """Token ids with labels only on the assistant's answer (everything the prompt renders is -100)."""
+    full = processor.apply_chat_template(messages, tokenize=True, return_dict=True, return_tensors="pt")
+    prompt = processor.apply_chat_template(messages[:-1], add_generation_prompt=True, tokenize=True,
+                                           return_dict=True, return_tensors="pt")
+    n = prompt["input_ids"].shape[1]
+    if not bool((full["input_ids"][0, :n] == prompt["input_ids"][0]).all()):
+        raise ValueError("the chat template does not render the prompt as a prefix of the conversation")
+    labels = full["input_ids"].clone()
+    labels[:, :n] = -100
+    return {**full, "labels": labels}
+
+
+def trainable(model: Any, config: TrainConfig) -> Any:
+    """Freeze the vision tower and its merger; optionally wrap the language model with LoRA."""
+    model.model.visual.requires_grad_(False)
+    if config.lora_rank:
+        try:
+            from peft import LoraConfig, get_peft_model
+        except ImportError:
+            raise ValueError("LoRA needs peft: pip install peft") from None
+        lora = LoraConfig(r=config.lora_rank, lora_alpha=2 * config.lora_rank, lora_dropout=0.0,
+                          target_modules=r".*language_model.*\.(q|k|v|o|gate|up|down)_proj")
+        model = get_peft_model(model, lora)
+    return model
+
+
+def param_groups(model: Any, config: TrainConfig) -> list[dict[str, Any]]:
+    decay, no_decay, embed = [], [], []
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        if "embed_tokens" in name or "lm_head" in name:
+            embed.append(p)
+        elif p.ndim < 2:
+            no_decay.append(p)
+        else:
+            decay.append(p)
+    groups = [{"params": decay, "weight_decay": config.weight_decay, "lr": config.lr},
+              {"params": no_decay, "weight_decay": 0.0, "lr": config.lr},
+              {"params": embed, "weight_decay": 0.0, "lr": config.embedding_lr or config.lr}]
+    return [g for g in groups if g["params"]]
+
+
+def train(config: TrainConfig, on_step: Callable[[int, int, float], None] | None = None) -> dict[str, Any]:
+    """Runs to the end (or resumes); returns the loss history and where the checkpoint is."""
+    import torch
+    from accelerate import Accelerator
+    from transformers import get_cosine_schedule_with_warmup
+
+    from agentvln.services.brain.vlm.loader import load_model, load_processor
+
+    records = read_samples(config.data)
+    accelerator = Accelerator(gradient_accumulation_steps=max(1, config.batch_size // config.micro_batch))
+    device = "cuda" if accelerator.device.type == "cuda" else "cpu"
+    processor = load_processor(config.model)
+    model, _ = load_model(config.model, device)
+    model.train()
+    if config.gradient_checkpointing if config.gradient_checkpointing is not None else device == "cuda":
+        model.gradient_checkpointing_enable()
+    model = trainable(model, config)
+    accum = max(1, config.batch_size // config.micro_batch)
+    total = config.max_steps or max(1, math.ceil(len(records) * config.epochs / accum))
+    optimizer = torch.optim.AdamW(param_groups(model, config), lr=config.lr)
+    scheduler = get_cosine_schedule_with_warmup(optimizer, math.ceil(config.warmup_ratio * total), total)
+    model, optimizer, scheduler = accelerator.prepare(model, optimizer, scheduler)
+    state_dir = config.out / "trainer-state"
+    step, history = 0, []
+    if (state_dir / "progress.json").exists():
+        accelerator.load_state(str(state_dir))
+        progress = json.loads((state_dir / "progress.json").read_text())
+        step, history = progress["step"], progress["losses"]
+        log.info("resuming at step %d of %d", step, total)
+    for batch_losses in _batches(records, config, processor, accum, step, total):
+        losses = []
+        for inputs in batch_losses:
+            with accelerator.accumulate(model):
+                inputs = {k: v.to(accelerator.device) for k, v in inputs.items()}
+                loss = model(**inputs).loss
+                accelerator.backward(loss)
+                if accelerator.sync_gradients:
+                    accelerator.clip_grad_norm_(model.parameters(), config.grad_clip)
+                optimizer.step()
+                scheduler.step()
+                optimizer.zero_grad()
+                losses.append(float(loss.detach()))
+        step += 1
+        history.append(sum(losses) / len(losses))
+        if on_step is not None:
+            on_step(step, total, history[-1])
+        if step % config.save_every == 0 and step < total:
+            _save_state(accelerator, state_dir, step, history)
+    _save(accelerator, model, processor, config)
+    _save_state(accelerator, state_dir, step, history)
+    return {"steps": step, "losses": history, "checkpoint": str(config.out)}
+
+
+def _batches(records: list[dict[str, Any]], config: TrainConfig, processor: Any, accum: int, start: int,
+             total: int) -> Iterator[list[dict[str, Any]]]:
+    """Optimizer step ``start`` .. ``total``: each a list of ``accum`` encoded samples (a seeded order per epoch)."""
+    order: list[int] = []
+    epoch = 0
+    for step in range(total):
+        batch = []
+        while len(batch) < accum:
+            if not order:
+                order = list(range(len(records)))
+                random.Random(config.seed + epoch).shuffle(order)
+                epoch += 1
+            batch.append(order.pop())
+        if step < start:
+            continue
+        yield [encode(processor, model_messages(records[i], config.data, config.current_max_pixels,
+                                                config.history_max_pixels)) for i in batch]
+
+
+def _save_state(accelerator: Any, state_dir: Path, step: int, history: list[float]) -> None:
+    state_dir.mkdir(parents=True, exist_ok=True)
+    accelerator.save_state(str(state_dir))
+    (state_dir / "progress.json").write_text(json.dumps({"step": step, "losses": history}))
+
+
+def _save(accelerator: Any, model: Any, processor: Any, config: TrainConfig) -> None:
+    """A folder the brain's transformers backend loads as is (LoRA merged into the weights)."""
+    accelerator.wait_for_everyone()
+    if not accelerator.is_main_process:
+        return
+    model = accelerator.unwrap_model(model)
+    if config.lora_rank:
+        model = model.merge_and_unload()
+    model.save_pretrained(config.out)
+    processor.save_pretrained(config.out)
+    (config.out / "agentvln-training.json").write_text(config.model_dump_json(indent=2))
