@@ -61,34 +61,74 @@ def export(root: Path, data: dict[str, Any], out: Path, dialect: Literal["agentv
             step = sample["step"]
             past = [i for i in saved if i < step]
             shown = [past[k] for k in agentvln.sample_history(len(past), history)]
-            paths = [_image(root, images, task, i) for i in [*shown, step]]
             pixels = [tuple(p) for p in task["pixel_coords"][step]]
+            paths = [_image(root, images, task, i) for i in shown]
+            # the tools loop shows the current frame with the numbered candidate markers drawn on it
+            paths.append(_image(root, images, task, step, marked=pixels if dialect == "tools" else None))
+            head = f"These are your historical observations: {'<image>' * len(shown)}. " if shown else ""
             if dialect == "agentvln":
                 prompt, system = builder.build(task["instruction"], pixels, len(shown)), None
             else:
-                head = f"These are your historical observations: {'<image>' * len(shown)}. " if shown else ""
                 text = tools_dialect.user_text(task["instruction"], [(k, *p) for k, p in enumerate(pixels)], [])
                 prompt, system = f"{head}Current view: <image>.\n{text}", tools_dialect.SYSTEM
-            content: list[dict[str, Any]] = []
-            parts = prompt.split("<image>")
-            for k, part in enumerate(parts):
-                if part:
-                    content.append({"type": "text", "text": part})
-                if k < len(paths):
-                    content.append({"type": "image", "image": paths[k]})
-            messages = ([{"role": "system", "content": system}] if system else []) + [
-                {"role": "user", "content": content}, {"role": "assistant", "content": label(sample, dialect)}]
-            yield {"id": f"{task['scene_id']}/{task['task_id']}/{step}", "mode": sample["mode"],
-                   "action_names": [ACTIONS[a] for a in sample.get("actions", [])], "messages": messages}
+            content = _content(prompt, paths)
+            sid = f"{task['scene_id']}/{task['task_id']}/{step}"
+            qd = (task.get("qd_pcot") or [None] * (step + 1))[step] if dialect == "tools" else None
+            if qd and sample["mode"] == "target":
+                # QD-PCoT as the tools loop runs it: the question first, then (its answer appended to the
+                # user text) the pixel - two records, each exactly an inference prompt
+                ask = {"name": qd["skill"].replace("/", "__"), "arguments": qd["arguments"]}
+                yield _record(f"{sid}/ask", "question", system, content,
+                              f"<tool_call>\n{json.dumps(ask)}\n</tool_call>", sample)
+                text = tools_dialect.user_text(task["instruction"], [(k, *p) for k, p in enumerate(pixels)],
+                                               [qd["answer"]])
+                content = _content(f"{head}Current view: <image>.\n{text}", paths)
+            yield _record(sid, sample["mode"], system, content, label(sample, dialect), sample)
 
 
-def _image(root: Path, images: Path, task: dict[str, Any], step: int) -> str:
-    rel = Path(task["scene_id"]) / task["task_id"] / f"step_{step:04d}.jpg"
+def _content(prompt: str, paths: list[str]) -> list[dict[str, Any]]:
+    """Text and image parts in the prompt's ``<image>`` order."""
+    content: list[dict[str, Any]] = []
+    for k, part in enumerate(prompt.split("<image>")):
+        if part:
+            content.append({"type": "text", "text": part})
+        if k < len(paths):
+            content.append({"type": "image", "image": paths[k]})
+    return content
+
+
+def _record(sid: str, mode: str, system: str | None, content: list[dict[str, Any]], answer: str,
+            sample: dict[str, Any]) -> dict[str, Any]:
+    messages = ([{"role": "system", "content": system}] if system else []) + [
+        {"role": "user", "content": content}, {"role": "assistant", "content": answer}]
+    return {"id": sid, "mode": mode, "action_names": [ACTIONS[a] for a in sample.get("actions", [])],
+            "messages": messages}
+
+
+def _image(root: Path, images: Path, task: dict[str, Any], step: int,
+           marked: list[tuple[float, float]] | None = None) -> str:
+    rel = Path(task["scene_id"]) / task["task_id"] / f"step_{step:04d}{'_marked' if marked is not None else ''}.jpg"
     path = images / rel
     if not path.exists():
         data = frame(root, task["scene_id"], task["task_id"], step)
         if data is None:
             raise ValueError(f"no frame {task['task_id']}/rgb/step_{step:04d} in {task['scene_id']}.lmdb")
+        if marked is not None:
+            data = _draw_markers(data, marked)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(data)
     return str(Path("images") / rel)
+
+
+def _draw_markers(jpeg: bytes, pixels: list[tuple[float, float]]) -> bytes:
+    """The brain's own marker drawing (perception's overlay), so the picture matches inference."""
+    import cv2
+    import numpy as np
+
+    from agentvln.services.perception.overlay import MarkerStyle, draw_candidates, encode_image
+    from agentvln.shared.messages import CandidateWaypoint
+
+    rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    cands = [CandidateWaypoint(id=k, pixel=(float(u), float(v)), world=(0.0, 0.0, 0.0), distance=0.0, bearing=0.0)
+             for k, (u, v) in enumerate(pixels)]
+    return encode_image(draw_candidates(rgb, cands, MarkerStyle()), "jpeg", quality=90)

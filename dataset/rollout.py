@@ -143,7 +143,8 @@ def rollout(world: SimWorld, episode: Episode, config: GenerationConfig, candida
     cols: dict[str, list[Any]] = {k: [] for k in (
         "topdown_coords", "pixel_coords", "world_coords", "visibility_status", "history_info", "trajectory_pixel",
         "trajectory_world", "trajectory_status", "trajectory_goal_distances", "trajectory_is_endpoint", "actions",
-        "floor_ids", "floor_heights", "floor_transition", "expert_candidate_indices", "perturbed", "executed_actions")}
+        "floor_ids", "floor_heights", "floor_transition", "expert_candidate_indices", "perturbed", "executed_actions",
+        "qd_pcot")}
     out = Rollout(task={})
     reason, best, since_best, blocked = "max_steps", math.inf, 0, False
     for _step in range(config.max_steps):
@@ -158,6 +159,7 @@ def rollout(world: SimWorld, episode: Episode, config: GenerationConfig, candida
         action = expert.action(here, body.yaw, path, blocked=blocked)
         pixel, index = trajectory_target(frame, path, config.trajectory_max_distance_m)
         _record(cols, expert, candidates, pixel, path[index] if index is not None else None, action, truth)
+        cols["qd_pcot"].append(_qd_pcot(world, episode, cols) if config.qd_pcot else None)
         out.frames.append(frame.rgb)
         if action == 0:
             reason = "reached_goal"
@@ -189,6 +191,29 @@ def rollout(world: SimWorld, episode: Episode, config: GenerationConfig, candida
     if out.task["termination_reason"] == "reached_goal" and not out.task["success"]:
         out.task["termination_reason"] = "follower_failure"
     return out
+
+
+def _qd_pcot(world: SimWorld, episode: Episode, cols: dict[str, list[Any]]) -> dict[str, Any] | None:
+    """Under ambiguity (the goal visible as a target and another object of its category in view), the
+    expert first asks perception which one is which: the question, its answer, then the pixel."""
+    label, instance = episode.info.get("goal_category"), episode.info.get("goal_instance")
+    if not (cols["trajectory_is_endpoint"][-1] and cols["trajectory_pixel"][-1] and cols["actions"][-1] != 0
+            and label and instance is not None):
+        return None
+    from agentvln.services.perception.detect import SimInstanceDetector
+    from agentvln.services.perception.measure import answer_object
+
+    assert world.scene is not None
+    frame = world.observe(instances=True)
+    seen = [d for d in SimInstanceDetector().detect(frame, world.scene.instance_categories()) if d.label == label]
+    goal = [d for d in seen if d.instance == instance]
+    if len(seen) < 2 or not goal:
+        return None
+    u, v = goal[0].pixel
+    question = f"How far is the {label.replace('_', ' ')} <{u:.0f}, {v:.0f}> in front of me?"
+    answer = answer_object(seen, label, (u, v))
+    return {"skill": "perception/measure", "arguments": {"question": question}, "answer": answer.answer,
+            "object_pixel": [round(u), round(v)], "pixel": cols["trajectory_pixel"][-1]}
 
 
 def _record(cols: dict[str, list[Any]], expert: Expert, candidates: list[CandidateWaypoint],

@@ -5,8 +5,9 @@ entry per episode, each column a list with one entry per step) and ``visibility_
 in one LMDB per scene under ``{task_id}/rgb/step_{step:04d}`` (JPEG, BGR as OpenCV writes it).
 
 Our extensions are extra per-task columns the official loader ignores: ``perturbed`` (the step's
-executed action was a deliberate off-path perturbation, not the expert's label) and
-``executed_actions``.
+executed action was a deliberate off-path perturbation, not the expert's label),
+``executed_actions``, and ``qd_pcot`` (null, or a QD-PCoT round at a target step under ambiguity:
+the ``perception/measure`` question the expert asks, the answer, and the target pixel it then gives).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ COLUMNS = ("topdown_coords", "pixel_coords", "world_coords", "visibility_status"
            "trajectory_pixel", "trajectory_world", "trajectory_status", "trajectory_goal_distances",
            "trajectory_is_endpoint", "actions", "floor_ids", "floor_heights", "floor_transition",
            "expert_candidate_indices")
-EXTENSION_COLUMNS = ("perturbed", "executed_actions")
+EXTENSION_COLUMNS = ("perturbed", "executed_actions", "qd_pcot")
 
 
 class GenerationConfig(BaseModel):
@@ -47,6 +48,7 @@ class GenerationConfig(BaseModel):
     trajectory_max_distance_m: float = 10.0
     perturbation_rate: float = 0.0
     perturbation_seed: int = 7
+    qd_pcot: bool = True
 
 
 def lmdb_key(task_id: str, step: int, kind: str = "rgb") -> bytes:

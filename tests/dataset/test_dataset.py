@@ -132,3 +132,27 @@ def test_a_rerun_resumes(dataset: Path) -> None:
                    timeout=120)
     assert done.returncode == 0 and "resuming: 3 of 3 tasks already built" in done.stderr
     assert (dataset / "tasks.jsonl").read_text() == before
+
+
+def test_qd_pcot_rounds_under_ambiguity_export_as_question_then_answer(tmp_path: Path) -> None:
+    """Train episode 8 (scene apt1-000002) ends at one of two plants in view: the expert asks first."""
+    from agentvln.services.sim.episodes import generate_split, save_episodes
+
+    (episode,) = [e for _, es in generate_split("train", 3, 3) for e in es if e.episode_id == 8]
+    source = tmp_path / "one.json.gz"
+    save_episodes(source, [episode])
+    built = run_cli("dataset", "build", "--episodes", str(source), "--out", str(tmp_path / "ds"), timeout=300)
+    assert built.returncode == 0, built.stderr
+    task = load(tmp_path / "ds")["tasks"][0]
+    rounds = [q for q in task["qd_pcot"] if q]
+    assert len(task["qd_pcot"]) == task["total_steps"] and rounds
+    assert rounds[0]["skill"] == "perception/measure" and "I see 2" in rounds[0]["answer"]
+    exported = run_cli("dataset", "export", str(tmp_path / "ds"), "--out", str(tmp_path / "chat"), "--dialect", "tools")
+    assert exported.returncode == 0, exported.stderr
+    records = [json.loads(line) for line in (tmp_path / "chat" / "train.jsonl").read_text().splitlines()]
+    i = next(k for k, r in enumerate(records) if r["mode"] == "question")
+    ask, answer = records[i], records[i + 1]
+    assert parse_tool_call(ask["messages"][-1]["content"]).skill == "perception/measure"
+    assert "Perception answered: " + rounds[0]["answer"] in answer["messages"][-2]["content"][-1]["text"]
+    final = parse_tool_call(answer["messages"][-1]["content"])
+    assert final.skill == "planner/navigate" and final.arguments["pixel"] == rounds[0]["pixel"]
