@@ -12,9 +12,11 @@ import pytest
 import yaml
 
 import agentvln.cli
+import agentvln.dataset
 import agentvln.evaluation
 import agentvln.services
 import agentvln.shared
+import agentvln.training
 from agentvln.cli.serve import SERVICES, load_service
 from tests.support import REPO
 
@@ -26,6 +28,8 @@ def test_folders_map_onto_the_agentvln_import_root() -> None:
     assert Path(agentvln.services.__file__).parent == REPO / "services"
     assert Path(agentvln.cli.__file__).parent == REPO / "cli"
     assert Path(agentvln.evaluation.__file__).parent == REPO / "evaluation"
+    assert Path(agentvln.dataset.__file__).parent == REPO / "dataset"
+    assert Path(agentvln.training.__file__).parent == REPO / "training"
 
 
 def test_every_service_folder_has_a_readme() -> None:
