@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import asyncio
+import signal
 import time
 from pathlib import Path
 from typing import Annotated
@@ -63,11 +64,20 @@ def evaluate(
                            episode_timeout_s=episode_timeout, label=label)
     except ValueError as exc:
         fail(f"bad options: {exc}", code=2)
-    summary = asyncio.run(_run(config, loaded, episode_file, out, workers, plots, connect, robots, namespace))
+    signal.signal(signal.SIGTERM, _interrupt)  # stop like Ctrl-C: the launched services are shut down too
+    try:
+        summary = asyncio.run(_run(config, loaded, episode_file, out, workers, plots, connect, robots, namespace))
+    except KeyboardInterrupt:
+        fail(f"interrupted; the finished episodes are in {out}/episodes.jsonl - rerun the same command to resume",
+             code=130)
     from agentvln.evaluation.report import markdown
 
     out_console.print(markdown([summary]), highlight=False, markup=False, soft_wrap=True)
     err_console.print(f"wrote {out}/results.json, episodes.csv, summary.md, plots/", highlight=False)
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
 
 
 def _episodes(episodes: Path | None, split: str, scenes: int, per_scene: int, out: Path) -> tuple[Path, list]:
