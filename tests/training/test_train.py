@@ -93,3 +93,15 @@ async def test_the_checkpoint_drives_the_brain_through_an_episode(trained: Path,
     assert done["decisions"] >= 1
     events = await client.call("brain/events", {"task_id": task["task_id"]}, timeout=10)
     assert events["events"][0]["data"]["backend"] == "transformers"
+
+
+def test_lora_trains_adapters_and_saves_a_plain_merged_checkpoint(tiny: Path, chat: Path, tmp_path: Path) -> None:
+    out = tmp_path / "lora"
+    done = run_cli("train", "--model", str(tiny), "--data", str(chat), "--out", str(out), "--lr", "5e-3",
+                   "--batch-size", "2", "--max-steps", "6", "--lora-rank", "4", timeout=300)
+    assert done.returncode == 0, done.stderr
+    before, after = _weights(tiny), _weights(out)
+    assert set(after) == set(before)  # merged: no adapter tensors left, the brain loads it as is
+    assert all(before[k].equal(after[k]) for k in before if k.startswith("visual."))
+    changed = [k for k in before if k.startswith("model.") and not before[k].equal(after[k])]
+    assert changed and all(k.endswith("proj.weight") for k in changed)  # only where the adapters were
