@@ -58,8 +58,8 @@ def main() -> None:
         ratio = summary["oracle"]["sr"] / max(1e-9, summary["oracle-privileged-map"]["sr"])
         print(f"skill-layer fidelity SR_depth / SR_privileged = {ratio:.3f} (target >= 0.97)")
     for name, s in summary.items():
-        rate = s.get("episodes_per_minute")
-        print(f"{name}: {s['episodes']} episodes, {rate:.1f} episodes/min" if rate else f"{name}: resumed")
+        print(f"{name}: {s['episodes']} episodes, {s['mean_wall_s']:.1f} s each = {60 / s['mean_wall_s']:.1f} "
+              f"episodes/min per worker (reset to truth, excluding the services' start)")
 
 
 if __name__ == "__main__":

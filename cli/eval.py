@@ -155,7 +155,7 @@ async def _run(config, episodes: list, episode_file: Path, out: Path, workers: i
             stack.__exit__(None, None, None)
     wanted = {str(e.episode_id) for e in episodes}
     records = [r for k, r in results.records.items() if k in wanted]
-    return write_outputs(out, config, records, time.monotonic() - started if todo else None)
+    return write_outputs(out, config, records, (len(todo), time.monotonic() - started))
 
 
 async def _wait_live(clients: dict, stack, timeout: float = 120.0) -> None:  # noqa: ANN001

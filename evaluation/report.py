@@ -31,7 +31,8 @@ def _versions() -> dict[str, str]:
     return out
 
 
-def summary(config: RunConfig, records: list[EpisodeRecord], wall_s: float | None = None) -> dict[str, Any]:
+def summary(config: RunConfig, records: list[EpisodeRecord], run: tuple[int, float] | None = None) -> dict[str, Any]:
+    """Means and counts; ``run`` is (episodes run, seconds) of this invocation (a resumed run ran fewer)."""
     scored = [r for r in records if r.metrics is not None]
     means = summarize([r.metrics for r in scored])  # type: ignore[misc]
     means.pop("episodes", None)
@@ -41,8 +42,9 @@ def summary(config: RunConfig, records: list[EpisodeRecord], wall_s: float | Non
         out[f"mean_{field}"] = float(np.mean([getattr(r, field) for r in records])) if records else 0.0
     out["mean_path_length"] = float(np.mean([r.metrics.path_length for r in scored])) if scored else 0.0  # type: ignore[union-attr]
     out["outcomes"] = dict(Counter(_outcome_class(r.outcome) for r in records).most_common())
-    if wall_s:
-        out["episodes_per_minute"] = len(records) / wall_s * 60
+    if run and run[0] and run[1] > 0:
+        out["last_invocation"] = {"episodes": run[0], "seconds": round(run[1], 1),
+                                  "episodes_per_minute": run[0] / run[1] * 60}
     return out
 
 
@@ -55,8 +57,9 @@ def _outcome_class(outcome: str) -> str:
     return outcome
 
 
-def write_outputs(folder: Path, config: RunConfig, records: list[EpisodeRecord], wall_s: float | None) -> dict[str, Any]:
-    s = summary(config, records, wall_s)
+def write_outputs(folder: Path, config: RunConfig, records: list[EpisodeRecord],
+                  run: tuple[int, float] | None) -> dict[str, Any]:
+    s = summary(config, records, run)
     results = {"config": config.model_dump(), "versions": _versions(), "summary": s,
                "episodes": [r.model_dump() for r in records]}
     (folder / "results.json").write_text(json.dumps(results, indent=1, default=str))
