@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import multiprocessing
 import random
 from collections import defaultdict
 from collections.abc import Callable, Iterator
@@ -102,7 +103,8 @@ def _run(out: Path, scenes: list[list[Episode]], config: GenerationConfig, worke
         for eps in scenes:
             yield build_scene(out, eps, config, quality)
         return
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    # spawn, not fork: a forked child would inherit the parent's GL state (MuJoCo's EGL) and hang
+    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = [pool.submit(build_scene, out, eps, config, quality) for eps in scenes]
         for future in as_completed(futures):
             yield future.result()

@@ -109,7 +109,7 @@ def bars(path: Path, summaries: list[dict[str, Any]]) -> None:
 
     path.parent.mkdir(parents=True, exist_ok=True)
     metrics = ["sr", "os", "spl", "ndtw", "sdtw"]
-    fig, ax = plt.subplots(figsize=(max(6, 1.6 * len(metrics) * max(1, len(summaries)) / 2), 4), dpi=100)
+    fig, ax = plt.subplots(figsize=(min(12.0, 5 + 0.5 * len(metrics) * max(1, len(summaries)) / 2), 4.5), dpi=100)
     width = 0.8 / max(1, len(summaries))
     x = np.arange(len(metrics))
     for i, s in enumerate(summaries):

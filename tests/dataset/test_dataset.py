@@ -156,3 +156,18 @@ def test_qd_pcot_rounds_under_ambiguity_export_as_question_then_answer(tmp_path:
     assert "Perception answered: " + rounds[0]["answer"] in answer["messages"][-2]["content"][-1]["text"]
     final = parse_tool_call(answer["messages"][-1]["content"])
     assert final.skill == "planner/navigate" and final.arguments["pixel"] == rounds[0]["pixel"]
+
+
+def test_a_parallel_build_over_scenes_gives_the_same_tasks(tmp_path: Path, dataset: Path) -> None:
+    """Two worker processes, each owning a scene (spawned, never forked: GL state does not survive a fork)."""
+    out = tmp_path / "parallel"
+    done = run_cli("dataset", "build", "--out", str(out), "--scenes", "2", "--per-scene", "1", "--workers", "2",
+                   "--perturb", "0.1", timeout=300)
+    assert done.returncode == 0, done.stderr
+    data = load(out)
+    assert sorted(t["scene_id"] for t in data["tasks"]) == ["apt1-000000", "apt1-000001"]
+    assert validate(data) == [] and all(t["success"] for t in data["tasks"])
+    assert (out / "apt1-000000.lmdb").is_dir() and (out / "apt1-000001.lmdb").is_dir()
+    same = load(dataset)["tasks"][0]  # the serial build of scene 0's first episode
+    mine = next(t for t in data["tasks"] if t["task_id"] == same["task_id"])
+    assert mine["actions"] == same["actions"]  # seeded: the same rollout in a worker process
