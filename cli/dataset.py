@@ -60,13 +60,9 @@ def build(
 @app.command()
 def validate(dataset: Annotated[Path, typer.Argument(help="dataset folder or exploration_data.json(.gz)")]) -> None:
     """Check the official contract (column lengths, action codes, one STOP ending each success, ...)."""
-    from agentvln.dataset.build import load
     from agentvln.dataset.schema import validate as check
 
-    try:
-        data = load(dataset)
-    except ValueError as exc:
-        fail(str(exc), code=2)
+    data = _load(dataset)
     errors = check(data)
     for line in errors[:50]:
         err_console.print(line, highlight=False, markup=False)
@@ -78,13 +74,10 @@ def validate(dataset: Annotated[Path, typer.Argument(help="dataset folder or exp
 @app.command("audit")
 def audit_cmd(dataset: Annotated[Path, typer.Argument(help="dataset folder or exploration_data.json(.gz)")]) -> None:
     """Label counts per mode, candidate recall@5, and label conflicts (identical frames, different labels)."""
-    from agentvln.dataset.build import frame, load
+    from agentvln.dataset.build import frame
     from agentvln.dataset.schema import audit, samples
 
-    try:
-        data = load(dataset)
-    except ValueError as exc:
-        fail(str(exc), code=2)
+    data = _load(dataset)
     report = audit(data)
     root = dataset if dataset.is_dir() else dataset.parent
     seen: dict[bytes, str] = {}
@@ -111,17 +104,13 @@ def export(
     history: Annotated[int, typer.Option(min=0, max=32)] = 8,
 ) -> None:
     """Chat-format JSONL for generic trainers, prompts from the brain's own builders."""
-    from agentvln.dataset.build import load
     from agentvln.dataset.export import export as run_export
 
     if export_format != "qwen":
         fail(f"unknown format {export_format!r}: qwen is the one there is", code=2)
     if dialect not in ("agentvln", "tools"):
         fail(f"unknown dialect {dialect!r}: agentvln or tools", code=2)
-    try:
-        data = load(dataset)
-    except ValueError as exc:
-        fail(str(exc), code=2)
+    data = _load(dataset)
     out.mkdir(parents=True, exist_ok=True)
     n = 0
     with (out / "train.jsonl").open("w") as fh:
@@ -132,3 +121,14 @@ def export(
         except ValueError as exc:
             fail(str(exc), code=1)
     err_console.print(f"wrote {n} samples to {out}/train.jsonl")
+
+
+def _load(dataset: Path) -> dict:
+    """The dataset's JSON, or exit 2 with why it cannot be read."""
+    from agentvln.dataset.build import load
+
+    try:
+        return load(dataset)
+    except ValueError as exc:
+        fail(str(exc), code=2)
+    raise AssertionError  # unreachable: fail raised

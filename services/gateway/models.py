@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from agentvln.shared.keys import check_segment
 from agentvln.shared.messages import BodyState, Task, TaskOptions
 
 RobotName = Field(default=None, min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_\-.]+$",
@@ -82,5 +81,3 @@ class ErrorBody(BaseModel):
     detail: str
 
 
-def robot_or_default(robot: str | None, default: str) -> str:
-    return check_segment(robot, "robot") if robot else default

@@ -5,6 +5,7 @@ The gateway runs as ``agentvln serve gateway``, the command its container runs.
 
 from __future__ import annotations
 
+import contextlib
 import json
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -84,6 +85,24 @@ def start_stack(network: Network, session: zenoh.Session, tmp: Path, episodes_fi
 
 def new_gateway(network: Network, tmp: Path) -> Gateway:
     return Gateway(net=network, data_dir=tmp / "data", port=free_port(), log_dir=tmp)
+
+
+@contextlib.contextmanager
+def running_gateway(network: Network, tmp: Path) -> Iterator[Gateway]:
+    """`agentvln serve gateway` on a free port, stopped at the end."""
+    gw = new_gateway(network, tmp)
+    gw.start()
+    try:
+        yield gw
+    finally:
+        gw.stop()
+
+
+def small_stack(network: Network, session: zenoh.Session, tmp: Path, brain_env: dict[str, str]) -> dict[str, Proc]:
+    """The services on a one-episode file (for tests that need a running system, not episodes)."""
+    episodes = tmp / "val_unseen.json.gz"
+    make_episodes(episodes, scenes=1, per_scene=1)
+    return start_stack(network, session, tmp, episodes, brain_env=brain_env)
 
 
 def sse(client: httpx.Client, path: str, headers: dict[str, str] | None = None,

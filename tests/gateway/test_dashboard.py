@@ -16,7 +16,7 @@ import pytest
 import zenoh
 
 from tests.conftest import Network
-from tests.gateway.stack import TOKEN, Gateway, make_episodes, new_gateway, start_stack
+from tests.gateway.stack import TOKEN, Gateway, running_gateway, small_stack
 from tests.support import REPO
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
@@ -28,16 +28,10 @@ ARTIFACTS = Path(os.environ.get("AGENTVLN_TEST_ARTIFACTS", REPO / "test-artifact
 @pytest.fixture(scope="module")
 def gateway(network: Network, session: zenoh.Session, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Gateway]:
     tmp = tmp_path_factory.mktemp("dashboard")
-    episodes = tmp / "val_unseen.json.gz"
-    make_episodes(episodes, scenes=1, per_scene=1)
     # rules: a task that explores for a while, so the e-stop lands on a moving robot
-    start_stack(network, session, tmp, episodes, brain_env={"AGENTVLN_BRAIN_BACKEND": "rules"})
-    gw = new_gateway(network, tmp)
-    gw.start()
-    try:
+    small_stack(network, session, tmp, brain_env={"AGENTVLN_BRAIN_BACKEND": "rules"})
+    with running_gateway(network, tmp) as gw:
         yield gw
-    finally:
-        gw.stop()
 
 
 @pytest.fixture

@@ -17,7 +17,18 @@ import zenoh
 
 from agentvln.shared.skills import SkillClient
 from tests.conftest import Network, start_service
-from tests.gateway.stack import AUTH, TOKEN, TURNS, Gateway, make_episodes, new_gateway, sse, start_stack, submit, wait_terminal
+from tests.gateway.stack import (
+    AUTH,
+    TOKEN,
+    TURNS,
+    Gateway,
+    make_episodes,
+    running_gateway,
+    sse,
+    start_stack,
+    submit,
+    wait_terminal,
+)
 from tests.support import wait_for
 
 
@@ -34,12 +45,8 @@ def stack(network: Network, session: zenoh.Session, episodes: tuple, tmp_path_fa
 
 @pytest.fixture(scope="module")
 def gateway(stack: dict, network: Network, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Gateway]:
-    gw = new_gateway(network, tmp_path_factory.mktemp("gateway"))
-    gw.start()
-    try:
+    with running_gateway(network, tmp_path_factory.mktemp("gateway")) as gw:
         yield gw
-    finally:
-        gw.stop()
 
 
 @pytest.fixture

@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis.errors import Unsatisfiable
 
 from tests.conftest import Network
-from tests.gateway.stack import AUTH, Gateway, make_episodes, new_gateway, start_stack
+from tests.gateway.stack import AUTH, Gateway, running_gateway, small_stack
 
 EXAMPLES = 60  # per operation and variant
 
@@ -24,17 +24,10 @@ EXAMPLES = 60  # per operation and variant
 @pytest.fixture(scope="module")
 def gateway(network: Network, session: zenoh.Session, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Gateway]:
     tmp = tmp_path_factory.mktemp("fuzz")
-    episodes = tmp / "val_unseen.json.gz"
-    make_episodes(episodes, scenes=1, per_scene=1)
     # replay by default: fuzzed tasks end at once; max_queued 2 makes the queue-full path common too
-    start_stack(network, session, tmp, episodes, brain_env={"AGENTVLN_BRAIN_BACKEND": "replay",
-                                                            "AGENTVLN_BRAIN_MAX_QUEUED": "2"})
-    gw = new_gateway(network, tmp)
-    gw.start()
-    try:
+    small_stack(network, session, tmp, brain_env={"AGENTVLN_BRAIN_BACKEND": "replay", "AGENTVLN_BRAIN_MAX_QUEUED": "2"})
+    with running_gateway(network, tmp) as gw:
         yield gw
-    finally:
-        gw.stop()
 
 
 def operations(gateway: Gateway) -> list:
