@@ -45,6 +45,7 @@ class Body:
     y: float
     yaw: float
     substep: float = 0.02
+    sliding: bool = False  # a blocked move continues along the obstacle (habitat-sim's allow_sliding)
     trajectory: list[tuple[float, float]] = field(default_factory=list)
     collisions: int = 0
 
@@ -92,12 +93,23 @@ class Body:
         """Sub-steps along the heading up to the last free one: (metres moved, blocked)."""
         steps = max(1, int(math.ceil(abs(distance) / self.substep)))
         dx, dy = math.cos(self.yaw) * distance / steps, math.sin(self.yaw) * distance / steps
+        moved, blocked = 0.0, False
         for i in range(steps):
             nx, ny = self.x + dx, self.y + dy
             if not self.grid.fits(nx, ny):
-                return i * abs(distance) / steps, True
+                if not self.sliding:
+                    return i * abs(distance) / steps, True
+                blocked = True
+                # slide: keep the component of the sub-step that stays free (along a wall or an edge)
+                options = sorted(((self.x + dx, self.y), (self.x, self.y + dy)), key=lambda p: -max(
+                    abs(p[0] - self.x), abs(p[1] - self.y)))
+                slid = next((p for p in options if (p[0], p[1]) != (self.x, self.y) and self.grid.fits(*p)), None)
+                if slid is None:
+                    return moved, True
+                nx, ny = slid
+            moved += math.hypot(nx - self.x, ny - self.y)
             self.x, self.y = nx, ny
-        return abs(distance), False
+        return moved, blocked
 
     def _record(self, collided: bool) -> None:
         self.collisions += int(collided)

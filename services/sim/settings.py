@@ -25,6 +25,8 @@ class SimSettings(ServiceSettings):
     agent_radius: float = Field(default=0.18, gt=0.05, le=0.5)
     forward_step: float = Field(default=0.25, gt=0, le=1.0, description="metres per forward primitive")
     turn_step_deg: float = Field(default=15.0, gt=0, le=90, description="degrees per turn primitive")
+    sliding: bool = Field(default=False, description="a blocked move slides along the obstacle (habitat-sim's "
+                                                      "allow_sliding); off: it stops at contact")
     noise_factor: float = Field(default=0.0, ge=0.0, lt=1.0, description="actuation noise f (0: none)")
     noise_seed: int = 0
     max_v: float = Field(default=0.5, gt=0, le=2.0, description="velocity mode clamp, m/s")

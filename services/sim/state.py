@@ -34,7 +34,8 @@ class SimState:
                             height_m=settings.camera_height, tilt_deg=settings.tilt_deg)
         self.world = SimWorld(camera=camera, backend=settings.render_backend, radius=settings.agent_radius,
                               forward_step=settings.forward_step, turn_step=math.radians(settings.turn_step_deg),
-                              noise_factor=settings.noise_factor, noise_seed=settings.noise_seed)
+                              noise_factor=settings.noise_factor, noise_seed=settings.noise_seed,
+                              sliding=settings.sliding)
         self.estop = False
         self.v = self.omega = 0.0
         self._last_command = 0.0

@@ -75,6 +75,7 @@ class SimWorld:
     forward_step: float = 0.25
     turn_step: float = math.radians(15)
     noise_factor: float = 0.0
+    sliding: bool = False
     noise_seed: int = 0
 
     def __post_init__(self) -> None:
@@ -108,7 +109,7 @@ class SimWorld:
             cell = grid.nearest_navigable(scene.width / 2, scene.depth / 2, max_distance=max(scene.width, scene.depth))
             assert cell is not None
             x, y = grid.center_of(*cell)
-        body = Body(grid, x, y, yaw)  # raises before anything changes when the pose is not free
+        body = Body(grid, x, y, yaw, sliding=self.sliding)  # raises before anything changes when the pose is not free
         if self.scene is not scene:
             if self.renderer is not None:
                 self.renderer.close()

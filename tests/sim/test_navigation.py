@@ -106,3 +106,25 @@ def test_actuation_noise_is_the_official_scheme() -> None:
     assert scales == [noise_scale(0.2, 7, "apt1-000001", "3", step, "forward") for step in range(500)]
     with pytest.raises(ValueError):
         noise_scale(1.0, 0, "", "", 0, "forward")
+
+
+def test_sliding_follows_obstacles_and_never_crosses_them(grid: NavGrid) -> None:
+    """habitat-sim's allow_sliding: a blocked move keeps its free component; still reported as blocked."""
+    rng = np.random.default_rng(7)
+    gained = 0
+    for _ in range(300):
+        start, yaw = _random_start(grid, rng), float(rng.uniform(-math.pi, math.pi))
+        stiff, slider = Body(grid, *start, yaw=yaw), Body(grid, *start, yaw=yaw, sliding=True)
+        a, b = stiff.forward(0.5), slider.forward(0.5)
+        assert grid.fits(slider.x, slider.y) and b.moved >= a.moved - 1e-9
+        if not a.collided:  # a free move is the same move
+            assert not b.collided and (slider.x, slider.y) == (stiff.x, stiff.y)
+        gained += a.collided and b.moved > a.moved + 0.05
+    assert gained > 0
+    walker = Body(grid, *_random_start(grid, rng), yaw=0.0, sliding=True)
+    for _ in range(2000):
+        if rng.integers(0, 3):
+            walker.forward(0.25)
+        else:
+            walker.turn(math.radians(15) * (1 if rng.integers(0, 2) else -1))
+    assert (grid.footprints.clearance(np.array(walker.trajectory)) >= grid.radius - 1e-9).all()
