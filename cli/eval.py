@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import asyncio
+import os
 import signal
 import time
 from pathlib import Path
@@ -61,7 +62,7 @@ def evaluate(
     try:
         config = RunConfig(brain=brain, episodes_file=str(episode_file), map_source=map_source,  # type: ignore[arg-type]
                            ablations=sorted(set(ablate or [])), max_steps=max_steps, seed=seed,  # type: ignore[arg-type]
-                           episode_timeout_s=episode_timeout, label=label)
+                           episode_timeout_s=episode_timeout, label=label, environment=_service_environment())
     except ValueError as exc:
         fail(f"bad options: {exc}", code=2)
     signal.signal(signal.SIGTERM, _interrupt)  # stop like Ctrl-C: the launched services are shut down too
@@ -70,10 +71,19 @@ def evaluate(
     except KeyboardInterrupt:
         fail(f"interrupted; the finished episodes are in {out}/episodes.jsonl - rerun the same command to resume",
              code=130)
+    except OSError as exc:  # the output folder went away or filled up
+        fail(f"cannot write the results in {out}: {exc}", code=1)
     from agentvln.evaluation.report import markdown
 
     out_console.print(markdown([summary]), highlight=False, markup=False, soft_wrap=True)
     err_console.print(f"wrote {out}/results.json, episodes.csv, summary.md, plots/", highlight=False)
+
+
+def _service_environment() -> dict[str, str]:
+    """The services' settings from the environment (part of the run's identity), secrets left out."""
+    prefixes = tuple(f"AGENTVLN_{s}_" for s in ("SIM", "PERCEPTION", "PLANNER", "BRAIN"))
+    return {k: v for k, v in sorted(os.environ.items())
+            if k.startswith(prefixes) and not any(w in k for w in ("KEY", "TOKEN", "SECRET", "PASSWORD"))}
 
 
 def _interrupt(signum: int, frame: object) -> None:

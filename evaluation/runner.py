@@ -40,6 +40,8 @@ class RunConfig(BaseModel):
     seed: int = 0
     episode_timeout_s: float = 900.0
     label: str = Field(default="", description="how tables name this run (default: brain + options)")
+    environment: dict[str, str] = Field(default_factory=dict,
+                                        description="the services' AGENTVLN_* settings in the environment it ran with")
 
     @property
     def name(self) -> str:
@@ -205,7 +207,7 @@ class ResultLog:
         config_path = folder / "config.json"
         if config_path.exists():
             old = RunConfig.model_validate_json(config_path.read_text())
-            if old.model_dump(exclude={"episodes_file"}) != config.model_dump(exclude={"episodes_file"}):
+            if old.model_dump(exclude={"episodes_file", "label"}) != config.model_dump(exclude={"episodes_file", "label"}):
                 raise ValueError(f"{folder} holds a run with another configuration ({old.name}); use another --out")
         config_path.write_text(config.model_dump_json(indent=2))
         self.records: dict[str, EpisodeRecord] = {}
