@@ -23,7 +23,7 @@ from agentvln.services.perception.candidates import CandidateConfig, candidates_
 from agentvln.services.perception.truthmap import TruthMap
 from agentvln.services.sim.episodes import Episode
 from agentvln.services.sim.world import SimWorld
-from agentvln.shared.geometry import project_to_image
+from agentvln.shared.geometry import project_to_image, subdivide
 from agentvln.shared.messages import CandidateWaypoint, RGBDFrame
 
 MOTIONS = {1: ("forward", 1.0), 2: ("turn", 1.0), 3: ("turn", -1.0)}  # action code -> sim primitive, sign
@@ -34,14 +34,6 @@ STUCK_STEPS = 80  # steps without getting 5 cm nearer the goal: the expert gave 
 class Rollout:
     task: dict[str, Any]
     frames: list[np.ndarray] = field(default_factory=list)  # RGB per saved step
-
-
-def densify(points: list[tuple[float, float]], spacing: float) -> list[tuple[float, float]]:
-    out = points[:1]
-    for a, b in zip(points, points[1:]):
-        n = max(1, math.ceil(math.dist(a, b) / spacing))
-        out += [(a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n) for k in range(1, n + 1)]
-    return out
 
 
 class Expert:
@@ -73,7 +65,7 @@ class Expert:
         for target in self.waypoints[self.wp:]:
             leg = self.grid.shortest_path(path[-1], target)
             path += leg[1:] if leg else [target]
-        return densify(path, self.config.trajectory_sample_interval_m)
+        return subdivide(path, self.config.trajectory_sample_interval_m)
 
     def action(self, here: tuple[float, float], yaw: float, path: list[tuple[float, float]],
                blocked: bool = False) -> int:
@@ -158,7 +150,7 @@ def rollout(world: SimWorld, episode: Episode, config: GenerationConfig, candida
         path = expert.remaining_path(here)
         action = expert.action(here, body.yaw, path, blocked=blocked)
         pixel, index = trajectory_target(frame, path, config.trajectory_max_distance_m)
-        _record(cols, expert, candidates, pixel, path[index] if index is not None else None, action, truth)
+        _record(cols, expert, candidates, pixel, path[index] if index is not None else None, action)
         cols["qd_pcot"].append(_qd_pcot(world, episode, cols) if config.qd_pcot else None)
         out.frames.append(frame.rgb)
         if action == 0:
@@ -182,10 +174,9 @@ def rollout(world: SimWorld, episode: Episode, config: GenerationConfig, candida
             break
     body = world.require_body()
     final = expert.goal_distance((body.x, body.y))
-    x, y, _ = episode.goal[0], episode.goal[1], 0.0
     out.task = {"scene_id": episode.scene_key, "task_id": str(episode.episode_id),
                 "instruction": episode.instruction.instruction_text, "total_steps": len(cols["actions"]),
-                "goal_world": [x, y, 0.0], "termination_reason": reason,
+                "goal_world": [episode.goal[0], episode.goal[1], 0.0], "termination_reason": reason,
                 "success": reason == "reached_goal" and final <= config.stop_radius_m,
                 "final_geodesic_distance": round(final, 4), "floors": [{"floor_id": 0, "height": 0.0}], **cols}
     if out.task["termination_reason"] == "reached_goal" and not out.task["success"]:
@@ -217,7 +208,7 @@ def _qd_pcot(world: SimWorld, episode: Episode, cols: dict[str, list[Any]]) -> d
 
 
 def _record(cols: dict[str, list[Any]], expert: Expert, candidates: list[CandidateWaypoint],
-            pixel: tuple[float, float] | None, target: tuple[float, float] | None, action: int, truth: TruthMap) -> None:
+            pixel: tuple[float, float] | None, target: tuple[float, float] | None, action: int) -> None:
     grid = expert.grid
     cols["topdown_coords"].append([list(grid.cell_of(c.world[0], c.world[1])) for c in candidates])
     cols["pixel_coords"].append([[int(round(c.pixel[0])), int(round(c.pixel[1]))] for c in candidates])

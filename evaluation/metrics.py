@@ -25,6 +25,10 @@ from collections.abc import Sequence
 import numpy as np
 from pydantic import BaseModel, Field
 
+from agentvln.shared.geometry import path_length, subdivide
+
+__all__ = ["EpisodeMetrics", "densify", "dedupe", "dtw", "episode_metrics", "ndtw", "path_length", "summarize"]
+
 SUCCESS_DISTANCE = 3.0
 REFERENCE_SPACING = 0.25  # the forward step: what a per-step ground-truth trajectory would hold
 Point = tuple[float, float]
@@ -40,10 +44,6 @@ class EpisodeMetrics(BaseModel):
     path_length: float
     official_os: float = Field(description="AgentVLN's OS: Euclidean distance along the trajectory")
     official_spl: float = Field(description="AgentVLN's SPL: L* = the reference path's length")
-
-
-def path_length(points: Sequence[Point]) -> float:
-    return float(sum(math.dist(a, b) for a, b in zip(points, points[1:])))
 
 
 def dedupe(points: Sequence[Point], tol: float = 1e-6) -> list[Point]:
@@ -72,15 +72,8 @@ def dtw(a: Sequence[Point], b: Sequence[Point]) -> float:
 
 
 def densify(points: Sequence[Point], spacing: float = REFERENCE_SPACING) -> list[Point]:
-    """The polyline with points inserted so no gap exceeds ``spacing`` (the original vertices kept)."""
-    pts = dedupe(points)
-    if len(pts) < 2:
-        return pts
-    out = [pts[0]]
-    for a, b in zip(pts, pts[1:]):
-        n = max(1, math.ceil(math.dist(a, b) / spacing - 1e-9))
-        out += [(a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n) for k in range(1, n + 1)]
-    return out
+    """The polyline without repeats, with points inserted so no gap exceeds ``spacing`` (vertices kept)."""
+    return subdivide(dedupe(points), spacing, tolerance=1e-9)
 
 
 def ndtw(trajectory: Sequence[Point], reference: Sequence[Point], d: float = SUCCESS_DISTANCE) -> float:

@@ -7,6 +7,7 @@ Camera frame: x right, y down, z forward (pinhole). ``pose`` is camera -> world,
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -111,3 +112,22 @@ def floor_distance_and_bearing(camera: Pose, point_world: np.ndarray) -> tuple[f
     dx, dy = float(point_world[0] - camera.position[0]), float(point_world[1] - camera.position[1])
     bearing = math.atan2(dy, dx) - heading
     return math.hypot(dx, dy), math.atan2(math.sin(bearing), math.cos(bearing))
+
+
+def path_length(points: Sequence[tuple[float, float]]) -> float:
+    """Length of a 2D polyline, metres."""
+    return float(sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in zip(points, points[1:], strict=False)))
+
+
+def subdivide(points: Sequence[tuple[float, float]], spacing: float,
+              tolerance: float = 0.0) -> list[tuple[float, float]]:
+    """Every vertex kept, points added so no two consecutive ones are over ``spacing`` apart.
+
+    ``tolerance`` absorbs floating-point noise in segments that are whole multiples of ``spacing``.
+    """
+    out = list(points[:1])
+    for a, b in zip(points, points[1:], strict=False):
+        n = max(1, int(math.ceil(math.dist(a, b) / spacing - tolerance)))
+        out += [(a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n) for k in range(1, n + 1)]
+    return out
+

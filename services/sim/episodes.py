@@ -24,6 +24,7 @@ from pydantic import BaseModel, Field, ValidationError
 from agentvln.services.sim.generator import generate, scene_id_for, seed_of
 from agentvln.services.sim.instructions import generate_instruction, goal_candidates, goal_point
 from agentvln.services.sim.navigation import NavGrid, path_length
+from agentvln.shared.geometry import subdivide
 from agentvln.services.sim.scene import Scene
 
 Split = Literal["train", "val_seen", "val_unseen"]
@@ -194,11 +195,7 @@ def scene_episodes(scene: Scene, grid: NavGrid, split: Split, count: int, first_
 
 def resample(path: list[tuple[float, float]], spacing: float) -> list[tuple[float, float]]:
     """Keep every vertex and add points so that no two consecutive points are over ``spacing`` apart."""
-    out = [path[0]]
-    for a, b in zip(path, path[1:], strict=False):
-        n = max(1, int(math.ceil(math.dist(a, b) / spacing)))
-        out += [(a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n) for k in range(1, n + 1)]
-    return [(round(x, 4), round(y, 4)) for x, y in out]
+    return [(round(x, 4), round(y, 4)) for x, y in subdivide(path, spacing)]
 
 
 def generate_split(split: Split, scenes: int, per_scene: int, radius: float = 0.18) -> Iterator[tuple[Scene, list[Episode]]]:

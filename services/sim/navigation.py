@@ -18,6 +18,9 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from agentvln.services.sim.scene import Scene
+from agentvln.shared.geometry import path_length
+
+__all__ = ["Footprints", "NavGrid", "path_length"]
 
 
 @dataclass(frozen=True)
@@ -246,7 +249,3 @@ class NavGrid:
     def segment_clear(self, a: tuple[float, float], b: tuple[float, float]) -> bool:
         """Exact: the disc can slide from a to b touching nothing."""
         return self.footprints.segment_clearance(a, b) >= self.radius - 1e-9
-
-
-def path_length(points: list[tuple[float, float]]) -> float:
-    return float(sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in zip(points, points[1:], strict=False)))
