@@ -9,56 +9,18 @@ from __future__ import annotations
 
 import os
 import signal
-import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Annotated
+from typing import Annotated
 
 import httpx
 import typer
 
 from agentvln.cli.common import err_console, fail, out_console
+from agentvln.shared.processes import ChildProcess
 
 SERVICES = ("sim", "perception", "planner", "brain", "gateway")
-
-
-@dataclass
-class Child:
-    name: str
-    argv: list[str]
-    log_path: Path
-    proc: subprocess.Popen[bytes] | None = None
-    log: IO[bytes] | None = field(default=None, repr=False)
-
-    def start(self, env: dict[str, str]) -> None:
-        self.log = self.log_path.open("ab")
-        # own process group: a Ctrl-C reaches `up` alone, which then stops the children in order
-        self.proc = subprocess.Popen(self.argv, stdout=self.log, stderr=subprocess.STDOUT, env=env,
-                                     stdin=subprocess.DEVNULL, start_new_session=True)
-
-    def alive(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None
-
-    def tail(self, lines: int = 15) -> str:
-        try:
-            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
-        except OSError:
-            return ""
-
-    def stop(self, timeout: float) -> None:
-        if self.proc is None:
-            return
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        if self.log is not None:
-            self.log.close()
 
 
 def up(
@@ -89,8 +51,9 @@ def up(
     logs = settings.data_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     exe = [sys.executable, "-m", "agentvln.cli"]
-    children = [Child("router", [*exe, "router", "--listen", f"tcp/127.0.0.1:{router_port}"], logs / "router.log")]
-    children += [Child(name, [*exe, "serve", name], logs / f"{name}.log") for name in SERVICES]
+    children = [ChildProcess("router", [*exe, "router", "--listen", f"tcp/127.0.0.1:{router_port}"], env,
+                             logs / "router.log")]
+    children += [ChildProcess(name, [*exe, "serve", name], env, logs / f"{name}.log") for name in SERVICES]
 
     stopping = False
 
@@ -104,7 +67,7 @@ def up(
     code = 0
     try:
         for child in children:
-            child.start(env)
+            child.start()
             if child.name == "router":
                 time.sleep(0.5)
         err_console.print(f"starting {', '.join(c.name for c in children)} (logs in {logs}) ...")
@@ -117,7 +80,7 @@ def up(
             while not stopping:
                 dead = [c for c in children if not c.alive()]
                 if dead:
-                    err_console.print(f"[bold red]{dead[0].name} exited[/] ({dead[0].proc.returncode}); its log:\n"
+                    err_console.print(f"[bold red]{dead[0].name} exited[/] ({dead[0].returncode}); its log:\n"
                                       f"{dead[0].tail()}", highlight=False, markup=False)
                     code = 1
                     break
@@ -130,7 +93,7 @@ def up(
     raise typer.Exit(code)
 
 
-def _wait_ready(children: list[Child], base: str, timeout: float, stopping: object) -> int:
+def _wait_ready(children: list[ChildProcess], base: str, timeout: float, stopping: object) -> int:
     """0 when /readyz says every service is live; 1 when a child died or time ran out."""
     deadline = time.monotonic() + timeout
     last = ""

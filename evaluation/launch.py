@@ -10,14 +10,13 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import signal
 import socket
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+
+from agentvln.shared.processes import ChildProcess
 
 log = logging.getLogger(__name__)
 SERVICES = ("sim", "perception", "planner", "brain")
@@ -30,36 +29,6 @@ def free_port() -> int:
 
 
 @dataclass
-class Process:
-    name: str
-    argv: list[str]
-    env: dict[str, str]
-    log_path: Path
-    popen: subprocess.Popen[bytes] | None = None
-    restarts: int = 0
-    _log: IO[bytes] | None = field(default=None, repr=False)
-
-    def start(self) -> None:
-        self._log = self.log_path.open("ab")
-        self.popen = subprocess.Popen(self.argv, env=self.env, stdout=self._log, stderr=subprocess.STDOUT,
-                                      stdin=subprocess.DEVNULL, start_new_session=True)
-
-    def alive(self) -> bool:
-        return self.popen is not None and self.popen.poll() is None
-
-    def stop(self) -> None:
-        if self.popen is not None and self.popen.poll() is None:
-            self.popen.send_signal(signal.SIGTERM)
-            try:
-                self.popen.wait(10)
-            except subprocess.TimeoutExpired:
-                self.popen.kill()
-                self.popen.wait(5)
-        if self._log is not None:
-            self._log.close()
-
-
-@dataclass
 class LocalStack:
     """A router on 127.0.0.1 and ``workers`` robots (eval0, eval1, ...) with their services."""
 
@@ -68,7 +37,7 @@ class LocalStack:
     env: dict[str, str]
     endpoint: str = ""
     robots: list[str] = field(default_factory=list)
-    procs: dict[str, Process] = field(default_factory=dict)
+    procs: dict[str, ChildProcess] = field(default_factory=dict)
 
     def __enter__(self) -> LocalStack:
         self.logs.mkdir(parents=True, exist_ok=True)
@@ -76,14 +45,14 @@ class LocalStack:
         exe = [sys.executable, "-m", "agentvln.cli"]
         base = {**os.environ, **self.env, "AGENTVLN_ZENOH_CONNECT": self.endpoint,
                 "AGENTVLN_LOG_LEVEL": os.environ.get("AGENTVLN_LOG_LEVEL", "WARNING")}
-        router = Process("router", [*exe, "router", "--listen", self.endpoint], base, self.logs / "router.log")
+        router = ChildProcess("router", [*exe, "router", "--listen", self.endpoint], base, self.logs / "router.log")
         router.start()
         self.procs["router"] = router
         time.sleep(0.5)
         self.robots = [f"eval{i}" for i in range(self.workers)]
         for robot in self.robots:
             for name in SERVICES:
-                proc = Process(f"{robot}/{name}", [*exe, "serve", name], {**base, "AGENTVLN_ROBOT": robot},
+                proc = ChildProcess(f"{robot}/{name}", [*exe, "serve", name], {**base, "AGENTVLN_ROBOT": robot},
                                self.logs / f"{robot}-{name}.log")
                 proc.start()
                 self.procs[proc.name] = proc
@@ -95,8 +64,7 @@ class LocalStack:
         for key in ("router", *(f"{robot}/{n}" for n in SERVICES)):
             proc = self.procs[key]
             if not proc.alive():
-                log.warning("%s died (exit %s); restarting it", key, proc.popen.returncode if proc.popen else None)
-                proc.restarts += 1
+                log.warning("%s died (exit %s); restarting it", key, proc.returncode)
                 proc.start()
                 restarted.append(key)
         return restarted
