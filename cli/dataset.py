@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 from typing import Annotated
@@ -74,23 +75,24 @@ def validate(dataset: Annotated[Path, typer.Argument(help="dataset folder or exp
 @app.command("audit")
 def audit_cmd(dataset: Annotated[Path, typer.Argument(help="dataset folder or exploration_data.json(.gz)")]) -> None:
     """Label counts per mode, candidate recall@5, and label conflicts (identical frames, different labels)."""
-    from agentvln.dataset.build import frame
+    from agentvln.dataset.build import FrameReader
     from agentvln.dataset.schema import audit, samples
 
     data = _load(dataset)
     report = audit(data)
     root = dataset if dataset.is_dir() else dataset.parent
-    seen: dict[bytes, str] = {}
+    seen: dict[bytes, str] = {}  # frame digest -> label (digests: the frames themselves would fill memory)
     conflicts = 0
-    for task in data["tasks"]:
-        for s in samples(task):
-            jpeg = frame(root, task["scene_id"], task["task_id"], s["step"])
-            if jpeg is None:
-                continue
-            key = jpeg
-            text = json.dumps({k: v for k, v in s.items() if k != "step"})
-            conflicts += key in seen and seen[key] != text
-            seen.setdefault(key, text)
+    with FrameReader(root) as frames:
+        for task in data["tasks"]:
+            for s in samples(task):
+                jpeg = frames.get(task["scene_id"], task["task_id"], s["step"])
+                if jpeg is None:
+                    continue
+                key = hashlib.blake2b(jpeg, digest_size=16).digest()
+                text = json.dumps({k: v for k, v in s.items() if k != "step"})
+                conflicts += key in seen and seen[key] != text
+                seen.setdefault(key, text)
     report["label_conflicts"] = conflicts
     out_console.print_json(json.dumps(report))
 

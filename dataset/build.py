@@ -127,12 +127,29 @@ def load(path: Path) -> dict[str, Any]:
     return data
 
 
-def frame(root: Path, scene_id: str, task_id: str, step: int) -> bytes | None:
-    """A frame's JPEG from the scene's LMDB."""
-    env = lmdb.open(str(root / f"{scene_id}.lmdb"), readonly=True, lock=False, subdir=True)
-    try:
+class FrameReader:
+    """Frames' JPEGs from the scenes' LMDBs, each LMDB opened once (read-only) for all its frames."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root)
+        self._envs: dict[str, Any] = {}
+
+    def get(self, scene_id: str, task_id: str, step: int) -> bytes | None:
+        env = self._envs.get(scene_id)
+        if env is None:
+            env = self._envs[scene_id] = lmdb.open(str(self.root / f"{scene_id}.lmdb"), readonly=True, lock=False,
+                                                   subdir=True)
         with env.begin() as txn:
             value = txn.get(lmdb_key(task_id, step))
             return bytes(value) if value is not None else None
-    finally:
-        env.close()
+
+    def close(self) -> None:
+        for env in self._envs.values():
+            env.close()
+        self._envs.clear()
+
+    def __enter__(self) -> FrameReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -20,7 +20,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal
 
-from agentvln.dataset.build import frame
+from agentvln.dataset.build import FrameReader
 from agentvln.dataset.schema import ACTIONS, samples
 from agentvln.services.brain.dialects import agentvln
 from agentvln.services.brain.dialects import tools as tools_dialect
@@ -53,8 +53,13 @@ def label(sample: dict[str, Any], dialect: Literal["agentvln", "tools"]) -> str:
 def export(root: Path, data: dict[str, Any], out: Path, dialect: Literal["agentvln", "tools"] = "agentvln",
            history: int = 8) -> Iterator[dict[str, Any]]:
     """Write images under ``out/images`` and yield one chat record per sample (the caller writes JSONL)."""
+    with FrameReader(root) as frames:
+        yield from _records(frames, data, out / "images", dialect, history)
+
+
+def _records(frames: FrameReader, data: dict[str, Any], images: Path, dialect: Literal["agentvln", "tools"],
+             history: int) -> Iterator[dict[str, Any]]:
     builder = agentvln.PromptBuilder()
-    images = out / "images"
     for task in data["tasks"]:
         saved = [i for i, a in enumerate(task["actions"]) if a is not None]
         for sample in samples(task):
@@ -62,9 +67,9 @@ def export(root: Path, data: dict[str, Any], out: Path, dialect: Literal["agentv
             past = [i for i in saved if i < step]
             shown = [past[k] for k in agentvln.sample_history(len(past), history)]
             pixels = [tuple(p) for p in task["pixel_coords"][step]]
-            paths = [_image(root, images, task, i) for i in shown]
+            paths = [_image(frames, images, task, i) for i in shown]
             # the tools loop shows the current frame with the numbered candidate markers drawn on it
-            paths.append(_image(root, images, task, step, marked=pixels if dialect == "tools" else None))
+            paths.append(_image(frames, images, task, step, marked=pixels if dialect == "tools" else None))
             head = f"These are your historical observations: {'<image>' * len(shown)}. " if shown else ""
             if dialect == "agentvln":
                 prompt, system = builder.build(task["instruction"], pixels, len(shown)), None
@@ -105,12 +110,12 @@ def _record(sid: str, mode: str, system: str | None, content: list[dict[str, Any
             "messages": messages}
 
 
-def _image(root: Path, images: Path, task: dict[str, Any], step: int,
+def _image(frames: FrameReader, images: Path, task: dict[str, Any], step: int,
            marked: list[tuple[float, float]] | None = None) -> str:
     rel = Path(task["scene_id"]) / task["task_id"] / f"step_{step:04d}{'_marked' if marked is not None else ''}.jpg"
     path = images / rel
     if not path.exists():
-        data = frame(root, task["scene_id"], task["task_id"], step)
+        data = frames.get(task["scene_id"], task["task_id"], step)
         if data is None:
             raise ValueError(f"no frame {task['task_id']}/rgb/step_{step:04d} in {task['scene_id']}.lmdb")
         if marked is not None:

@@ -155,7 +155,8 @@ def train(config: TrainConfig, on_step: Callable[[int, int, float], None] | None
     from agentvln.services.brain.vlm.loader import load_model, load_processor
 
     records = read_samples(config.data)
-    accelerator = Accelerator(gradient_accumulation_steps=max(1, config.batch_size // config.micro_batch))
+    accum = max(1, config.batch_size // config.micro_batch)
+    accelerator = Accelerator(gradient_accumulation_steps=accum)
     device = "cuda" if accelerator.device.type == "cuda" else "cpu"
     processor = load_processor(config.model)
     model, _ = load_model(config.model, device)
@@ -163,7 +164,6 @@ def train(config: TrainConfig, on_step: Callable[[int, int, float], None] | None
     if config.gradient_checkpointing if config.gradient_checkpointing is not None else device == "cuda":
         model.gradient_checkpointing_enable()
     model = trainable(model, config)
-    accum = max(1, config.batch_size // config.micro_batch)
     total = config.max_steps or max(1, math.ceil(len(records) * config.epochs / accum))
     optimizer = torch.optim.AdamW(param_groups(model, config), lr=config.lr)
     scheduler = get_cosine_schedule_with_warmup(optimizer, math.ceil(config.warmup_ratio * total), total)
