@@ -27,6 +27,14 @@ def generate(
 
     if split not in ("train", "val_seen", "val_unseen"):
         fail(f"unknown split {split!r}: use train, val_seen or val_unseen", code=2)
+    if out.is_dir():
+        fail(f"--out {out} is a directory: give a file name (.json.gz or .json)", code=2)
+    try:  # before generating, which can take minutes: the place to write to must exist
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        fail(f"cannot write --out {out}: {out.parent} is not a folder", code=2)
+    except OSError as exc:
+        fail(f"cannot create the folder {out.parent} for --out: {exc.strerror or exc}", code=2)
     episodes = []
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     with Progress(*columns, console=err_console) as progress:
@@ -34,7 +42,10 @@ def generate(
         for scene, found in generate_split(split, scenes, per_scene, radius=radius):  # type: ignore[arg-type]
             episodes += found
             progress.update(task, advance=1, description=f"{split} {scene.scene_id}: {len(episodes)} episodes")
-    save_episodes(out, episodes)
+    try:
+        save_episodes(out, episodes)
+    except OSError as exc:
+        fail(f"cannot write {out}: {exc.strerror or exc}")
     err_console.print(f"wrote {len(episodes)} episodes from {scenes} scenes to {out}")
 
 

@@ -57,6 +57,11 @@ class Keys:
         return f"{self.prefix}/body/state"
 
     @property
+    def body_command(self) -> str:
+        """Motion commands the body executed (JSON ``BodyCommand``): what recordings log."""
+        return f"{self.prefix}/body/command"
+
+    @property
     def estop(self) -> str:
         return f"{self.prefix}/safety/estop"
 

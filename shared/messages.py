@@ -27,10 +27,10 @@ class CameraIntrinsics(BaseModel):
 
     width: int = Field(gt=0, le=16384)
     height: int = Field(gt=0, le=16384)
-    fx: float = Field(gt=0)
-    fy: float = Field(gt=0)
-    cx: float
-    cy: float
+    fx: float = Field(gt=0, allow_inf_nan=False)
+    fy: float = Field(gt=0, allow_inf_nan=False)
+    cx: float = Field(allow_inf_nan=False)
+    cy: float = Field(allow_inf_nan=False)
 
     @classmethod
     def from_hfov(cls, width: int = 640, height: int = 480, hfov_deg: float = 110.0) -> CameraIntrinsics:
@@ -206,6 +206,21 @@ class BodyState(BaseModel):
     collided: bool = Field(default=False, description="the last motion was blocked")
     scene_id: str | None = None
     episode_id: str | None = None
+
+
+class BodyCommand(BaseModel):
+    """A motion command a body executed, published on ``<ns>/<robot>/body/command``.
+
+    Queries to a body's skills are invisible to other processes; this topic makes them recordable
+    (``agentvln record``) and lets a replayed body answer with what the recorded body reported.
+    """
+
+    seq: int = Field(ge=0, description="counter of the body that executed it")
+    stamp: float = Field(default_factory=time.time)
+    kind: Literal["act", "drive", "stop"]
+    request: dict[str, Any] = Field(default_factory=dict, description="the skill request as the body received it")
+    result: dict[str, Any] = Field(default_factory=dict, description="act: moved, turned, collided; "
+                                                                     "drive: the clamped v, omega")
 
 
 def estop_payload(engaged: bool) -> str:

@@ -35,3 +35,6 @@ class SimSettings(ServiceSettings):
     control_hz: float = Field(default=20.0, ge=1, le=200)
     publish_frames: bool = Field(default=True, description="publish a frame on sensor/rgbd after each motion")
     publish_instances: bool = Field(default=False, description="include instance ids in published frames")
+    drive_frame_hz: float = Field(default=5.0, ge=0, le=30,
+                                  description="velocity mode: frames per second on sensor/rgbd while the body "
+                                              "moves (0: none), plus one when it comes to rest")

@@ -8,14 +8,14 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Literal
 
 from pydantic import BaseModel, Field, field_validator, model_validator
 
 from agentvln.services.sim.state import SimState
 from agentvln.services.sim.world import Truth
 from agentvln.shared.arrays import Blob
-from agentvln.shared.messages import BodyState, RGBDFrame
+from agentvln.shared.body import ActRequest, ActResult, DriveRequest, DriveResult, Observation, ObserveRequest
+from agentvln.shared.messages import BodyState
 from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
 
 skills = SkillSet("sim")
@@ -23,16 +23,6 @@ skills = SkillSet("sim")
 
 def _state(ctx: SkillContext) -> SimState:
     return ctx.state  # type: ignore[no-any-return]
-
-
-class ObserveRequest(BaseModel):
-    instances: bool = Field(default=False, description="also return per-pixel instance ids (simulator only)")
-
-
-class Observation(BaseModel):
-    frame: RGBDFrame
-    state: BodyState
-    categories: dict[int, str] | None = Field(default=None, description="instance id -> category, with instances")
 
 
 @skills.skill(tau=Tau.PERCEPTION)
@@ -47,36 +37,6 @@ async def observe(request: ObserveRequest, ctx: SkillContext) -> Observation:
         return Observation(frame=frame, state=state.body_state(), categories=categories)
 
     return await state.run(run)
-
-
-class ActRequest(BaseModel):
-    """One primitive: a named action with the configured amount, or an explicit amount."""
-
-    action: Literal["forward", "left", "right"] | None = Field(
-        default=None, description="forward (default 0.25 m), left / right (default 15 degrees)")
-    forward: float | None = Field(default=None, ge=-2.0, le=2.0, description="metres; negative backs up")
-    turn: float | None = Field(default=None, ge=-180.0, le=180.0, description="degrees, positive to the left")
-
-    @field_validator("forward", "turn")
-    @classmethod
-    def _finite(cls, value: float | None) -> float | None:
-        if value is not None and not math.isfinite(value):
-            raise ValueError("must be a finite number")
-        return value
-
-    @model_validator(mode="after")
-    def _exactly_one(self) -> ActRequest:
-        given = [v is not None for v in (self.action, self.forward, self.turn)]
-        if sum(given) != 1:
-            raise ValueError("give exactly one of action, forward, turn")
-        return self
-
-
-class ActResult(BaseModel):
-    moved: float = Field(description="metres travelled")
-    turned: float = Field(description="degrees turned, left positive")
-    collided: bool = Field(description="the move was blocked (the body stopped short, touching nothing)")
-    state: BodyState
 
 
 @skills.skill(tau=Tau.PLANNING)
@@ -99,27 +59,10 @@ async def act(request: ActRequest, ctx: SkillContext) -> ActResult:
                          state=state.body_state())
 
     result = await state.run(run)
+    state.publish_command("act", request.model_dump(exclude_none=True),
+                          result.model_dump(include={"moved", "turned", "collided"}))
     await state.publish_after_motion()
     return result
-
-
-class DriveRequest(BaseModel):
-    v: float = Field(description="forward velocity, m/s (clamped)")
-    omega: float = Field(description="turn rate, rad/s, left positive (clamped)")
-
-    @field_validator("v", "omega")
-    @classmethod
-    def _finite(cls, value: float) -> float:
-        if not math.isfinite(value):
-            raise ValueError("must be a finite number")
-        return value
-
-
-class DriveResult(BaseModel):
-    v: float
-    omega: float
-    clamped: bool
-    deadman_s: float = Field(description="the body stops if no command arrives within this long")
 
 
 @skills.skill(tau=Tau.PLANNING)
@@ -128,6 +71,7 @@ async def drive(request: DriveRequest, ctx: SkillContext) -> DriveResult:
     state = _state(ctx)
     state.refuse_if_estopped()
     v, omega, clamped = state.command_velocity(request.v, request.omega)
+    state.publish_command("drive", request.model_dump(), {"v": v, "omega": omega, "clamped": clamped})
     return DriveResult(v=v, omega=omega, clamped=clamped, deadman_s=state.settings.deadman_s)
 
 

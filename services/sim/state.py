@@ -17,7 +17,7 @@ from agentvln.services.sim.mjcf import CameraSpec
 from agentvln.services.sim.settings import SimSettings
 from agentvln.services.sim.world import SimWorld
 from agentvln.shared.codec import Encoding, encode
-from agentvln.shared.messages import BodyState, parse_estop
+from agentvln.shared.messages import BodyCommand, BodyState, parse_estop
 from agentvln.shared.skills import SkillError
 
 log = logging.getLogger(__name__)
@@ -39,6 +39,10 @@ class SimState:
         self.estop = False
         self.v = self.omega = 0.0
         self._last_command = 0.0
+        self._command_seq = 0
+        self._frame_task: asyncio.Task[None] | None = None  # the one drive-mode frame render in flight
+        self._frame_at = 0.0  # monotonic time the last drive-mode frame was started
+        self._rest_frame_due = False  # the body moved since the last frame: one more when it stops
 
     async def run(self, fn: Callable[[], T]) -> T:
         return await asyncio.get_running_loop().run_in_executor(self._thread, fn)
@@ -76,23 +80,65 @@ class SimState:
         self.v = self.omega = 0.0
 
     async def control_loop(self) -> None:
-        """Integrate velocity commands at ``control_hz``; the deadman zeroes them when they stop coming."""
+        """Integrate velocity commands at ``control_hz``; the deadman zeroes them when they stop coming.
+
+        Each tick integrates the wall-clock time since the previous one (at most three ticks' worth),
+        so the body keeps its commanded speed when a tick waits behind a frame render. While the
+        body moves, frames go out at ``drive_frame_hz`` from a task of their own (never awaited
+        here), and one more once it has come to rest.
+        """
         dt = 1.0 / self.settings.control_hz
+        last = time.monotonic()
         while True:
             await asyncio.sleep(dt)
+            now = time.monotonic()
+            elapsed, last = min(now - last, 3 * dt), now
             if self.v == 0.0 and self.omega == 0.0:
+                if self._rest_frame_due:
+                    self._rest_frame_due = not self._frame_soon(force=True)
                 continue
-            if self.estop or time.monotonic() - self._last_command > self.settings.deadman_s:
+            if self.estop or now - self._last_command > self.settings.deadman_s:
                 self.stop_velocity()
                 await self.publish_state()
                 continue
             v, omega = self.v, self.omega
+
+            def tick(v: float = v, omega: float = omega, elapsed: float = elapsed) -> None:
+                if not self.estop:  # an e-stop that landed while this tick waited for the thread
+                    self.world.drive(v, omega, elapsed)
+
             try:
-                await self.run(lambda v=v, omega=omega: self.world.drive(v, omega, dt))
+                await self.run(tick)
             except RuntimeError:  # no scene loaded yet
                 self.stop_velocity()
                 continue
             await self.publish_state()
+            self._rest_frame_due = True
+            self._frame_soon()
+
+    def _frame_soon(self, force: bool = False) -> bool:
+        """Start rendering a drive-mode frame unless one is in flight or (unless forced) one went out
+        less than 1 / ``drive_frame_hz`` ago; True when none is needed or one was started."""
+        hz = self.settings.drive_frame_hz
+        if self.session is None or not self.settings.publish_frames or hz <= 0:
+            return True
+        if self._frame_task is not None and not self._frame_task.done():
+            return False
+        now = time.monotonic()
+        if not force and now - self._frame_at < 1.0 / hz:
+            return False
+        self._frame_at = now
+        self._frame_task = asyncio.create_task(self._publish_frame())
+        return True
+
+    async def _publish_frame(self) -> None:
+        try:
+            frame = await self.run(lambda: self.world.observe(instances=self.settings.publish_instances))
+        except RuntimeError as exc:  # no scene loaded
+            log.warning("no frame rendered while driving: %s", exc)
+            return
+        if self.session is not None:
+            self.session.put(self.keys.rgbd, encode(frame, Encoding.MSGPACK), encoding="application/msgpack")
 
     # -- publishing ----------------------------------------------------------------------------
 
@@ -102,6 +148,13 @@ class SimState:
     async def publish_state(self) -> None:
         if self.session is not None:
             self.session.put(self.keys.body_state, self.body_state().model_dump_json(), encoding="application/json")
+
+    def publish_command(self, kind: str, request: dict, result: dict) -> None:
+        """What the body just executed, on ``body/command`` (recordings log it; nothing acts on it)."""
+        self._command_seq += 1
+        if self.session is not None:
+            command = BodyCommand(seq=self._command_seq, kind=kind, request=request, result=result)  # type: ignore[arg-type]
+            self.session.put(self.keys.body_command, command.model_dump_json(), encoding="application/json")
 
     async def publish_after_motion(self) -> None:
         await self.publish_state()
@@ -128,6 +181,9 @@ async def sim_lifespan(settings: SimSettings, session: zenoh.Session) -> AsyncIt
         control.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await control
+        if state._frame_task is not None:
+            with contextlib.suppress(asyncio.CancelledError, RuntimeError):
+                await state._frame_task
         subscriber.undeclare()
         state.close()
 

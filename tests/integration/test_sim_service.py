@@ -181,3 +181,76 @@ async def test_topdown_png_over_json_and_msgpack(client: SkillClient) -> None:
         reply = await client.call("sim/topdown", {"pixels_per_metre": 20}, encoding=encoding, timeout=20)
         png = base64.b64decode(reply["png"]) if encoding is Encoding.JSON else reply["png"]
         assert png[:4] == b"\x89PNG" and reply["width"] > 100
+
+
+async def _drive_for(client: SkillClient, seconds: float, v: float, omega: float) -> None:
+    """Keep a velocity command alive (faster than the 0.3 s deadman) for ``seconds``."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        await client.call("sim/drive", {"v": v, "omega": omega}, timeout=20)
+        await asyncio.sleep(0.1)
+
+
+async def test_frames_keep_arriving_while_driving(client: SkillClient, session: zenoh.Session,
+                                                  network: Network) -> None:
+    """Velocity mode publishes frames at ``drive_frame_hz`` (5 by default) while the body moves, so
+    perception's map follows a robot that only drives; and one more once it is at rest."""
+    await client.call("sim/reset", {"scene_id": "apt1-000003"}, timeout=20)
+    await asyncio.sleep(0.5)  # the reset's own frame has gone out
+    frames: list[bytes] = []
+    sub = session.declare_subscriber(network.keys.rgbd, lambda s: frames.append(s.payload.to_bytes()))
+    try:
+        await asyncio.sleep(0.3)
+        assert not frames  # at rest, nothing is published
+        await _drive_for(client, 2.0, 0.0, 0.6)  # turning in place: moving, never colliding
+        driving = len(frames)
+        await asyncio.sleep(1.0)  # the deadman stops the body; the rest frame follows
+        rest = len(frames) - driving
+        await asyncio.sleep(0.5)
+        quiet = len(frames) - driving - rest
+    finally:
+        sub.undeclare()
+    assert 4 <= driving <= 2.0 * 5 + 3, driving  # frames keep coming, at a bounded rate
+    assert rest >= 1 and quiet == 0
+    views = {tuple(round(q, 4) for q in RGBDFrame.model_validate(decode(b, Encoding.MSGPACK)).pose.orientation)
+             for b in frames}
+    assert len(views) >= 4  # each frame shows the body where it has turned to
+
+
+async def test_estop_stops_a_driving_body_within_one_tick(client: SkillClient, session: zenoh.Session,
+                                                          network: Network) -> None:
+    """E-stop engaged while the body moves in velocity mode: it stops within one control tick
+    (20 Hz here), stays stopped, and drive refuses until the e-stop is released."""
+    await client.call("sim/reset", {"scene_id": "apt1-000003"}, timeout=20)
+    states: list[tuple[float, BodyState]] = []
+    sub = session.declare_subscriber(
+        network.keys.body_state,
+        lambda s: states.append((time.monotonic(), BodyState.model_validate_json(s.payload.to_bytes()))))
+    v, omega, dt = 0.15, 0.5, 1 / 20
+    try:
+        await asyncio.sleep(0.3)
+        await _drive_for(client, 0.8, v, omega)
+        assert states and states[-1][1].v == pytest.approx(v) and not states[-1][1].estop  # moving
+        await client.call("sim/drive", {"v": v, "omega": omega}, timeout=20)
+        engaged_at = time.monotonic()
+        session.put(network.keys.estop, json.dumps({"engaged": True}), encoding="application/json")
+        for _ in range(6):  # whoever keeps commanding is refused
+            await asyncio.sleep(0.1)
+            with pytest.raises(SkillReplyError) as exc:
+                await client.call("sim/drive", {"v": v, "omega": omega}, timeout=20)
+            assert exc.value.code == "estop"
+        first = next((t, s) for t, s in states if s.estop)
+        stopped = BodyState.model_validate((await client.call("sim/observe", {}, timeout=20))["state"])
+        await asyncio.sleep(0.4)
+        later = BodyState.model_validate((await client.call("sim/observe", {}, timeout=20))["state"])
+    finally:
+        sub.undeclare()
+        session.put(network.keys.estop, json.dumps({"engaged": False}), encoding="application/json")
+        await asyncio.sleep(0.3)
+    assert first[0] - engaged_at < 1.0 and first[1].v == 0.0 and first[1].omega == 0.0 and stopped.estop
+    # at most the one tick already in flight when the e-stop landed (up to 3 dt of wall time)
+    assert math.dist((first[1].x, first[1].y), (stopped.x, stopped.y)) <= v * 3 * dt + 1e-9
+    assert abs(math.remainder(stopped.yaw - first[1].yaw, math.tau)) <= omega * 3 * dt + 1e-9
+    assert (later.x, later.y, later.yaw) == (stopped.x, stopped.y, stopped.yaw) and later.v == 0.0
+    released = await client.call("sim/drive", {"v": 0.0, "omega": 0.3}, timeout=20)
+    assert released["omega"] == pytest.approx(0.3)  # accepted again once released

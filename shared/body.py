@@ -1,0 +1,74 @@
+"""The body contract: what every body (simulator, real robot, replayed recording) answers.
+
+``observe``, ``act`` and ``drive`` take and return these models, so the planner, perception and the
+brain drive any body the same way; a body adds its own skills beside them (the simulator's
+``reset`` and ``truth``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+from pydantic import BaseModel, Field, field_validator, model_validator
+
+from agentvln.shared.messages import BodyState, RGBDFrame
+
+
+class ObserveRequest(BaseModel):
+    instances: bool = Field(default=False, description="also return per-pixel instance ids (simulator only)")
+
+
+class Observation(BaseModel):
+    frame: RGBDFrame
+    state: BodyState
+    categories: dict[int, str] | None = Field(default=None, description="instance id -> category, with instances")
+
+
+class ActRequest(BaseModel):
+    """One primitive: a named action with the configured amount, or an explicit amount."""
+
+    action: Literal["forward", "left", "right"] | None = Field(
+        default=None, description="forward (default 0.25 m), left / right (default 15 degrees)")
+    forward: float | None = Field(default=None, ge=-2.0, le=2.0, description="metres; negative backs up")
+    turn: float | None = Field(default=None, ge=-180.0, le=180.0, description="degrees, positive to the left")
+
+    @field_validator("forward", "turn")
+    @classmethod
+    def _finite(cls, value: float | None) -> float | None:
+        if value is not None and not math.isfinite(value):
+            raise ValueError("must be a finite number")
+        return value
+
+    @model_validator(mode="after")
+    def _exactly_one(self) -> ActRequest:
+        given = [v is not None for v in (self.action, self.forward, self.turn)]
+        if sum(given) != 1:
+            raise ValueError("give exactly one of action, forward, turn")
+        return self
+
+
+class ActResult(BaseModel):
+    moved: float = Field(description="metres travelled")
+    turned: float = Field(description="degrees turned, left positive")
+    collided: bool = Field(description="the move was blocked (the body stopped short of the commanded amount)")
+    state: BodyState
+
+
+class DriveRequest(BaseModel):
+    v: float = Field(description="forward velocity, m/s (clamped)")
+    omega: float = Field(description="turn rate, rad/s, left positive (clamped)")
+
+    @field_validator("v", "omega")
+    @classmethod
+    def _finite(cls, value: float) -> float:
+        if not math.isfinite(value):
+            raise ValueError("must be a finite number")
+        return value
+
+
+class DriveResult(BaseModel):
+    v: float
+    omega: float
+    clamped: bool
+    deadman_s: float = Field(description="the body stops if no command arrives within this long")
