@@ -18,9 +18,18 @@ class PlannerSettings(ServiceSettings):
     body_mode: Literal["discrete", "velocity"] = Field(default="discrete",
                                                        description="primitives (sim) or velocity commands (robots)")
     goal_radius: float = Field(default=0.3, gt=0.05, le=3.0, description="reached within this, metres")
-    max_steps: int = Field(default=200, ge=1, le=10_000, description="primitives per navigate at most")
-    max_seconds: float = Field(default=120.0, gt=0, le=3600)
-    replan_every: int = Field(default=4, ge=1, le=100, description="steps between replans on the updated map")
+    max_steps: int = Field(default=200, ge=1, le=10_000,
+                           description="primitives per navigate at most (velocity mode: max_steps x forward_step "
+                                       "metres travelled, unless max_distance is set)")
+    max_distance: float | None = Field(default=None, gt=0, le=10_000,
+                                       description="velocity mode: metres travelled per navigate at most "
+                                                   "(default: max_steps x forward_step)")
+    max_seconds: float = Field(default=120.0, gt=0, le=3600, description="wall-clock budget of one navigate")
+    replan_every: int = Field(default=4, ge=1, le=100,
+                              description="steps (velocity mode: control ticks) between replans on the updated map")
+    max_replan_failures: int = Field(default=3, ge=1, le=100,
+                                     description="failed replans in a row (the last plan is kept meanwhile) that end "
+                                                 "navigate: no_path or map_unavailable")
     blocked_steps: int = Field(default=12, ge=2, le=200, description="discrete: no progress for this many steps: blocked")
     blocked_seconds: float = Field(default=6.0, gt=0, le=120, description="velocity: no progress this long: blocked")
     progress_epsilon: float = Field(default=0.1, gt=0, le=2.0, description="metres that count as progress")
@@ -31,11 +40,16 @@ class PlannerSettings(ServiceSettings):
     goal_snap: float = Field(default=0.3, ge=0, le=2.0, description="a goal in inflated space moves this far at most")
     max_v: float = Field(default=0.4, gt=0, le=2.0)
     max_omega: float = Field(default=1.0, gt=0, le=4.0)
-    max_accel: float = Field(default=0.5, gt=0, le=5.0)
+    max_accel: float = Field(default=0.5, gt=0, le=5.0, description="m/s^2, speeding up and slowing down")
+    max_alpha: float = Field(default=2.0, gt=0, le=20.0, description="rad/s^2, angular acceleration limit")
     control_hz: float = Field(default=10.0, ge=1, le=100)
     map_max_age_s: float = Field(default=30.0, gt=0, description="a map older than this is stale")
     keepout: Annotated[list[list[tuple[float, float]]], NoDecode] = Field(
         default_factory=list, description="keep-out polygons, world metres, JSON: [[[x, y], ...], ...]")
+    robot_radius: float = Field(default=0.18, gt=0, le=1.0,
+                                description="the body's disc, metres: keep-out zones are grown by it")
+    keepout_margin: float = Field(default=0.1, ge=0, le=1.0,
+                                  description="plans keep the disc this much further from keep-out zones")
 
     @field_validator("keepout", mode="before")
     @classmethod

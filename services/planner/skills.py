@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import logging
 import math
 import time
 from typing import Any, Literal
@@ -13,8 +15,8 @@ from pydantic import BaseModel, Field, model_validator
 from agentvln.services.planner.follower import PurePursuit, VertexFollower
 from agentvln.services.planner.search import (
     Grid,
+    KeepOut,
     astar,
-    in_keepout,
     nearest_passable,
     reachable_from,
     smooth,
@@ -26,7 +28,11 @@ from agentvln.shared.messages import BodyState, estop_payload
 from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
 
 skills = SkillSet("planner")
-Reason = Literal["reached", "blocked", "no_path", "steps_exhausted", "timeout", "cancelled", "estop"]
+log = logging.getLogger(__name__)
+_clock = time.monotonic  # the navigate loop's clock and control-period sleep (tests run it on a virtual clock)
+_sleep = asyncio.sleep
+Reason = Literal["reached", "blocked", "no_path", "map_unavailable", "steps_exhausted", "timeout", "cancelled",
+                 "estop"]
 
 
 def _state(ctx: SkillContext) -> PlannerState:
@@ -60,13 +66,19 @@ class NavigateRequest(BaseModel):
 
 class NavigateResult(BaseModel):
     reason: Reason = Field(description="the termination condition beta that fired")
-    steps: int
+    detail: str | None = Field(default=None, description="why, in words (budgets, failed replans, keep-out)")
+    steps: int = Field(description="primitives (velocity mode: control ticks)")
     path_length: float = Field(description="metres travelled")
     final_distance: float = Field(description="metres from the goal at the end")
     collisions: int
-    replans: int
+    replans: int = Field(description="replans that gave a new plan")
+    replan_failures: int = Field(default=0, description="replans that failed (the last plan was kept)")
     goal: tuple[float, float]
     planned_length: float | None = Field(default=None, description="length of the first plan, metres")
+    plan: list[tuple[float, float]] | None = Field(default=None, description="the plan followed at the end")
+
+
+Plan = list[tuple[float, float]]
 
 
 async def _resolve_goal(state: PlannerState, request: NavigateRequest) -> tuple[tuple[float, float], bool]:
@@ -98,8 +110,15 @@ async def _grid(state: PlannerState) -> Grid:
 
 
 def _plan(state: PlannerState, grid: Grid, start: tuple[float, float], goal: tuple[float, float],
-          toward_unknown: bool) -> list[tuple[float, float]] | None:
-    w = weights(grid, allow_unknown=toward_unknown, keepout=state.settings.keepout)
+          toward_unknown: bool) -> Plan | str:
+    """Path vertices from (after) ``start`` to the goal, or why there is none.
+
+    The last vertex is the raw goal unless the segment to it from the last cell would bring the
+    disc nearer a keep-out zone than the plan's clearance: then the plan ends on the cell the goal
+    snapped to (which ``goal_radius`` usually still counts as reached).
+    """
+    zones = state.keepout
+    w = weights(grid, allow_unknown=toward_unknown, keepout=zones)
     s = grid.cell(*start)
     g = grid.cell(*goal)
     if not grid.inside(*s):
@@ -108,11 +127,28 @@ def _plan(state: PlannerState, grid: Grid, start: tuple[float, float], goal: tup
         raise SkillError("goal_outside_map", f"goal ({goal[0]:.2f}, {goal[1]:.2f}) is outside the map")
     snapped = nearest_passable(w, g, int(state.settings.goal_snap / grid.resolution))
     if snapped is None:
-        return None
+        return (f"no passable cell within goal_snap {state.settings.goal_snap} m of the goal "
+                f"({'unknown' if grid.cost[g] == 255 else 'obstacle or keep-out'} space)")
     cells = astar(w, s, snapped)
     if cells is None:
-        return None
-    return [grid.center(r, c) for r, c in smooth(cells, w)[1:]] + [goal]
+        return "A* found no path from here to the goal on the costmap"
+    path = [grid.center(r, c) for r, c in smooth(cells, w)[1:]]
+    last = path[-1] if path else grid.center(*s)
+    if not zones or _clear_of_zones(zones, grid, last, goal):
+        path.append(goal)
+    elif not path:
+        path = [grid.center(*snapped)]
+    return path
+
+
+def _clear_of_zones(zones: KeepOut, grid: Grid, a: tuple[float, float], b: tuple[float, float]) -> bool:
+    """The segment a-b crosses no cell of the grown zones, and the disc along it overlaps no zone."""
+    ra, ca = grid.cell(*a)
+    rb, cb = grid.cell(*b)
+    n = int(max(abs(rb - ra), abs(cb - ca))) * 2 + 1
+    rows = np.clip(np.round(np.linspace(ra, rb, n)).astype(int), 0, grid.cost.shape[0] - 1)
+    cols = np.clip(np.round(np.linspace(ca, cb, n)).astype(int), 0, grid.cost.shape[1] - 1)
+    return not zones.mask(grid)[rows, cols].any() and zones.segment_distance(a, b) >= zones.radius
 
 
 def _dock(state: PlannerState, grid: Grid, target: tuple[float, float],
@@ -126,7 +162,7 @@ def _dock(state: PlannerState, grid: Grid, target: tuple[float, float],
     r, c = grid.cell(*target)
     if not grid.inside(r, c) or grid.cost[r, c] < 253:
         return target
-    w = weights(grid, allow_unknown=False, keepout=state.settings.keepout)
+    w = weights(grid, allow_unknown=False, keepout=state.keepout)
     reach = reachable_from(w, grid.cell(*start))
     if reach is None:
         return target
@@ -135,8 +171,11 @@ def _dock(state: PlannerState, grid: Grid, target: tuple[float, float],
 
 
 def _check_goal(state: PlannerState, grid: Grid, goal: tuple[float, float]) -> None:
-    if in_keepout(goal, state.settings.keepout):
-        raise SkillError("goal_in_keepout", f"goal ({goal[0]:.2f}, {goal[1]:.2f}) is inside a keep-out zone")
+    zones = state.keepout
+    if zones and (inside := zones.distance(goal)) < zones.radius:
+        where = "inside a keep-out zone" if inside <= 0 else (
+            f"{inside:.2f} m from a keep-out zone: the robot (radius {zones.radius} m) would overlap it")
+        raise SkillError("goal_in_keepout", f"goal ({goal[0]:.2f}, {goal[1]:.2f}) is {where}")
     r, c = grid.cell(*goal)
     if not grid.inside(r, c):
         raise SkillError("goal_outside_map", f"goal ({goal[0]:.2f}, {goal[1]:.2f}) is outside the map")
@@ -155,27 +194,49 @@ async def navigate(request: NavigateRequest, ctx: SkillContext) -> NavigateResul
         pose = await state.pose()
         goal = _dock(state, grid, goal, (pose.x, pose.y))
     _check_goal(state, grid, goal)
+    max_steps = request.max_steps or settings.max_steps
+    distance = (max_steps * settings.forward_step if request.max_steps or settings.max_distance is None
+                else settings.max_distance)
     async with state.exclusive(ctx):
         runner = _Runner(state, ctx, goal, toward_unknown, request.goal_radius or settings.goal_radius,
-                         request.max_steps or settings.max_steps)
+                         max_steps, distance)
         return await runner.run(grid)
+
+
+class _KeepoutAhead(Exception):
+    """The next primitive would make the disc overlap a keep-out zone."""
+
+
+def _toward_zero(value: float, step: float) -> float:
+    return math.copysign(max(abs(value) - step, 0.0), value)
 
 
 class _Runner:
     """One navigate call: plan, follow, replan, until a termination condition fires."""
 
     def __init__(self, state: PlannerState, ctx: SkillContext, goal: tuple[float, float], toward_unknown: bool,
-                 radius: float, max_steps: int) -> None:
+                 radius: float, max_steps: int, max_distance: float) -> None:
         self.state, self.ctx, self.goal = state, ctx, goal
         self.toward_unknown, self.radius, self.max_steps = toward_unknown, radius, max_steps
-        self.steps = self.collisions = self.replans = 0
+        self.max_distance = max_distance
+        self.velocity = state.settings.body_mode == "velocity"
+        self.steps = self.collisions = self.replans = self.replan_failures = 0
+        self.failed_in_row = 0
         self.travelled = 0.0
         self.planned: float | None = None
+        self.path: Plan = []
+        self.detail: str | None = None
+        self.follower: VertexFollower | None = None
+        self.control: PurePursuit | None = None
+        self.new_plan = False
+        self.replanned_at = 0  # the step count of the last scheduled replan (once per step count)
+        self.pending: asyncio.Task[Plan | str | SkillError] | None = None  # velocity mode: a replan in flight
 
-    def _result(self, reason: Reason, pose: BodyState) -> NavigateResult:
-        return NavigateResult(reason=reason, steps=self.steps, path_length=self.travelled,
-                              final_distance=math.dist((pose.x, pose.y), self.goal), collisions=self.collisions,
-                              replans=self.replans, goal=self.goal, planned_length=self.planned)
+    def _result(self, reason: Reason, pose: BodyState, detail: str | None = None) -> NavigateResult:
+        return NavigateResult(reason=reason, detail=detail if detail is not None else self.detail, steps=self.steps,
+                              path_length=self.travelled, final_distance=math.dist((pose.x, pose.y), self.goal),
+                              collisions=self.collisions, replans=self.replans, replan_failures=self.replan_failures,
+                              goal=self.goal, planned_length=self.planned, plan=self.path or None)
 
     def _interrupted(self) -> Reason | None:
         if self.state.estop:
@@ -184,74 +245,138 @@ class _Runner:
             return "cancelled"
         return None
 
-    async def run(self, grid: Grid) -> NavigateResult:
+    def _use(self, path: Plan) -> None:
         s = self.state.settings
+        self.path, self.new_plan = path, True
+        self.follower = VertexFollower(path, s.forward_step, math.radians(s.turn_step_deg))
+        previous = self.control
+        self.control = PurePursuit(path, max_v=s.max_v, max_omega=s.max_omega, max_accel=s.max_accel,
+                                   max_alpha=s.max_alpha)
+        if previous is not None:  # keep the current velocity: no jump at a replan
+            self.control.v, self.control.omega = previous.v, previous.omega
+
+    async def run(self, grid: Grid) -> NavigateResult:
         pose = await self.state.pose()
-        started = time.monotonic()
         path = _plan(self.state, grid, (pose.x, pose.y), self.goal, self.toward_unknown)
-        if path is None:
-            return self._result("no_path", pose)
+        if isinstance(path, str):
+            return self._result("no_path", pose, path)
         self.planned = float(sum(math.dist(a, b) for a, b in zip([(pose.x, pose.y), *path], path, strict=False)))
-        best, best_step, best_at = math.dist((pose.x, pose.y), self.goal), 0, time.monotonic()
-        follower = self._follower(path)
-        control = self._controller(path)
+        self._use(path)
+        try:
+            reason, detail, pose = await self._loop(pose)
+        except (Exception, asyncio.CancelledError):
+            if self.velocity:  # a body or perception error: zero the command now, not at the deadman
+                with contextlib.suppress(Exception, asyncio.CancelledError):
+                    await self.state.body("drive", {"v": 0.0, "omega": 0.0}, timeout=2.0)
+            raise
+        finally:
+            if self.pending is not None:
+                self.pending.cancel()
+        pose = await self._halt(reason, pose)
+        return self._result(reason, pose, detail)
+
+    async def _loop(self, pose: BodyState) -> tuple[Reason, str | None, BodyState]:
+        """Follow and replan until a termination condition fires: (reason, detail, pose)."""
+        s = self.state.settings
+        started = _clock()
+        best, best_step, best_at = math.dist((pose.x, pose.y), self.goal), 0, _clock()
+        guarded = False  # a replan was just made because the next step would enter a keep-out zone
         while True:
             if (reason := self._interrupted()) is not None:
-                await self._halt()
-                return self._result(reason, pose)
+                return reason, None, pose
             distance = math.dist((pose.x, pose.y), self.goal)
             if distance <= self.radius:
-                await self._halt()
-                return self._result("reached", pose)
-            if self.steps >= self.max_steps:
-                await self._halt()
-                return self._result("steps_exhausted", pose)
-            if time.monotonic() - started > s.max_seconds:
-                await self._halt()
-                return self._result("timeout", pose)
+                return "reached", None, pose
+            if not self.velocity and self.steps >= self.max_steps:
+                return "steps_exhausted", f"{self.max_steps} primitives taken", pose
+            if self.velocity and self.travelled >= self.max_distance:
+                return "steps_exhausted", (f"travelled {self.travelled:.2f} m of the {self.max_distance:.2f} m "
+                                           "budget (max_steps x forward_step, or max_distance)"), pose
+            if _clock() - started > s.max_seconds:
+                return "timeout", f"the {s.max_seconds:g} s budget is spent", pose
             if distance < best - s.progress_epsilon:
-                best, best_step, best_at = distance, self.steps, time.monotonic()
-            elif (self.steps - best_step >= s.blocked_steps if s.body_mode == "discrete"
-                  else time.monotonic() - best_at >= s.blocked_seconds):
-                await self._halt()
-                return self._result("blocked", pose)
-            if self.steps and self.steps % s.replan_every == 0:
-                replanned = await self._replan(pose)
-                if replanned is not None:
-                    path, follower, control = replanned, self._follower(replanned), self._controller(replanned, control)
+                best, best_step, best_at = distance, self.steps, _clock()
+            elif not self.velocity and self.steps - best_step >= s.blocked_steps:
+                return "blocked", f"no progress of {s.progress_epsilon} m in {s.blocked_steps} primitives", pose
+            elif self.velocity and _clock() - best_at >= s.blocked_seconds:
+                return "blocked", f"no progress of {s.progress_epsilon} m in {s.blocked_seconds:g} s", pose
+            if (ended := await self._maybe_replan(pose)) is not None:
+                return (*ended, pose)
             try:
-                pose = await (self._step_velocity(pose, control) if s.body_mode == "velocity"
-                              else self._step_discrete(follower, pose))
+                pose = await (self._step_velocity(pose) if self.velocity else self._step_discrete(pose))
+                guarded = False
+            except _KeepoutAhead:
+                if guarded:
+                    return "blocked", "the next primitive would enter a keep-out zone, even after replanning", pose
+                guarded = True
+                outcome = await self._replan_outcome(pose)
+                if (ended := self._replanned(outcome)) is not None:
+                    return (*ended, pose)
+                continue
             except SkillError as exc:
                 if exc.code != "estop":  # the body latched its e-stop before this loop saw it
                     raise
-                await self._halt()
-                return self._result("estop", pose)
-            self.ctx.progress({"step": self.steps, "distance": math.dist((pose.x, pose.y), self.goal),
-                               "x": pose.x, "y": pose.y, "yaw": pose.yaw, "collisions": self.collisions})
+                return "estop", "the body refused: e-stop engaged", pose
+            event: dict[str, Any] = {"step": self.steps, "distance": math.dist((pose.x, pose.y), self.goal),
+                                     "x": pose.x, "y": pose.y, "yaw": pose.yaw, "collisions": self.collisions}
+            if self.new_plan:
+                event["plan"] = [list(p) for p in self.path]
+                self.new_plan = False
+            self.ctx.progress(event)
 
-    async def _replan(self, pose: BodyState) -> list[tuple[float, float]] | None:
+    # -- replanning -------------------------------------------------------------------------------
+
+    async def _maybe_replan(self, pose: BodyState) -> tuple[Reason, str] | None:
+        """Every ``replan_every`` steps: discrete bodies wait for the replan; velocity bodies keep driving
+        on the last plan while it runs and take it up when it is done."""
+        due = self.steps > 0 and self.steps % self.state.settings.replan_every == 0 and self.steps != self.replanned_at
+        if due:
+            self.replanned_at = self.steps
+        if not self.velocity:
+            return self._replanned(await self._replan_outcome(pose)) if due else None
+        if due and self.pending is None:
+            self.pending = asyncio.create_task(self._replan_outcome(pose))
+        if self.pending is not None and self.pending.done():
+            outcome, self.pending = self.pending.result(), None
+            return self._replanned(outcome)
+        return None
+
+    async def _replan_outcome(self, pose: BodyState) -> Plan | str | SkillError:
         try:
             grid = await _grid(self.state)
-            path = _plan(self.state, grid, (pose.x, pose.y), self.goal, self.toward_unknown)
-        except SkillError:
+            return _plan(self.state, grid, (pose.x, pose.y), self.goal, self.toward_unknown)
+        except SkillError as exc:
+            return exc
+
+    def _replanned(self, outcome: Plan | str | SkillError) -> tuple[Reason, str] | None:
+        """Take a new plan; or, deliberately, keep the last one after a failed replan (logged, counted)
+        until ``max_replan_failures`` fail in a row: then end no_path (the updated map has none) or
+        map_unavailable (no fresh map: stale, missing, perception down)."""
+        if isinstance(outcome, list):
+            self.failed_in_row = 0
+            self.replans += 1
+            self._use(outcome)
             return None
-        self.replans += 1
-        return path
+        self.replan_failures += 1
+        self.failed_in_row += 1
+        reason: Reason = "no_path" if isinstance(outcome, str) else "map_unavailable"
+        why = outcome if isinstance(outcome, str) else f"{outcome.code}: {outcome.detail}"
+        limit = self.state.settings.max_replan_failures
+        if self.failed_in_row >= limit:
+            return reason, f"{self.failed_in_row} replans in a row failed; the last: {why}"
+        self.detail = f"a replan failed and the last plan was kept: {why}"
+        log.warning("navigate %s: replan failed (%d in a row, %d end it), keeping the last plan: %s",
+                    self.ctx.call_id, self.failed_in_row, limit, why)
+        return None
 
-    def _controller(self, path: list[tuple[float, float]], previous: PurePursuit | None = None) -> PurePursuit:
-        s = self.state.settings
-        control = PurePursuit(path, max_v=s.max_v, max_omega=s.max_omega, max_accel=s.max_accel)
-        if previous is not None:  # keep the current velocity: no jump at a replan
-            control.v, control.omega = previous.v, previous.omega
-        return control
+    # -- stepping ---------------------------------------------------------------------------------
 
-    def _follower(self, path: list[tuple[float, float]]) -> VertexFollower:
-        s = self.state.settings
-        return VertexFollower(path, s.forward_step, math.radians(s.turn_step_deg))
-
-    async def _step_discrete(self, follower: VertexFollower, pose: BodyState) -> BodyState:
-        kind, amount = follower.next(pose.x, pose.y, pose.yaw)
+    async def _step_discrete(self, pose: BodyState) -> BodyState:
+        assert self.follower is not None
+        kind, amount = self.follower.next(pose.x, pose.y, pose.yaw)
+        if kind == "forward" and self.state.keepout.enters(
+                (pose.x, pose.y), (pose.x + amount * math.cos(pose.yaw), pose.y + amount * math.sin(pose.yaw))):
+            raise _KeepoutAhead
         request = {"forward": amount} if kind == "forward" else {"turn": math.degrees(amount)}
         reply = await self.state.body("act", request)
         self.steps += 1
@@ -261,23 +386,60 @@ class _Runner:
         self.state.body_state = new
         return new
 
-    async def _step_velocity(self, pose: BodyState, control: PurePursuit) -> BodyState:
-        dt = 1.0 / self.state.settings.control_hz
+    async def _step_velocity(self, pose: BodyState) -> BodyState:
+        s = self.state.settings
+        control = self.control
+        assert control is not None
+        dt = 1.0 / s.control_hz
+        before = control.v
         v, omega = control.command(pose.x, pose.y, pose.yaw, dt)
+        zones = self.state.keepout
+        if zones and v > 0:
+            def ahead(speed: float) -> tuple[float, float]:  # where braking from ``speed`` would stop
+                reach = speed * dt + speed * speed / (2 * s.max_accel)
+                return pose.x + reach * math.cos(pose.yaw), pose.y + reach * math.sin(pose.yaw)
+
+            if zones.enters((pose.x, pose.y), ahead(v)):
+                v = max(0.0, before - s.max_accel * dt)  # brake within the limit ...
+                if zones.enters((pose.x, pose.y), ahead(v)):
+                    v = 0.0  # ... or at once: the zone is a hard limit, like an e-stop
+                control.v = v
         await self.state.body("drive", {"v": v, "omega": omega})
-        await asyncio.sleep(dt)
+        await _sleep(dt)
         self.steps += 1
         new = await self.state.pose()
         self.travelled += math.dist((pose.x, pose.y), (new.x, new.y))
         self.collisions += int(new.collided)
         return new
 
-    async def _halt(self) -> None:
-        if self.state.settings.body_mode == "velocity":
-            try:
-                await self.state.body("drive", {"v": 0.0, "omega": 0.0})
-            except SkillError:
-                pass  # the body's deadman stops it anyway
+    async def _halt(self, reason: Reason, pose: BodyState) -> BodyState:
+        """Bring a velocity body to rest: ramped down within max_accel and max_alpha, except after a
+        stop (cancelled) or an e-stop, which command zero at once. Discrete bodies are at rest."""
+        if not self.velocity:
+            return pose
+        s = self.state.settings
+        control = self.control
+        if reason not in ("cancelled", "estop") and control is not None:
+            dt = 1.0 / s.control_hz
+            v, omega = control.v, control.omega
+            while (v or omega) and self._interrupted() is None:
+                v, omega = _toward_zero(v, s.max_accel * dt), _toward_zero(omega, s.max_alpha * dt)
+                control.v, control.omega = v, omega
+                try:
+                    await self.state.body("drive", {"v": v, "omega": omega})
+                except SkillError:
+                    break
+                await _sleep(dt)
+                new = await self.state.pose()
+                self.travelled += math.dist((pose.x, pose.y), (new.x, new.y))
+                pose = new
+        try:
+            await self.state.body("drive", {"v": 0.0, "omega": 0.0})
+        except SkillError:
+            pass  # the body's deadman stops it anyway
+        if control is not None:
+            control.v = control.omega = 0.0
+        return pose
 
 
 class MoveRequest(BaseModel):
@@ -290,19 +452,22 @@ class MoveResult(BaseModel):
     collisions: int
     moved: float
     turned: float = Field(description="degrees, left positive")
-    reason: Literal["done", "cancelled", "estop"]
+    reason: Literal["done", "cancelled", "estop", "keepout"]
+    detail: str | None = None
     state: BodyState | None = None
 
 
 @skills.skill(tau=Tau.PLANNING)
 async def move(request: MoveRequest, ctx: SkillContext) -> MoveResult:
-    """Fine-grained self-correction: Forward (0.25 m) / Left / Right (15 degrees), count times; reports collisions."""
+    """Fine-grained self-correction: Forward (0.25 m) / Left / Right (15 degrees), count times; reports collisions; never enters a keep-out zone."""
     state = _state(ctx)
     async with state.exclusive(ctx):
         executed = collisions = 0
         moved = turned = 0.0
         reply: dict[str, Any] | None = None
-        reason: Literal["done", "cancelled", "estop"] = "done"
+        reason: Literal["done", "cancelled", "estop", "keepout"] = "done"
+        detail: str | None = None
+        step = state.settings.forward_step
         for _ in range(request.count):
             if state.estop:
                 reason = "estop"
@@ -310,6 +475,14 @@ async def move(request: MoveRequest, ctx: SkillContext) -> MoveResult:
             if ctx.cancelled:
                 reason = "cancelled"
                 break
+            if request.action == "forward" and state.keepout:
+                pose = await state.pose()
+                end = (pose.x + step * math.cos(pose.yaw), pose.y + step * math.sin(pose.yaw))
+                if state.keepout.enters((pose.x, pose.y), end):
+                    reason = "keepout"
+                    detail = (f"a {step} m step from ({pose.x:.2f}, {pose.y:.2f}) would bring the robot within "
+                              f"its radius ({state.keepout.radius} m) of a keep-out zone")
+                    break
             try:
                 reply = await state.body("act", {"action": request.action})
             except SkillError as exc:
@@ -321,11 +494,10 @@ async def move(request: MoveRequest, ctx: SkillContext) -> MoveResult:
             collisions += int(reply["collided"])
             moved += float(reply["moved"])
             turned += float(reply["turned"])
+            state.body_state = BodyState.model_validate(reply["state"])
         body = BodyState.model_validate(reply["state"]) if reply else None
-        if body is not None:
-            state.body_state = body
         return MoveResult(executed=executed, collisions=collisions, moved=moved, turned=turned, reason=reason,
-                          state=body)
+                          detail=detail, state=body)
 
 
 class StopRequest(BaseModel):

@@ -12,6 +12,7 @@ from typing import Any
 import zenoh
 from pydantic import ValidationError
 
+from agentvln.services.planner.search import KeepOut
 from agentvln.services.planner.settings import PlannerSettings
 from agentvln.shared.messages import BodyState, parse_estop
 from agentvln.shared.skills import SkillCallError, SkillClient, SkillContext, SkillError
@@ -29,6 +30,7 @@ class PlannerState:
         self.active: SkillContext | None = None
         self.body_state: BodyState | None = None
         self.candidates: dict[str, Any] | None = None
+        self.keepout = KeepOut(settings.keepout, settings.robot_radius, settings.keepout_margin)
 
     # -- inputs -------------------------------------------------------------------------------
 

@@ -71,9 +71,23 @@ async def test_unreachable_goals_end_quickly_without_moving(client: SkillClient)
     ox, oy = grid["origin"]
     corner = (ox + 0.1, oy + 0.1)  # inside the map's bounds, far outside the apartment: unknown, unreachable
     result = await client.call("planner/navigate", {"point": list(corner)}, timeout=60)
-    assert result["reason"] in ("no_path", "blocked") and result["steps"] <= 12
-    if result["reason"] == "no_path":
-        assert (await _truth(client))["position"] == before["position"]
+    # unknown space, and a point goal (not a frontier): no passable cell near it, so no plan at all
+    assert result["reason"] == "no_path" and result["steps"] == 0, result
+    assert "goal_snap" in result["detail"] and result["path_length"] == 0.0
+    assert (await _truth(client))["position"] == before["position"]
+
+
+async def test_replans_follow_the_growing_map(client: SkillClient) -> None:
+    """Each primitive publishes a frame, perception maps it, and every replan_every steps the planner plans
+    again on the grown map: the map's frames grow, replans succeed, and the plans change."""
+    task, events = await _start_long_navigation(client)
+    frames_before = (await client.call("perception/map", {"png": False}, timeout=30))["frames"]
+    result = await asyncio.wait_for(task, 120)
+    frames_after = (await client.call("perception/map", {"png": False}, timeout=30))["frames"]
+    assert result["steps"] >= 8 and result["replans"] >= result["steps"] // 4 - 1 and result["replan_failures"] == 0
+    assert frames_after >= frames_before + result["steps"] // 2  # (perception maps the newest frame it has)
+    plans = [e.data["plan"] for e in events if "plan" in e.data]
+    assert len(plans) >= 2 and any(p != plans[0] for p in plans[1:])
 
 
 @pytest.mark.parametrize(("request_", "code"), [
@@ -199,3 +213,125 @@ async def test_a_client_side_cancel_stops_navigation(client: SkillClient) -> Non
     moving = await _truth(client)
     await asyncio.sleep(0.5)
     assert (await _truth(client))["steps"] == moving["steps"]  # nothing drives the body any more
+
+
+# -- keep-out zones (last: these restart the planner with AGENTVLN_PLANNER_KEEPOUT set) ----------------
+
+RADIUS = 0.18  # the planner's robot_radius (and the simulator's agent_radius)
+
+
+def _grid_of(reply: dict):  # noqa: ANN202
+    import numpy as np
+
+    from agentvln.services.planner.search import Grid
+
+    cost = np.frombuffer(reply["costmap"]["data"], np.uint8).reshape(reply["costmap"]["shape"])
+    return Grid(cost=cost, resolution=reply["resolution"], origin=tuple(reply["origin"]))
+
+
+def zone_across_a_route(map_reply: dict, start: tuple[float, float],
+                        goals: list[tuple[float, float]]) -> tuple[list[tuple[float, float]], tuple[float, float]]:
+    """A 0.4 m square keep-out zone on the planner's route to one of ``goals`` that still leaves a way
+    around it, and that goal."""
+    from types import SimpleNamespace
+
+    from agentvln.services.planner.search import KeepOut
+    from agentvln.services.planner.settings import PlannerSettings
+    from agentvln.services.planner.skills import _plan
+
+    grid = _grid_of(map_reply)
+    settings = PlannerSettings()
+    for goal in goals:
+        direct = _plan(SimpleNamespace(settings=settings, keepout=KeepOut([])), grid, start, goal, False)  # type: ignore[arg-type]
+        if isinstance(direct, str):
+            continue
+        pts = [start, *direct]
+        length = sum(math.dist(a, b) for a, b in zip(pts, pts[1:], strict=False))
+        for fraction in (0.5, 0.35, 0.65):
+            along, at = fraction * length, None
+            for a, b in zip(pts, pts[1:], strict=False):
+                if along <= math.dist(a, b):
+                    t = along / max(math.dist(a, b), 1e-9)
+                    at = (a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]))
+                    break
+                along -= math.dist(a, b)
+            if at is None:
+                continue
+            zone = [(at[0] - 0.2, at[1] - 0.2), (at[0] + 0.2, at[1] - 0.2), (at[0] + 0.2, at[1] + 0.2),
+                    (at[0] - 0.2, at[1] + 0.2)]
+            zones = KeepOut([zone], RADIUS, settings.keepout_margin)
+            if zones.distance(start) < 1.0 or zones.distance(goal) < 1.0:
+                continue
+            around = _plan(SimpleNamespace(settings=settings, keepout=zones), grid, start, goal, False)  # type: ignore[arg-type]
+            if isinstance(around, list) and around[-1] == goal:
+                return zone, goal
+    raise AssertionError("no route with room for a keep-out zone beside it")
+
+
+def restart_planner(network: Network, session: zenoh.Session, old: Proc, log, env: dict[str, str]) -> Proc:  # noqa: ANN001
+    from tests.conftest import live_skill_count
+    from tests.support import wait_for
+
+    old.stop()
+    wait_for(lambda: live_skill_count(session, network.keys, "planner") == 0, 20, "the old planner to leave")
+    return start_service(network, session, "planner", "planner", 3, log, env=env)
+
+
+def assert_clear_of(zone: list[tuple[float, float]], points: list, what: str) -> float:
+    from agentvln.services.planner.search import KeepOut
+
+    zones = KeepOut([zone], RADIUS)
+    pts = [tuple(p[:2]) for p in points]
+    least = min(zones.segment_distance(a, b) for a, b in zip(pts, pts[1:], strict=False)) if len(pts) > 1 \
+        else zones.distance(pts[0])
+    assert least >= RADIUS, f"{what} comes {least:.3f} m from the zone: the disc (radius {RADIUS}) would overlap it"
+    return least
+
+
+async def test_keepout_zones_are_never_entered(client: SkillClient, services: list[Proc], network: Network,
+                                               session: zenoh.Session, tmp_path) -> None:
+    """A zone put across the route the planner takes without it: the plans (replans included) and the
+    body's trajectory keep the disc out of it; a goal inside it is refused; `move` stops before it."""
+    start = await client.call("sim/reset", {"scene_id": "apt1-000002"}, timeout=20)
+    pose = {k: start["state"][k] for k in ("x", "y", "yaw")}
+    perceived = await client.call("perception/perceive", {"reset_map": True}, timeout=30)
+    grid = await client.call("perception/map", {"raw": True, "png": False}, timeout=30)
+    goals = [tuple(c["world"][:2]) for c in sorted(perceived["candidates"], key=lambda c: -c["distance"])]
+    zone, goal = zone_across_a_route(grid, (pose["x"], pose["y"]), goals)
+    services[2] = restart_planner(network, session, services[2], tmp_path / "planner-keepout.log",
+                                  {"AGENTVLN_PLANNER_KEEPOUT": json.dumps([zone])})
+
+    await client.call("sim/reset", {"scene_id": "apt1-000002", "pose": pose}, timeout=20)
+    await client.call("perception/perceive", {"reset_map": True}, timeout=30)
+    events: list = []
+    result = await client.call("planner/navigate", {"point": list(goal)}, timeout=120, on_progress=events.append)
+    assert result["reason"] == "reached" and result["collisions"] == 0, result
+    plans = [e.data["plan"] for e in events if "plan" in e.data]
+    assert len(plans) >= 2 and result["replans"] >= 1
+    assert_clear_of(zone, [(pose["x"], pose["y"]), *plans[0]], "the first plan")
+    for plan in plans[1:]:
+        assert_clear_of(zone, plan, "a replan")
+    walked = (await client.call("sim/truth", {"trajectory": True}, timeout=20))["trajectory"]
+    assert_clear_of(zone, walked, "the body's trajectory")
+
+    centre = (sum(x for x, _ in zone) / 4, sum(y for _, y in zone) / 4)
+    before = (await _truth(client))["position"]
+    with pytest.raises(SkillReplyError) as exc:
+        await client.call("planner/navigate", {"point": list(centre)}, timeout=30)
+    assert exc.value.code == "goal_in_keepout" and "keep-out" in exc.value.detail
+    assert (await _truth(client))["position"] == before
+
+    # facing the zone from 0.6 m (edge to centre), `move forward` stops before the disc would touch it
+    from agentvln.services.planner.search import KeepOut
+
+    zones = KeepOut([zone], RADIUS)
+    clear = [p for p in walked if 0.55 <= zones.distance(tuple(p[:2])) <= 0.75]
+    assert clear, "the walk never passed 0.55-0.75 m from the zone"
+    x, y = clear[0][:2]
+    yaw = math.atan2(centre[1] - y, centre[0] - x)
+    await client.call("sim/reset", {"scene_id": "apt1-000002", "pose": {"x": x, "y": y, "yaw": yaw}}, timeout=20)
+    await asyncio.sleep(0.3)  # the planner has the new body state
+    moved = await client.call("planner/move", {"action": "forward", "count": 6}, timeout=30)
+    assert moved["reason"] == "keepout" and moved["executed"] < 6, moved
+    walked = (await client.call("sim/truth", {"trajectory": True}, timeout=20))["trajectory"]
+    assert_clear_of(zone, walked, "the move")
