@@ -9,8 +9,11 @@
 #
 # Wiring is explicit: every process connects to tcp/router:7447 (no multicast scouting, which
 # Docker bridge networks drop). Zenoh shared memory needs one /dev/shm, so every service joins
-# the router's IPC namespace. The body is a profile: `sim` today; a real robot's service joins
-# under its own profile and AGENTVLN_BODY names it (services/robot/, issue #10).
+# the router's IPC namespace. The body is a profile:
+#   sim   (default, .env)  the simulator
+#   robot                  a real robot: the RealSense + ROS 2 body and zenoh-bridge-ros2dds to the
+#                          robot's ROS graph (Unitree Go2 + D455 by default; docs/deploy-go2.md):
+#       COMPOSE_PROFILES=robot AGENTVLN_BODY=robot docker compose up -d
 
 x-agentvln: &agentvln
   image: agentvln:latest
@@ -55,9 +58,51 @@ services:
       retries: 6
       start_period: 30s
 
+  robot:
+    <<: *agentvln
+    profiles: ["robot"]
+    command: ["serve", "robot"]
+    environment:
+      <<: *env
+      AGENTVLN_ROBOT_CAMERA: ${AGENTVLN_ROBOT_CAMERA:-realsense}
+      AGENTVLN_ROBOT_ROS_NAMESPACE: ${AGENTVLN_ROBOT_ROS_NAMESPACE:-}
+      AGENTVLN_ROBOT_ODOM_TOPIC: ${AGENTVLN_ROBOT_ODOM_TOPIC:-/rtabmap/odom}
+      AGENTVLN_ROBOT_CMD_VEL_TOPIC: ${AGENTVLN_ROBOT_CMD_VEL_TOPIC:-/cmd_vel}
+    # the D455 over USB (video4linux and the USB bus); nothing else of the host
+    devices:
+      - /dev/bus/usb:/dev/bus/usb
+    device_cgroup_rules:
+      - "c 81:* rmw"
+      - "c 189:* rmw"
+    # stop on shutdown: SIGTERM makes the body send zero velocity before it exits
+    stop_signal: SIGTERM
+    stop_grace_period: 5s
+    healthcheck:
+      test: ["CMD", "agentvln", "skills", "describe", "robot/observe"]
+      interval: 10s
+      timeout: 5s
+      retries: 6
+      start_period: 20s
+
+  # The robot's ROS 2 graph as Zenoh keys (/cmd_vel -> cmd_vel): DDS needs the host network, so the
+  # bridge reaches the router through its published port.
+  ros-bridge:
+    image: ${ZENOH_BRIDGE_ROS2DDS_IMAGE:-eclipse/zenoh-bridge-ros2dds:1.7.1}
+    profiles: ["robot"]
+    restart: unless-stopped
+    network_mode: host
+    command: ["-m", "client", "-e", "tcp/127.0.0.1:7447", "--no-multicast-scouting",
+              "-d", "${ROS_DOMAIN_ID:-0}"]
+    depends_on:
+      - router
+
   perception:
     <<: *agentvln
     command: ["serve", "perception"]
+    environment:
+      <<: *env
+      # the camera's height above the floor: 1.25 m in the simulator, ~0.42 m on the Go2's head
+      AGENTVLN_PERCEPTION_CAMERA_HEIGHT: ${AGENTVLN_CAMERA_HEIGHT:-1.25}
     healthcheck:
       test: ["CMD", "agentvln", "skills", "describe", "perception/perceive"]
       interval: 10s

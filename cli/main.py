@@ -6,7 +6,7 @@ from typing import Annotated
 
 import typer
 
-from agentvln.cli import dataset, episodes, eval, navigate, router, serve, skills, train, up  # noqa: A004
+from agentvln.cli import dataset, episodes, eval, navigate, record, router, serve, skills, train, up  # noqa: A004
 from agentvln.shared import __version__
 
 app = typer.Typer(
@@ -18,6 +18,8 @@ app.command("serve")(serve.serve)
 app.command("up")(up.up)
 app.command("navigate")(navigate.navigate)
 app.command("train")(train.train)
+app.command("record")(record.record)
+app.command("replay")(record.replay)
 app.add_typer(skills.app, name="skills")
 app.add_typer(episodes.app, name="episodes")
 app.add_typer(eval.app, name="eval")

@@ -15,7 +15,7 @@ from typing import Annotated
 import typer
 
 from agentvln.cli.common import fail, setup_logging
-from agentvln.shared.service import Service, run_service
+from agentvln.shared.service import Service, StartupError, run_service
 
 # name -> module whose SERVICE attribute is the service: what docker-compose.yml's containers run.
 # A name whose module is missing is reported as not implemented instead of starting something hollow.
@@ -24,6 +24,8 @@ SERVICES: dict[str, str] = {
     "perception": "agentvln.services.perception.main",
     "planner": "agentvln.services.planner.main",
     "brain": "agentvln.services.brain.main",
+    "robot": "agentvln.services.robot.main",
+    "replay": "agentvln.services.robot.replay",
 }
 
 
@@ -61,7 +63,7 @@ def load_service(target: str) -> Service:
 
 
 def serve(
-    service: Annotated[str, typer.Argument(help="sim | perception | planner | brain | gateway | path/file.py:NAME")],
+    service: Annotated[str, typer.Argument(help="sim | robot | replay | perception | planner | brain | gateway | path/file.py:NAME")],
     log_level: Annotated[str | None, typer.Option(help="DEBUG, INFO, WARNING [env AGENTVLN_LOG_LEVEL]")] = None,
 ) -> None:
     """Run one service in the foreground until SIGTERM / SIGINT."""
@@ -77,7 +79,10 @@ def serve(
         settings = spec.settings()
     except ValueError as exc:
         fail(f"bad configuration for {spec.name}: {exc}", code=2)
-    run_service(spec, settings)
+    try:
+        run_service(spec, settings)
+    except StartupError as exc:
+        fail(f"{spec.name} cannot start: {exc}", code=1)
 
 
 def _serve_gateway(log_level: str | None) -> None:

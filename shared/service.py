@@ -25,6 +25,10 @@ from agentvln.shared.zenoh_session import open_session
 
 log = logging.getLogger(__name__)
 
+class StartupError(RuntimeError):
+    """A service cannot start (no device, unreadable file, ...): the CLI prints it on one line and exits 1."""
+
+
 Lifespan = Callable[[Any, zenoh.Session], contextlib.AbstractAsyncContextManager[Any]]
 
 

@@ -37,13 +37,15 @@ def test_every_service_folder_has_a_readme() -> None:
         assert (REPO / "services" / folder / "README.md").is_file(), folder
 
 
-def test_dockerfile_copies_every_package_folder() -> None:
-    text = (REPO / "Dockerfile").read_text()
+@pytest.mark.parametrize("dockerfile", ["Dockerfile", "Dockerfile.jetson"])
+def test_dockerfile_copies_every_package_folder(dockerfile: str) -> None:
+    text = (REPO / dockerfile).read_text()
     setup = (REPO / "setup.py").read_text()
     folders = re.findall(r'"(\w+)": "agentvln\.', setup)
     assert folders, "setup.py maps no folders"
     for folder in folders:
-        assert re.search(rf"^COPY {folder} {folder}$", text, re.M), f"Dockerfile does not copy {folder}/"
+        assert re.search(rf"^COPY {folder} {folder}$", text, re.M), f"{dockerfile} does not copy {folder}/"
+    assert re.search(r'^ENTRYPOINT \["agentvln"\]$', text, re.M)
 
 
 def test_compose_commands_are_runnable_here() -> None:
@@ -51,8 +53,8 @@ def test_compose_commands_are_runnable_here() -> None:
     compose = yaml.safe_load(COMPOSE.read_text())
     assert compose["services"]["router"]["image"].startswith("eclipse/zenoh:1.10.")
     for name, service in compose["services"].items():
-        if name == "router":
-            continue
+        if service.get("image") != "agentvln:latest":
+            continue  # the zenoh router and the ROS 2 bridge are other projects' images
         command = service["command"]
         if command == ["serve", "gateway"]:
             continue  # not a skill service; tests/gateway runs this very command
@@ -91,7 +93,7 @@ def test_compose_file_validates() -> None:
             pytest.fail("docker-compose is missing; .ci/run installs it")
         pytest.skip("docker-compose (Debian package) is not installed here")
     env = {**os.environ, "AGENTVLN_GATEWAY_TOKEN": "a-token"}
-    for profile in ([], ["--profile", "demo"]):
+    for profile in ([], ["--profile", "demo"], ["--profile", "robot"]):
         done = subprocess.run([tool, "-f", str(COMPOSE), *profile, "config", "-q"], capture_output=True, text=True,
                               timeout=60, cwd=REPO, env=env)
         assert done.returncode == 0, done.stderr
@@ -100,6 +102,10 @@ def test_compose_file_validates() -> None:
     services = yaml.safe_load(rendered.stdout)["services"]
     assert {"router", "sim", "perception", "planner", "brain", "gateway"} <= services.keys()
     assert services["demo"]["profiles"] == ["demo"]  # (compose 1.29's `config` lists every profile)
+    robot, bridge = services["robot"], services["ros-bridge"]
+    assert robot["profiles"] == ["robot"] and robot["command"] == ["serve", "robot"]
+    assert bridge["profiles"] == ["robot"] and bridge["network_mode"] == "host"  # DDS needs the host network
+    assert "tcp/127.0.0.1:7447" in bridge["command"]  # through the router's published port
     no_token = {k: v for k, v in env.items() if k != "AGENTVLN_GATEWAY_TOKEN"}
     refused = subprocess.run([tool, "-f", str(COMPOSE), "config", "-q"], capture_output=True, text=True, timeout=60,
                              cwd=REPO, env=no_token)
