@@ -118,6 +118,9 @@ class Runner:
         skill_s = self.skill_s + self.last_dispatch_s
         record["latency"] = {"observe_s": ta - t0, "perceive_s": tc - tb, "policy_s": self.policy_s,
                              "skill_s": self.last_dispatch_s, "brain_s": total - skill_s - self.policy_s}
+        policy_call = getattr(self.policy, "last_call", None)  # the VLM's images encoded, cache hits, phases
+        if policy_call:
+            record["policy_call"] = dict(policy_call)
         self.events.publish(self.task, "decision", record["stage"], decision=self.task.decisions,
                             candidates=[list(c.pixel) for c in candidates], steps=self.task.steps,
                             pose=_planar_pose(frame), image_size=[frame.intrinsics.width, frame.intrinsics.height],

@@ -26,6 +26,8 @@ class BrainSettings(ServiceSettings):
     model_path: Path | None = Field(default=None, description="transformers: a local Qwen2.5-VL / Qwen3-VL folder")
     device: str = Field(default="auto", description="transformers: auto, cpu, cuda, cuda:1, ...")
     history_max_pixels: int = Field(default=128 * 28 * 28, ge=28 * 28, description="transformers: per history frame")
+    vision_cache_frames: int = Field(default=128, ge=0, le=100_000,
+                                     description="transformers: frames whose vision features are kept (LRU; 0: off)")
     body: str = "sim"
     perception: str = "perception"
     planner: str = "planner"

@@ -47,7 +47,8 @@ class BrainState:
 
                 if s.model_path is None:
                     raise ValueError("the transformers backend needs AGENTVLN_BRAIN_MODEL_PATH")
-                self._vlm = TransformersPolicy(s.model_path, s.device, history_max_pixels=s.history_max_pixels)
+                self._vlm = TransformersPolicy(s.model_path, s.device, history_max_pixels=s.history_max_pixels,
+                                               vision_cache_frames=s.vision_cache_frames)
             return self._vlm
         if backend == "openai":
             key = s.openai_api_key.get_secret_value() if s.openai_api_key else None

@@ -3,20 +3,30 @@
 The prompt's ``<image>`` markers become image parts in order (history, then the current frame), as the
 official code builds its single user turn. History frames are downscaled to a smaller pixel budget
 than the current frame, which is what bounds the visual tokens of a 9-image prompt. Greedy decoding,
-128 new tokens (the official settings); bf16 on a GPU, fp32 on the CPU. Not yet: caching each frame's
-vision features across decisions (the history is re-encoded every call).
+128 new tokens (the official settings); bf16 on a GPU, fp32 on the CPU.
+
+Consecutive decisions share most history frames, so each frame's vision-encoder output is cached by
+its content and pixel budget (``vlm/vision_cache.py``, ``vision_cache_frames`` entries, LRU): a frame
+seen before is neither resized, preprocessed nor encoded again, and the model gets the cached
+features through ``mm_encoder_outputs``. ``vision_cache_frames=0`` runs the plain processor path.
 """
 
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
+import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from agentvln.services.brain.backends.base import DecisionInput
+
+log = logging.getLogger(__name__)
+TEXT_KEYS = ("input_ids", "attention_mask", "mm_token_type_ids", "image_grid_thw")
 
 
 def fit_pixels(rgb: np.ndarray, max_pixels: int) -> Any:
@@ -35,40 +45,148 @@ class TransformersPolicy:
     name = "transformers"
 
     def __init__(self, folder: Path, device: str = "auto", max_new_tokens: int = 128,
-                 current_max_pixels: int = 640 * 480, history_max_pixels: int = 128 * 28 * 28) -> None:
+                 current_max_pixels: int = 640 * 480, history_max_pixels: int = 128 * 28 * 28,
+                 vision_cache_frames: int = 128) -> None:
         from agentvln.services.brain.vlm.loader import load_model, load_processor
 
-        self.processor = load_processor(Path(folder))
-        self.model, self.device = load_model(Path(folder), device)
+        model, device = load_model(Path(folder), device)
+        self._setup(model, load_processor(Path(folder)), device, max_new_tokens, current_max_pixels,
+                    history_max_pixels, vision_cache_frames)
+
+    @classmethod
+    def from_loaded(cls, model: Any, processor: Any, device: str, max_new_tokens: int = 128,
+                    current_max_pixels: int = 640 * 480, history_max_pixels: int = 128 * 28 * 28,
+                    vision_cache_frames: int = 128) -> TransformersPolicy:
+        """A policy around a model and processor already in memory (benchmarks, tests)."""
+        policy = cls.__new__(cls)
+        policy._setup(model, processor, device, max_new_tokens, current_max_pixels, history_max_pixels,
+                      vision_cache_frames)
+        return policy
+
+    def _setup(self, model: Any, processor: Any, device: str, max_new_tokens: int, current_max_pixels: int,
+               history_max_pixels: int, vision_cache_frames: int) -> None:
+        from agentvln.services.brain.vlm.vision_cache import CachedVisionEncoder
+
+        self.model, self.processor, self.device = model, processor, device
         self.max_new_tokens = max_new_tokens
         self.current_max_pixels = current_max_pixels
         self.history_max_pixels = history_max_pixels
+        self.vision: CachedVisionEncoder | None = None
+        if vision_cache_frames > 0:
+            if CachedVisionEncoder.supports(model):
+                self.vision = CachedVisionEncoder(model, vision_cache_frames)
+            else:
+                log.warning("vision-feature cache off: not verified for model type %r",
+                            getattr(model.config, "model_type", None))
+        self.skip_processor = True  # cached frames skip the image processor; checked against it on the first call
+        self._checked = False
+        self.last_call: dict[str, Any] = {}  # the latest call's images, cache hits and phase times
 
     async def decide(self, inp: DecisionInput) -> str:
         return await asyncio.to_thread(self.generate, inp)
 
-    def messages(self, inp: DecisionInput) -> list[dict[str, Any]]:
+    def budgets(self, inp: DecisionInput) -> list[int]:
+        """Pixel budget per image: the current frame (last) at full budget, history frames smaller."""
+        n = len(inp.images)
+        return [self.current_max_pixels if i == n - 1 else self.history_max_pixels for i in range(n)]
+
+    def messages(self, inp: DecisionInput, images: Sequence[Any] | None = None) -> list[dict[str, Any]]:
+        """The chat turn; ``images`` overrides the resized frames (placeholders when only the text is rendered)."""
         pieces = inp.prompt.split("<image>")
         if len(pieces) - 1 != len(inp.images):
             raise ValueError(f"the prompt has {len(pieces) - 1} <image> markers for {len(inp.images)} images")
+        if images is None:
+            images = [fit_pixels(rgb, budget) for rgb, budget in zip(inp.images, self.budgets(inp))]
         content: list[dict[str, Any]] = []
-        last = len(inp.images) - 1
         for i, text in enumerate(pieces):
             if text:
                 content.append({"type": "text", "text": text})
-            if i <= last:
-                budget = self.current_max_pixels if i == last else self.history_max_pixels
-                content.append({"type": "image", "image": fit_pixels(inp.images[i], budget)})
+            if i < len(images):
+                content.append({"type": "image", "image": images[i]})
         messages: list[dict[str, Any]] = [{"role": "system", "content": inp.system}] if inp.system else []
         return [*messages, {"role": "user", "content": content}]
+
+    def model_inputs(self, inp: DecisionInput) -> dict[str, Any]:
+        """The keyword arguments of ``model.generate`` / ``model(...)`` for this decision (before decoding options)."""
+        if self.vision is None or not inp.images:
+            self.last_call = {"images": len(inp.images), "encoded": len(inp.images)}
+            return dict(self._processed(self.messages(inp), inp))
+        return self._cached_inputs(inp)
 
     def generate(self, inp: DecisionInput) -> str:
         import torch
 
-        inputs = self.processor.apply_chat_template(
-            self.messages(inp), tools=inp.tools, add_generation_prompt=True, tokenize=True, return_dict=True,
-            return_tensors="pt").to(self.device)
+        started = time.perf_counter()
         with torch.inference_mode():
+            inputs = self.model_inputs(inp)
+            prepared = time.perf_counter()
             out = self.model.generate(**inputs, max_new_tokens=self.max_new_tokens, do_sample=False)
         new = out[0, inputs["input_ids"].shape[1]:]
+        self.last_call.update(prepare_s=prepared - started, generate_s=time.perf_counter() - prepared,
+                              new_tokens=int(new.shape[0]))
+        if self.vision is not None:
+            stats = self.last_call["cache"] = self.vision.cache.stats()
+            log.info("policy: %d images, %d encoded; prepare %.3f s, generate %.3f s; vision cache %d/%d frames, "
+                     "%d hits, %d misses", self.last_call["images"], self.last_call["encoded"],
+                     self.last_call["prepare_s"], self.last_call["generate_s"], stats["frames"],
+                     stats["max_frames"], stats["hits"], stats["misses"])
         return str(self.processor.decode(new, skip_special_tokens=True)).strip()
+
+    def _processed(self, messages: list[dict[str, Any]], inp: DecisionInput) -> Any:
+        return self.processor.apply_chat_template(
+            messages, tools=inp.tools, add_generation_prompt=True, tokenize=True, return_dict=True,
+            return_tensors="pt").to(self.device)
+
+    def _cached_inputs(self, inp: DecisionInput) -> dict[str, Any]:
+        """Cached frames' features reused; only the misses resized, preprocessed and encoded (in one batch)."""
+        import torch
+
+        from agentvln.services.brain.vlm.vision_cache import expand_prompt, frame_key
+
+        assert self.vision is not None
+        cache = self.vision.cache
+        frames = list(zip(inp.images, self.budgets(inp)))
+        keys = [frame_key(rgb, budget) for rgb, budget in frames]
+        found = [cache.get(key) for key in keys]
+        missing = [i for i, f in enumerate(found) if f is None]
+        check = self.skip_processor and not self._checked
+        full = None
+        if check or not self.skip_processor:
+            full = self._processed(self.messages(inp), inp)
+        if missing:
+            started = time.perf_counter()
+            if self.skip_processor:
+                px = self.processor(images=[fit_pixels(*frames[i]) for i in missing], return_tensors="pt")
+                pixel_values, grids = px["pixel_values"], px["image_grid_thw"]
+            else:  # the processor's rows of the missing images
+                assert full is not None
+                sizes = full["image_grid_thw"].prod(-1).tolist()
+                rows = torch.split(full["pixel_values"], sizes)
+                pixel_values = torch.cat([rows[i] for i in missing])
+                grids = full["image_grid_thw"][missing]
+            encoded = self.vision.encode(pixel_values.to(self.device), grids.to(self.device))
+            for i, features in zip(missing, encoded):
+                found[i] = features
+                cache.put(keys[i], features)
+            self.last_call = {"encode_s": time.perf_counter() - started}
+        else:
+            self.last_call = {"encode_s": 0.0}
+        features = [f for f in found if f is not None]
+        if self.skip_processor:
+            text = self.processor.apply_chat_template(self.messages(inp, [None] * len(frames)), tools=inp.tools,
+                                                      add_generation_prompt=True, tokenize=False)
+            grid_thw = torch.tensor([f.grid_thw for f in features], dtype=torch.long)
+            inputs = {k: v.to(self.device) for k, v in expand_prompt(self.processor, text, grid_thw).items()}
+            if check:
+                assert full is not None
+                self._checked = True
+                if not all(torch.equal(inputs[k], full[k]) for k in TEXT_KEYS):
+                    log.warning("the expanded prompt differs from the processor's: every call now runs the "
+                                "processor (vision features are still cached)")
+                    self.skip_processor = False
+                    inputs = {k: full[k] for k in TEXT_KEYS}
+        else:
+            assert full is not None
+            inputs = {k: full[k] for k in TEXT_KEYS}
+        self.last_call.update(images=len(frames), encoded=len(missing))
+        return {**inputs, "mm_encoder_outputs": self.vision.outputs(features)}

@@ -4,7 +4,8 @@ No weights can be downloaded on these machines, so the transformers backend (and
 is exercised on this model: the real classes, a Qwen-style byte-level BPE tokenizer trained here in
 a second, a Qwen2.5-style chat template and an image processor built from arguments
 (../shared/reference/vlm.md). ``build_tiny_qwen(folder)`` writes a folder that loads exactly like a
-real checkpoint.
+real checkpoint; ``build_tiny_qwen3_vl(folder)`` the same for Qwen3-VL (patch 16, deepstack features),
+which the vision-feature cache is tested on.
 """
 
 from __future__ import annotations
@@ -113,6 +114,49 @@ def build_tiny_qwen(folder: Path, seed: int = 0) -> Path:
     model.generation_config.eos_token_id = ids["<|im_end|>"]
     model.generation_config.pad_token_id = ids["<|endoftext|>"]
     image_processor = Qwen2VLImageProcessorPil(min_pixels=56 * 56, max_pixels=128 * 28 * 28)
+    processor = ImageOnlyQwen2_5_VLProcessor(image_processor=image_processor, tokenizer=tokenizer,
+                                             chat_template=CHAT_TEMPLATE)
+    folder.mkdir(parents=True, exist_ok=True)
+    model.save_pretrained(folder)
+    processor.save_pretrained(folder)
+    tokenizer.save_pretrained(folder)
+    return folder
+
+
+def build_tiny_qwen3_vl(folder: Path, seed: int = 0) -> Path:
+    """Write a tiny Qwen3-VL checkpoint folder: Qwen3-VL's vision tower (patch 16, learned position
+    embeddings, deepstack features into the first text layers) and text model, with the same tokenizer,
+    template and an image-only processor at Qwen3-VL's patch size."""
+    import torch
+    from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
+    from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
+
+    from agentvln.services.brain.vlm.loader import ImageOnlyQwen2_5_VLProcessor
+
+    folder = Path(folder)
+    tokenizer = build_tokenizer()
+    ids = {t: tokenizer.convert_tokens_to_ids(t) for t in SPECIAL}
+    vocab = ((len(tokenizer) + 63) // 64) * 64
+    config = Qwen3VLConfig(
+        text_config={"hidden_size": 128, "num_hidden_layers": 3, "num_attention_heads": 4, "num_key_value_heads": 2,
+                     "head_dim": 32, "intermediate_size": 256, "vocab_size": vocab, "max_position_embeddings": 8192,
+                     "rope_parameters": {"rope_type": "default", "rope_theta": 5e6, "mrope_section": [6, 5, 5],
+                                         "mrope_interleaved": True},
+                     "bos_token_id": ids["<|endoftext|>"], "eos_token_id": ids["<|im_end|>"],
+                     "pad_token_id": ids["<|endoftext|>"]},
+        vision_config={"depth": 3, "hidden_size": 64, "num_heads": 2, "intermediate_size": 128, "patch_size": 16,
+                       "spatial_merge_size": 2, "temporal_patch_size": 2, "out_hidden_size": 128,
+                       "num_position_embeddings": 64, "deepstack_visual_indexes": [0, 1]},
+        image_token_id=ids["<|image_pad|>"], video_token_id=ids["<|video_pad|>"],
+        vision_start_token_id=ids["<|vision_start|>"], vision_end_token_id=ids["<|vision_end|>"],
+        tie_word_embeddings=True,
+    )
+    torch.manual_seed(seed)
+    model = Qwen3VLForConditionalGeneration(config).eval()
+    model.generation_config.eos_token_id = ids["<|im_end|>"]
+    model.generation_config.pad_token_id = ids["<|endoftext|>"]
+    image_processor = Qwen2VLImageProcessorPil(patch_size=16, merge_size=2, temporal_patch_size=2, min_pixels=64 * 64,
+                                               max_pixels=128 * 32 * 32, image_mean=[0.5] * 3, image_std=[0.5] * 3)
     processor = ImageOnlyQwen2_5_VLProcessor(image_processor=image_processor, tokenizer=tokenizer,
                                              chat_template=CHAT_TEMPLATE)
     folder.mkdir(parents=True, exist_ok=True)
