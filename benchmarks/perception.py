@@ -4,8 +4,11 @@
 
 Pinned to one core. `perceive` = map update + candidates + projection (no image encoding), on
 640x480 simulator frames along a walk through `apt1-000005`. The baseline integrates the same frames
-with the same algorithm written as plain Python loops over pixels and cells. Targets (issue #4):
-perceive <= 15 ms, measure and pixel_to_world <= 5 ms.
+with the same algorithm written as plain Python loops over pixels and cells. `measure` by label is
+what the skill runs after the frame arrives: the detector (the simulator stand-in, asked for that
+label) and the answer, timed on every frame with an object in view, asking for its largest object;
+its baseline is the previous detector (one full-image mask per object, every object measured).
+Targets (issue #4): perceive <= 15 ms, measure and pixel_to_world <= 5 ms.
 """
 
 from __future__ import annotations
@@ -22,26 +25,40 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from agentvln.services.perception.candidates import CandidateConfig, candidates_from_map  # noqa: E402
-from agentvln.services.perception.measure import answer_free_space, answer_pixel  # noqa: E402
+from agentvln.services.perception.detect import STRUCTURE, SimInstanceDetector, measure_mask  # noqa: E402
+from agentvln.services.perception.measure import answer_free_space, answer_object, answer_pixel  # noqa: E402
 from agentvln.services.perception.occupancy import OccupancyMap  # noqa: E402
 from agentvln.services.perception.pixel import pixel_to_world  # noqa: E402
 from agentvln.services.sim.world import SimWorld  # noqa: E402
 from agentvln.shared.messages import RGBDFrame  # noqa: E402
 
 
-def frames_along_a_walk(n: int) -> list[RGBDFrame]:
+def frames_along_a_walk(n: int) -> tuple[list[RGBDFrame], dict[int, str]]:
     world = SimWorld()
     world.load("apt1-000005")
     rng = np.random.default_rng(0)
     frames = []
     for _ in range(n):
-        frames.append(world.observe())
+        frames.append(world.observe(instances=True))
         if rng.random() < 0.5:
             world.act("forward", 0.25)
         else:
             world.act("turn", math.radians(30 if rng.random() < 0.5 else -30))
+    categories = world.scene.instance_categories()
     world.close()
-    return frames
+    return frames, categories
+
+
+def detect_full_masks(frame: RGBDFrame, categories: dict[int, str], min_pixels: int = 60) -> list:
+    """The previous detector: a mask over the whole image for every object, all of them measured."""
+    ids, counts = np.unique(frame.instance, return_counts=True)
+    out = []
+    for inst, count in zip(ids.tolist(), counts.tolist(), strict=True):
+        label = categories.get(inst)
+        if inst == 0 or label is None or label in STRUCTURE or count < min_pixels:
+            continue
+        out.append(measure_mask(frame, frame.instance == inst, label, inst, "baseline"))
+    return out
 
 
 def integrate_loop(omap: OccupancyMap, frame: RGBDFrame) -> None:
@@ -114,7 +131,7 @@ def median_ms(samples: list[float]) -> float:
 def main() -> None:
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
-    frames = frames_along_a_walk(60)
+    frames, categories = frames_along_a_walk(60)
     omap, config = OccupancyMap(), CandidateConfig()
     perceive, integrate, counts = [], [], []
     for i, frame in enumerate(frames):
@@ -147,8 +164,32 @@ def main() -> None:
         p2w.append(t1 - t0)
         pix.append(t2 - t1)
         free.append(t3 - t2)
+    detector = SimInstanceDetector()
+    by_label, by_label_old, detect_all, absent, in_view = [], [], [], [], 0
+    for frame in frames:
+        found = detector.detect(frame, categories)
+        if not found:
+            continue
+        in_view += 1
+        label = max(found, key=lambda d: d.pixels).label  # the costliest object to measure
+        for _ in range(5):
+            t0 = time.perf_counter()
+            answer_object(detector.detect(frame, categories, labels=[label]), label)
+            t1 = time.perf_counter()
+            answer_object(detect_full_masks(frame, categories), label)
+            t2 = time.perf_counter()
+            detector.detect(frame, categories)
+            t3 = time.perf_counter()
+            answer_object(detector.detect(frame, categories, labels=["dragon"]), "dragon")
+            t4 = time.perf_counter()
+            by_label.append(t1 - t0)
+            by_label_old.append(t2 - t1)
+            detect_all.append(t3 - t2)
+            absent.append(t4 - t3)
     machine = f"{platform.machine()}, pinned to 1 of {os.cpu_count()} cores, Python {platform.python_version()}"
     print(f"perception per 640x480 frame ({machine}; {len(perceive)} frames, map {omap.shape[0]}x{omap.shape[1]} cells)")
+    if hasattr(os, "getloadavg"):  # other processes on a shared machine slow every row alike
+        print("load average over the last 1 / 5 / 15 minutes: " + " / ".join(f"{v:.1f}" for v in os.getloadavg()))
     print(f"perceive (map update + candidates + projection) {median_ms(perceive):7.2f} ms (target <= 15), "
           f"mean {np.mean(counts):.1f} candidates")
     print(f"  of which the map update                     {median_ms(integrate):7.2f} ms")
@@ -157,6 +198,13 @@ def main() -> None:
     print(f"pixel_to_world                               {median_ms(p2w):7.3f} ms (target <= 5)")
     print(f"measure: pixel distance                      {median_ms(pix):7.3f} ms (target <= 5)")
     print(f"measure: free space ahead                    {median_ms(free):7.3f} ms (target <= 5)")
+    print(f"measure: object by label (detect + answer)    {median_ms(by_label):7.2f} ms (target <= 5), "
+          f"p90 {float(np.percentile(by_label, 90)) * 1e3:.2f} ms, max {max(by_label) * 1e3:.2f} ms "
+          f"({in_view} frames with objects, largest object asked)")
+    print(f"  previous detector (full-image mask per object) {median_ms(by_label_old):5.2f} ms -> "
+          f"x{median_ms(by_label_old) / median_ms(by_label):.1f} slower")
+    print(f"measure: a label not in view                 {median_ms(absent):7.3f} ms")
+    print(f"detect: every object in view                 {median_ms(detect_all):7.2f} ms")
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ from typing import Literal
 import numpy as np
 
 from agentvln.services.perception.detect import Detection, bearing_words, known_labels, label_matches
-from agentvln.services.perception.occupancy import FREE, OccupancyMap
+from agentvln.services.perception.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 from agentvln.services.perception.pixel import PixelOutOfImage, pixel_to_world
 from agentvln.shared.messages import RGBDFrame
 
@@ -48,6 +48,9 @@ class Answer(BaseModel):
     pixel: tuple[float, float] | None = None
     world: tuple[float, float, float] | None = None
     label: str | None = None
+    bounded_by: Literal["obstacle", "unknown", "range"] | None = Field(
+        default=None, description="free space: what ends it - an obstacle, unmapped space (the distance is a "
+                                  "lower bound), or the 8 m range")
 
 
 def parse_question(text: str) -> tuple[Question | None, str | None]:
@@ -100,23 +103,108 @@ def answer_object(detections: list[Detection], label: str, pixel: tuple[float, f
                   pixel=best.pixel, world=best.world, label=best.label)
 
 
+def ray_cells(omap: OccupancyMap, x: float, y: float, angle: float,
+              max_range: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The map cells a ray from (x, y) crosses, in order: entry and exit distance, row and column.
+
+    Exact traversal: the ray is cut where it crosses the grid lines, so every cell it passes
+    through appears once, with the length it spends in it (no sampling step to miss or double-count).
+    """
+    r = omap.config.resolution
+    dx, dy = math.cos(angle), math.sin(angle)
+    cuts = [np.array([0.0, max_range])]
+    for start, d, origin in ((x, dx, omap.origin[0]), (y, dy, omap.origin[1])):
+        if abs(d) < 1e-12:
+            continue
+        end = start + d * max_range
+        k = np.arange(math.ceil((min(start, end) - origin) / r), math.floor((max(start, end) - origin) / r) + 1)
+        cuts.append((origin + k * r - start) / d)
+    ts = np.unique(np.clip(np.concatenate(cuts), 0.0, max_range))
+    ts = ts[np.concatenate([[True], np.diff(ts) > 1e-9])]
+    t0, t1 = ts[:-1], ts[1:]
+    mid = (t0 + t1) / 2
+    rows, cols = omap.cell(x + mid * dx, y + mid * dy)
+    return t0, t1, rows, cols
+
+
+def _surface_along(omap: OccupancyMap, x: float, y: float, angle: float, t0: np.ndarray, t1: np.ndarray,
+                   rows: np.ndarray, cols: np.ndarray, i: int) -> float:
+    """Distance along the ray to the obstacle surface in cell ``i``, the first occupied cell it meets.
+
+    The cell's obstacle points (``OccupancyMap.surface``) place the surface inside the cell: where they
+    spread along x the surface runs along x (a wall seen from north or south) and the ray is cut at
+    their mean y, otherwise at their mean x. Exact for a straight surface along a grid axis, within a
+    cell for any other (a ray that clips the cell's corner meets the surface up to a cell further on).
+    Without points, or for a ray parallel to the surface, the middle of the ray's path through the cell.
+    """
+    middle = float((t0[i] + t1[i]) / 2)
+    px, py, along_x, n = (v.item() for v in omap.surface(np.array(rows[i]), np.array(cols[i])))
+    d = math.sin(angle) if along_x else math.cos(angle)
+    if n == 0 or abs(d) < 1e-6:
+        return middle
+    t = ((py - y) if along_x else (px - x)) / d
+    return float(np.clip(t, t0[i], t1[i] + omap.config.resolution))  # a wall goes on into the next cell
+
+
+FREE_SPACE_GAP = 3  # cells of ray length: shorter runs of unknown cells are map holes, not the end of free space
+UNMAPPED_BELOW = 0.3  # metres: less known free floor than this before the unknown is "not mapped yet", not an answer
+_WHERE = {"ahead": "ahead of you", "left": "to your left", "right": "to your right"}
+
+
 def answer_free_space(omap: OccupancyMap, x: float, y: float, heading: float, direction: Direction,
                       max_range: float = 8.0) -> Answer:
-    """Metres of known free floor from the robot along a direction (stops at anything not known free)."""
+    """Metres of free floor from (x, y) along a direction, to the surface of the first obstacle.
+
+    The ray is traced cell by cell through the map (``ray_cells``). The first occupied cell ends it
+    where the ray meets the obstacle's surface inside that cell (``_surface_along``: from the cell's
+    obstacle points, exact for walls along the grid), instead of a whole cell short. Runs of unknown
+    cells shorter than ``FREE_SPACE_GAP`` cells are bridged (isolated holes, and the cell the free
+    space trace leaves before what depth hit), as are corner clips of an occupied cell under a
+    quarter cell long. Unknown space is *not* an obstacle: a ray that runs from free into unknown
+    gives the known free length as a lower bound (``bounded_by="unknown"``), and a direction with less
+    than ``UNMAPPED_BELOW`` of known free floor has not been mapped: it is not answered, rather than
+    answered with 0.
+    """
+    where = _WHERE[direction]
     if omap.logodds.size == 0:
-        return Answer(answered=False, answer="I cannot answer: nothing has been mapped yet.", kind="free_space")
-    classes = omap.classes()
-    res = omap.config.resolution
-    ang = heading + _DIRECTIONS[direction]
-    steps = np.arange(1, int(max_range / res) + 1) * res
-    rows, cols = omap.cell(x + steps * math.cos(ang), y + steps * math.sin(ang))
-    h, w = classes.shape
+        return Answer(answered=False, answer="I cannot answer: nothing has been mapped yet.", kind="free_space",
+                      bearing=_DIRECTIONS[direction])
+    c, res = omap.config, omap.config.resolution
+    angle = heading + _DIRECTIONS[direction]
+    t0, t1, rows, cols = ray_cells(omap, x, y, angle, max_range)
+    h, w = omap.shape
     inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
-    ok = inside.copy()
-    ok[inside] = classes[rows[inside], cols[inside]] == FREE
-    blocked = np.nonzero(~ok)[0]
-    free = float(steps[blocked[0] - 1]) if len(blocked) and blocked[0] > 0 else (0.0 if len(blocked) else max_range)
-    where = {"ahead": "ahead of you", "left": "to your left", "right": "to your right"}[direction]
-    text = (f"There are {free:.1f} meters of free space {where}." if free > 0
-            else f"There is no known free space {where}.")
-    return Answer(answered=True, answer=text, kind="free_space", distance=free, bearing=_DIRECTIONS[direction])
+    lo = np.zeros(len(rows), np.float32)  # outside the grid: unknown
+    lo[inside] = omap.logodds[rows[inside], cols[inside]]
+    cls = np.where(lo >= c.occupied_threshold, OCCUPIED, np.where(lo <= c.free_threshold, FREE, UNKNOWN))
+    cls[(t0 < res) & (cls == UNKNOWN)] = FREE  # the robot stands on its own cell
+    clip = (cls == OCCUPIED) & (t1 - t0 < res / 4)
+    cls[clip] = UNKNOWN
+    bounded_by: Literal["obstacle", "unknown", "range"] = "range"
+    free, gap = max_range, None
+    for i in np.nonzero(cls != FREE)[0].tolist() + [len(cls)]:
+        if gap is not None and cls[i - 1] == FREE:
+            gap = None  # free cells came between: the unknown run was a hole
+        if i == len(cls):
+            if gap is not None:
+                free, bounded_by = gap, "unknown"
+            break
+        if cls[i] == OCCUPIED:
+            free, bounded_by = (0.0 if i == 0 else _surface_along(omap, x, y, angle, t0, t1, rows, cols, i)), "obstacle"
+            break
+        gap = float(t0[i]) if gap is None else gap
+        if t1[i] - gap > FREE_SPACE_GAP * res:
+            free, bounded_by = gap, "unknown"
+            break
+    if bounded_by == "unknown" and free < UNMAPPED_BELOW:
+        return Answer(answered=False, kind="free_space", bearing=_DIRECTIONS[direction],
+                      answer=f"I cannot answer: I have not mapped the space {where} yet (turn to look).")
+    if bounded_by == "obstacle":
+        text = (f"There are {free:.1f} meters of free space {where}." if free > 0
+                else f"There is no free space {where}: an obstacle is right there.")
+    elif bounded_by == "unknown":
+        text = f"There are at least {free:.1f} meters of free space {where}; I have not seen beyond that."
+    else:
+        text = f"There are more than {free:.1f} meters of free space {where}."
+    return Answer(answered=True, answer=text, kind="free_space", distance=free, bearing=_DIRECTIONS[direction],
+                  bounded_by=bounded_by)

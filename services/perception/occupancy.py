@@ -20,6 +20,7 @@ from agentvln.shared.geometry import depth_to_world_points
 from agentvln.shared.messages import RGBDFrame
 
 UNKNOWN, FREE, OCCUPIED = 0, 1, 2
+HIT_CHANNELS = 5  # OccupancyMap.hits: sum dx, sum dy, sum dx^2, sum dy^2, count
 
 
 @dataclass(frozen=True)
@@ -45,6 +46,10 @@ class OccupancyMap:
     def __init__(self, config: MapConfig | None = None) -> None:
         self.config = config or MapConfig()
         self.logodds = np.zeros((0, 0), np.float32)
+        # Per cell, where in it the obstacle points fell: sums of their x and y offsets from the cell's
+        # centre and of their squares, and their count. The mean places the obstacle's surface to better
+        # than a cell, the spread tells which way it runs (``surface``). 20 bytes a cell.
+        self.hits = np.zeros((0, 0, HIT_CHANNELS), np.float32)
         self.origin = (0.0, 0.0)
         self.frames = 0
         self.updated_at = 0.0  # wall clock of the last integrated frame
@@ -76,6 +81,7 @@ class OccupancyMap:
                            math.floor((cy - half) / c.resolution) * c.resolution)
             n = int(round(2 * half / c.resolution))
             self.logodds = np.zeros((n, n), np.float32)
+            self.hits = np.zeros((n, n, HIT_CHANNELS), np.float32)
         rows, cols = self.shape
         x0, y0 = self.origin
         x1, y1 = x0 + cols * c.resolution, y0 + rows * c.resolution
@@ -96,6 +102,9 @@ class OccupancyMap:
         grow[3] = min(grow[3], max(0, limit - rows - grow[2]))
         if any(grow):
             self.logodds = np.pad(self.logodds, ((grow[2], grow[3]), (grow[0], grow[1])))
+            if self.hits.shape[:2] != (rows, cols):  # a map whose grid was set directly (the truth map)
+                self.hits = np.zeros((rows, cols, HIT_CHANNELS), np.float32)
+            self.hits = np.pad(self.hits, ((grow[2], grow[3]), (grow[0], grow[1]), (0, 0)))
             self.origin = (x0 - grow[0] * c.resolution, y0 - grow[2] * c.resolution)
 
     # -- integration ----------------------------------------------------------------------------
@@ -122,13 +131,57 @@ class OccupancyMap:
         free_cells = self._free_wedge(cam[:2], frame, points[:, :2], is_obstacle)
         occ_r, occ_c = self.cell(points[is_obstacle, 0], points[is_obstacle, 1])
         floor_r, floor_c = self.cell(points[~is_obstacle, 0], points[~is_obstacle, 1])
-        occupied = self._flat(occ_r, occ_c)
+        occupied = self._record_hits(points[is_obstacle, :2], occ_r, occ_c)
         free = np.setdiff1d(np.union1d(free_cells, self._flat(floor_r, floor_c)), occupied, assume_unique=False)
         lo = self.logodds.reshape(-1)
         lo[free] = np.clip(lo[free] + c.l_free, -c.l_clamp, c.l_clamp)
         lo[occupied] = np.clip(lo[occupied] + c.l_occupied, -c.l_clamp, c.l_clamp)
         self.frames += 1
         self.updated_at = time.time()
+
+    def _record_hits(self, xy: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """Add the obstacle points' offsets within their cells to ``hits``; return those cells (flat, sorted).
+
+        Bincounts over the points' bounding box give the occupied cells and their sums at once: no
+        sort, no per-point loop, no full-grid temporary.
+        """
+        h, w = self.shape
+        ok = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+        if not ok.any():
+            return np.zeros(0, np.int64)
+        rows, cols, xy = rows[ok], cols[ok], xy[ok]
+        r0, c0 = int(rows.min()), int(cols.min())
+        bw = int(cols.max()) - c0 + 1
+        size = (int(rows.max()) - r0 + 1) * bw
+        local = (rows - r0) * bw + (cols - c0)
+        count = np.bincount(local, minlength=size)
+        nz = np.flatnonzero(count)
+        cells = (nz // bw + r0) * w + (nz % bw + c0)
+        if self.hits.shape[:2] != (h, w):
+            return cells
+        r = self.config.resolution
+        dx = xy[:, 0] - (self.origin[0] + (cols + 0.5) * r)
+        dy = xy[:, 1] - (self.origin[1] + (rows + 0.5) * r)
+        add = np.stack([np.bincount(local, dx, size)[nz], np.bincount(local, dy, size)[nz],
+                        np.bincount(local, dx * dx, size)[nz], np.bincount(local, dy * dy, size)[nz], count[nz]],
+                       axis=1).astype(np.float32)
+        flat = self.hits.reshape(-1, HIT_CHANNELS)
+        total = flat[cells] + add
+        total[total[:, 4] > 4096] *= 0.5  # keep float32 sums precise: halve old counts (mean and spread stay)
+        flat[cells] = total
+        return cells
+
+    def surface(self, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per cell: world x and y of the mean obstacle point, whether the points spread more along x
+        than along y (a surface running along x), and how many there are (0: none; the centre then)."""
+        cx, cy = self.center(rows, cols)
+        if self.hits.shape[:2] != self.shape:
+            return cx, cy, np.zeros(np.shape(rows), bool), np.zeros(np.shape(rows))
+        sx, sy, sxx, syy, n = np.moveaxis(self.hits[rows, cols].astype(np.float64), -1, 0)
+        safe = np.maximum(n, 1)
+        mx, my = sx / safe, sy / safe
+        along_x = sxx / safe - mx * mx > syy / safe - my * my
+        return cx + mx, cy + my, along_x, n
 
     def _flat(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         h, w = self.shape
@@ -201,6 +254,7 @@ class OccupancyMap:
 
     def reset(self) -> None:
         self.logodds = np.zeros((0, 0), np.float32)
+        self.hits = np.zeros((0, 0, HIT_CHANNELS), np.float32)
         self.origin = (0.0, 0.0)
         self.frames = 0
 

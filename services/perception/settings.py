@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from pydantic import Field
+import re
+
+from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
 from agentvln.shared.config import ServiceSettings
@@ -24,3 +26,16 @@ class PerceptionSettings(ServiceSettings):
     occlusion_tolerance: float = Field(default=0.2, ge=0.0, le=2.0)
     robot_radius: float = Field(default=0.18, gt=0.0, le=1.0, description="for the costmap and navigable area")
     costmap_margin: float = Field(default=0.1, ge=0.0, le=1.0, description="inflation beyond the radius")
+    detector: str = Field(
+        default="sim-instances",
+        description="object detector behind detect and measure-by-label: sim-instances (the simulator's instance "
+                    "ids, a stand-in), none (detect replies no_detector, measure by label is not answered), or "
+                    "module:Class, a class implementing detect.Detector (e.g. an open-vocabulary detector)")
+
+    @field_validator("detector")
+    @classmethod
+    def _detector_spec(cls, value: str) -> str:
+        value = value.strip()
+        if value not in ("sim-instances", "none") and not re.fullmatch(r"[A-Za-z_][\w.]*:[A-Za-z_]\w*", value):
+            raise ValueError(f"detector must be sim-instances, none or module:Class, got {value!r}")
+        return value

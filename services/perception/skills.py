@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import math
 from typing import Literal
 
@@ -10,7 +11,7 @@ import numpy as np
 from pydantic import BaseModel, Field, field_validator
 
 from agentvln.services.perception.candidates import candidates_from_map
-from agentvln.services.perception.detect import Detection, SimInstanceDetector, label_matches
+from agentvln.services.perception.detect import Detection, label_matches
 from agentvln.services.perception.measure import HELP, Answer, answer_free_space, answer_object, answer_pixel, parse_question
 from agentvln.services.perception.occupancy import FREE, OCCUPIED, UNKNOWN
 from agentvln.services.perception.overlay import MarkerStyle, draw_candidates, encode_image
@@ -65,7 +66,9 @@ async def perceive(request: PerceiveRequest, ctx: SkillContext) -> PerceiveResul
     async with state.lock:
         if request.reset_map:
             state.reset()
+        state.integrate_pending()
         state.integrate(frame)
+        state.decision = frame  # what pixel_to_world and measure's pixels refer to from now on
         if request.source == "truth":
             truth = state.truth_map()
             half_fov = math.atan((frame.intrinsics.width / 2) / frame.intrinsics.fx)
@@ -117,10 +120,12 @@ class PixelResult(BaseModel):
 
 
 async def _frame_for(state: PerceptionState, given: RGBDFrame | None) -> RGBDFrame:
+    """The frame a pixel refers to: the given one, else the last `perceive`'s (the image the brain saw),
+    else the body's latest."""
     if given is not None:
         return given
-    if state.current is not None:
-        return state.current
+    if state.decision is not None:
+        return state.decision
     return (await state.fresh_frame())[0]
 
 
@@ -155,28 +160,59 @@ class DetectedObject(BaseModel):
     world: tuple[float, float, float]
     distance: float
     bearing: float
+    colour: str | None = Field(default=None, description="the most frequent colour name of the mask's RGB pixels")
+    colours: dict[str, float] = Field(default_factory=dict, description="colour name -> fraction of the mask (>= 0.05), "
+                                                                         "largest first; names: detect.COLOUR_NAMES")
 
 
 class DetectResult(BaseModel):
     objects: list[DetectedObject]
-    detector: str = Field(description="sim-instances: the simulator stand-in (exact masks from the renderer)")
+    detector: str = Field(description="the detector's name; sim-instances: the simulator stand-in (exact masks "
+                                      "from the renderer)")
     frame_seq: int
 
 
-async def _detections(state: PerceptionState, min_pixels: int) -> tuple[list[Detection], RGBDFrame]:
-    frame, categories = await state.fresh_frame(instances=True)
-    return SimInstanceDetector(min_pixels).detect(frame, categories), frame
+async def _detections(state: PerceptionState, min_pixels: int,
+                      labels: list[str] | None = None) -> tuple[list[Detection], RGBDFrame]:
+    """The configured detector on the body's latest frame, filtered by size and label.
+
+    No detector (setting ``none``), a simulator detector on a body without instance ids, or a
+    detector that fails: a ``no_detector`` / ``detector_failed`` SkillError, never a bare exception.
+    """
+    detector = state.detector
+    if detector is None:
+        raise SkillError("no_detector", "no object detector is configured (perception setting detector = none); "
+                                        "set it to sim-instances in the simulator or to module:Class for a real one")
+    try:
+        if detector.needs_instances:
+            frame, categories = await state.fresh_frame(instances=True)
+        else:
+            frame, categories = (await state.fresh_frame())[0], None
+    except SkillError as exc:
+        if exc.code != "no_instances":
+            raise
+        raise SkillError("no_detector", f"the {detector.name} detector needs a simulator body ({exc.detail}); "
+                                        "configure a real detector (module:Class) or none") from None
+    try:
+        found = await asyncio.to_thread(detector.detect, frame, categories, labels)
+    except ValueError as exc:
+        raise SkillError("no_detector", f"the {detector.name} detector cannot run on this frame: {exc}") from None
+    except Exception as exc:  # a plug-in's failure is reported, not raised through the skill framework
+        raise SkillError("detector_failed", f"the {detector.name} detector failed: {type(exc).__name__}: {exc}") from None
+    found = [d for d in found if d.pixels >= min_pixels]
+    if labels:
+        found = [d for d in found if any(label_matches(d.label, q) for q in labels)]
+    return found, frame
 
 
 @skills.skill(tau=Tau.PERCEPTION)
 async def detect(request: DetectRequest, ctx: SkillContext) -> DetectResult:
-    """Objects in view: label, box, mask centroid pixel, median depth and world position."""
+    """Objects in view: label, box, mask centroid pixel, median depth, world position and colour names."""
     state = _state(ctx)
-    found, frame = await _detections(state, request.min_pixels)
-    if request.labels:
-        found = [d for d in found if any(label_matches(d.label, q) for q in request.labels)]
+    found, frame = await _detections(state, request.min_pixels, request.labels or None)
     objects = [DetectedObject(**{k: getattr(d, k) for k in DetectedObject.model_fields}) for d in found]
-    return DetectResult(objects=objects, detector=SimInstanceDetector.name, frame_seq=frame.seq)
+    assert state.detector is not None  # _detections refused otherwise
+    return DetectResult(objects=objects, detector=state.detector.name, frame_seq=frame.seq)
 
 
 # -- measure -------------------------------------------------------------------------------------
@@ -205,15 +241,21 @@ async def measure(request: MeasureRequest, ctx: SkillContext) -> Answer:
     if pixel is None and label is None and direction is None:
         return Answer(answered=False, answer=f"Nothing to measure. {HELP}")
     if direction is not None and pixel is None and label is None:
-        frame = await _frame_for(state, None)
+        frame = (await state.fresh_frame())[0]  # free space around the robot as it stands now
         async with state.lock:
+            state.integrate_pending()
             state.integrate(frame)
             cam = frame.pose.position
             return answer_free_space(state.map, cam[0], cam[1], _heading(frame), direction)
     if pixel is not None:
         return answer_pixel(await _frame_for(state, None), pixel, label, state.settings.camera_height)
     assert label is not None
-    found, _ = await _detections(state, 60)
+    try:
+        found, _ = await _detections(state, 60, [label])
+    except SkillError as exc:
+        if exc.code not in ("no_detector", "detector_failed"):
+            raise
+        return Answer(answered=False, answer=f"I cannot answer: {exc.detail.rstrip('.')}.", kind="object", label=label)
     return answer_object(found, label)
 
 
@@ -255,6 +297,7 @@ async def map(request: MapRequest, ctx: SkillContext) -> MapResult:  # noqa: A00
     """The occupancy grid (PNG and raw, with resolution and origin) and the planner's costmap."""
     state = _state(ctx)
     async with state.lock:
+        state.integrate_pending()
         m = state.map
         classes = m.classes()
         clearance = m.clearance(classes)

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import importlib
 import logging
 import math
 import time
+from collections import deque
 from collections.abc import AsyncIterator
 from typing import Any
 
@@ -14,12 +16,13 @@ import zenoh
 from pydantic import ValidationError
 
 from agentvln.services.perception.candidates import CandidateConfig
+from agentvln.services.perception.detect import Detector, SimInstanceDetector
 from agentvln.services.perception.occupancy import MapConfig, OccupancyMap
 from agentvln.services.perception.settings import PerceptionSettings
 from agentvln.services.perception.truthmap import TruthMap
 from agentvln.shared.codec import CodecError, Encoding, decode
 from agentvln.shared.messages import BodyState, RGBDFrame
-from agentvln.shared.skills import SkillCallError, SkillClient, SkillError
+from agentvln.shared.skills import SkillCallError, SkillClient, SkillError, SkillReplyError
 
 log = logging.getLogger(__name__)
 
@@ -40,12 +43,15 @@ class PerceptionState:
         self.lock = asyncio.Lock()  # one map update at a time
         self.latest: RGBDFrame | None = None
         self.latest_at = 0.0
-        self.current: RGBDFrame | None = None  # the frame of the last decision
+        self.current: RGBDFrame | None = None  # the last frame mapped (the background mapping's too)
+        self.decision: RGBDFrame | None = None  # the frame of the last perceive: what the brain's pixels refer to
+        self.detector = load_detector(settings.detector)
         self.integrated: set[tuple[int, float]] = set()
         self.trajectory: list[tuple[float, float]] = []
         self.context: tuple[str | None, str | None] = (None, None)  # scene, episode of the body
         self.loop: asyncio.AbstractEventLoop | None = None
         self.new_frame = asyncio.Event()
+        self.pending: deque[RGBDFrame] = deque(maxlen=32)  # frames from the topic, not yet mapped
 
     # -- inputs from the body -----------------------------------------------------------------
 
@@ -57,6 +63,7 @@ class PerceptionState:
             log.warning("ignoring a malformed frame on %s: %s", sample.key_expr, str(exc)[:200])
             return
         self.latest, self.latest_at = frame, time.monotonic()
+        self.pending.append(frame)  # every frame, in order: the map must not depend on how busy we were
         if self.loop is not None:
             self.loop.call_soon_threadsafe(self.new_frame.set)
 
@@ -65,14 +72,21 @@ class PerceptionState:
         while True:
             await self.new_frame.wait()
             self.new_frame.clear()
-            frame = self.latest
-            if frame is None:
-                continue
             async with self.lock:
-                try:
-                    self.integrate(frame)
-                except SkillError as exc:
-                    log.warning("frame %s not mapped: %s", frame.seq, exc.detail)
+                self.integrate_pending()
+
+    def integrate_pending(self) -> None:
+        """Fold in the frames received but not yet mapped, oldest first (call under ``lock``).
+
+        Skill handlers call it before using the map, so what a decision sees is every frame the
+        body published before it, whatever the timing: a recorded run replays to the same map.
+        """
+        while self.pending:
+            frame = self.pending.popleft()
+            try:
+                self.integrate(frame)
+            except SkillError as exc:
+                log.warning("frame %s not mapped: %s", frame.seq, exc.detail)
 
     def on_body_state(self, sample: zenoh.Sample) -> None:
         """On a zenoh thread: hand the body's scene / episode to the loop, where the map lives."""
@@ -95,8 +109,10 @@ class PerceptionState:
         self.map = OccupancyMap(self.map_config)
         self.truth = None
         self.integrated.clear()
+        self.pending.clear()
         self.trajectory.clear()
         self.current = None
+        self.decision = None
 
     async def fresh_frame(self, instances: bool = False) -> tuple[RGBDFrame, dict[int, str] | None]:
         """The latest frame from the topic if recent, else one from the body's `observe`."""
@@ -108,6 +124,10 @@ class PerceptionState:
             raise SkillError("no_frame", "no frame has arrived and there is no body to ask")
         try:
             reply = await self.client.call(f"{self.settings.body}/observe", {"instances": instances}, timeout=10)
+        except SkillReplyError as exc:
+            if exc.code == "no_instances":  # a real body: instance ids are a simulator stand-in
+                raise SkillError("no_instances", f"{self.settings.body} has no instance ids: {exc.detail}") from None
+            raise SkillError("no_frame", f"could not get a frame from {self.settings.body}: {exc}") from None
         except SkillCallError as exc:
             raise SkillError("no_frame", f"could not get a frame from {self.settings.body}: {exc}") from None
         frame = RGBDFrame.model_validate(reply["frame"])
@@ -154,6 +174,31 @@ def check_frame(frame: RGBDFrame) -> None:
         raise SkillError("bad_frame", "depth has negative values")
     if not all(math.isfinite(v) for v in frame.pose.position):
         raise SkillError("bad_frame", "camera pose is not finite")
+    k = frame.intrinsics  # the model refuses these too; a frame built without validation must not get through
+    if not all(math.isfinite(v) for v in (k.fx, k.fy, k.cx, k.cy)) or k.fx <= 0 or k.fy <= 0:
+        raise SkillError("bad_frame", f"camera intrinsics must be finite with fx, fy > 0, got fx={k.fx} fy={k.fy} "
+                                      f"cx={k.cx} cy={k.cy}")
+
+
+def load_detector(spec: str) -> Detector | None:
+    """The detector the ``detector`` setting names: sim-instances, none (None), or module:Class.
+
+    A ``module:Class`` is imported and created once with no arguments; what it is missing is said at
+    start-up, not at the first detect call.
+    """
+    if spec == "none":
+        return None
+    if spec == "sim-instances":
+        return SimInstanceDetector(min_pixels=1)  # the skills filter by each request's min_pixels
+    module, _, name = spec.partition(":")
+    try:
+        cls = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as exc:
+        raise ValueError(f"detector {spec!r} cannot be imported: {exc}") from None
+    detector = cls()
+    if not callable(getattr(detector, "detect", None)) or not isinstance(getattr(detector, "name", None), str):
+        raise ValueError(f"detector {spec!r} does not implement detect.Detector (a name and a detect method)")
+    return detector  # type: ignore[no-any-return]
 
 
 @contextlib.asynccontextmanager

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import math
 
 import cv2
 import numpy as np
@@ -83,6 +84,26 @@ async def test_measure_and_pixel_to_world(client: SkillClient) -> None:
     assert not unknown["answered"] and "cannot see a dragon" in unknown["answer"]
 
 
+async def test_pixels_refer_to_the_frame_of_the_last_perceive(client: SkillClient) -> None:
+    """The brain's pixel is in the image it was shown, even after the body moved and the map took new frames."""
+    await client.call("sim/reset", {"scene_id": "apt1-000002"}, timeout=20)
+    decided = await client.call("perception/perceive", {}, timeout=30)
+    before = await client.call("perception/map", {}, timeout=30)
+    await client.call("sim/act", {"turn": 90}, timeout=20)  # the sim publishes the new view; it gets mapped
+    for _ in range(50):
+        if (await client.call("perception/map", {}, timeout=30))["frames"] > before["frames"]:
+            break
+        await asyncio.sleep(0.1)
+    else:
+        pytest.fail("the frame published after the turn was not mapped")
+    point = await client.call("perception/pixel_to_world", {"u": 320, "v": 460}, timeout=30)
+    assert point["frame_seq"] == decided["frame_seq"]
+
+
+def _depth(metres: float) -> dict:
+    return {"dtype": "float32", "shape": [3, 4], "data": base64.b64encode(np.full((3, 4), metres, np.float32).tobytes()).decode()}
+
+
 def _bad_frame(**changes) -> dict:
     frame = {"seq": 1, "stamp": 0.0, "intrinsics": {"width": 4, "height": 3, "fx": 2, "fy": 2, "cx": 1.5, "cy": 1},
              "pose": {"position": [0, 0, 1.25], "orientation": [0.5, -0.5, 0.5, -0.5]},
@@ -102,6 +123,11 @@ def _bad_frame(**changes) -> dict:
                                  "data": base64.b64encode(np.full((3, 4), -1, np.float32).tobytes()).decode()})},
      "bad_frame"),
     ({"source": "lidar"}, "invalid_input"),
+    # non-finite intrinsics, with depth that would otherwise be mapped (fx = inf once changed 76 cells)
+    ({"frame": _bad_frame(intrinsics={"width": 4, "height": 3, "fx": 2, "fy": 2, "cx": math.nan, "cy": 1},
+                          depth=_depth(2.0))}, "invalid_input"),
+    ({"frame": _bad_frame(intrinsics={"width": 4, "height": 3, "fx": math.inf, "fy": 2, "cx": 1.5, "cy": 1},
+                          depth=_depth(2.0))}, "invalid_input"),
 ])
 async def test_bad_frames_are_refused_and_the_map_is_kept(client: SkillClient, services, request_: dict,
                                                           error: str) -> None:

@@ -7,13 +7,13 @@ import math
 import numpy as np
 import pytest
 
-from agentvln.services.perception.detect import SimInstanceDetector, bearing_words, label_matches
+from agentvln.services.perception.detect import STRUCTURE, SimInstanceDetector, bearing_words, label_matches
 from agentvln.services.perception.measure import answer_free_space, answer_object, answer_pixel, parse_question
 from agentvln.services.perception.occupancy import OccupancyMap
 from agentvln.services.perception.pixel import PixelOutOfImage, pixel_to_world
 from agentvln.services.sim.navigation import NavGrid
 from agentvln.services.sim.world import SimWorld
-from tests.perception.helpers import box_room
+from tests.perception.helpers import box_room, scan, true_free_distance
 
 WALL_FACE = 6.0 - 0.05
 
@@ -78,6 +78,54 @@ def test_free_space_ahead_within_5_percent(facing_wall) -> None:
     assert "meters of free space ahead of you" in ahead.answer
 
 
+@pytest.mark.parametrize(("x", "y", "yaw"), [(2.5, 2.0, 0.0), (2.5, 1.6, 0.0), (3.1, 2.3, 0.4), (1.7, 1.1, -1.0),
+                                         (4.2, 2.9, 2.5)])
+def test_free_space_ahead_left_and_right_within_5_percent_after_a_scan(world: SimWorld, x: float, y: float,
+                                                                       yaw: float) -> None:
+    """A full turn in a 6 x 4 m box, then each direction against the simulator's exact ray to the walls."""
+    scene = box_room(6.0, 4.0)
+    grid = NavGrid(scene)
+    world.use(scene, grid, x, y, yaw)
+    omap = OccupancyMap()
+    scan(world, omap)
+    frame = world.observe()
+    cam = frame.pose.position
+    heading = math.atan2(frame.pose.rotation[1, 2], frame.pose.rotation[0, 2])
+    for direction, offset in (("ahead", 0.0), ("left", math.pi / 2), ("right", -math.pi / 2)):
+        answer = answer_free_space(omap, cam[0], cam[1], heading, direction)
+        true = true_free_distance(grid, cam[0], cam[1], heading + offset)
+        assert answer.answered and answer.bounded_by == "obstacle", (direction, answer)
+        assert abs(answer.distance - true) <= 0.05 * true, (direction, answer.distance, true)
+        assert abs(answer.distance - true) <= 0.05  # within a cell of the surface (it stopped 0.1 m short)
+
+
+def test_an_unmapped_direction_is_not_answered(facing_wall) -> None:
+    world, _ = facing_wall
+    omap = OccupancyMap()
+    assert not answer_free_space(omap, 1.0, 1.0, 0.0, "left").answered  # nothing mapped at all
+    omap.integrate(world.observe())  # one view, looking east: left and right are unseen
+    x, y = world.body.x, world.body.y
+    for direction in ("left", "right"):
+        answer = answer_free_space(omap, x, y, 0.0, direction)
+        assert not answer.answered and answer.distance is None, answer
+        assert "not mapped" in answer.answer and "to your " + direction in answer.answer
+    assert answer_free_space(omap, x, y, 0.0, "ahead").answered
+
+
+def test_free_space_into_unknown_is_a_lower_bound() -> None:
+    """Free for 1.5 m, then unmapped: "at least 1.5 m", not an obstacle at 1.5 m and not 0."""
+    omap = OccupancyMap()
+    omap._ensure(np.array([0.0, 4.0]), np.array([0.0, 4.0]))
+    rows, cols = omap.cell(np.arange(1.0, 2.5, 0.01), np.full(150, 2.0))
+    omap.logodds[rows, cols] = -2.0  # a free strip from x = 1.0 to 2.5 along y = 2
+    answer = answer_free_space(omap, 1.0, 2.0, 0.0, "ahead")
+    assert answer.answered and answer.bounded_by == "unknown"
+    assert answer.distance == pytest.approx(1.5, abs=0.05) and "at least 1.5 meters" in answer.answer
+    omap.logodds[rows[-1], cols[-1] + 1] = 2.0  # an obstacle right after the strip
+    closed = answer_free_space(omap, 1.0, 2.0, 0.0, "ahead")
+    assert closed.bounded_by == "obstacle" and closed.distance == pytest.approx(1.5, abs=0.05)
+
+
 def test_measure_an_object_within_5_percent(facing_wall) -> None:
     world, scene = facing_wall
     frame = world.observe(instances=True)
@@ -94,6 +142,37 @@ def test_measure_an_object_within_5_percent(facing_wall) -> None:
     assert "left" in answer.answer
     missing = answer_object(detections, "sofa")
     assert not missing.answered and "cannot see a sofa" in missing.answer
+
+
+def test_the_detector_matches_one_full_image_mask_per_object(world: SimWorld) -> None:
+    """Boxes, centroids and pixel counts are exact; medians from at most MAX_STAT_PIXELS pixels agree
+    within a centimetre; asking for labels measures only those objects, the same way."""
+    world.load("apt1-000005")
+    categories = world.scene.instance_categories()
+    detector = SimInstanceDetector()
+    compared = 0
+    for _ in range(12):
+        frame = world.observe(instances=True)
+        ids, counts = np.unique(frame.instance, return_counts=True)
+        reference = {}
+        for inst, count in zip(ids.tolist(), counts.tolist(), strict=True):
+            label = categories.get(inst)
+            if inst > 0 and label is not None and label not in STRUCTURE and count >= 60:
+                mask = frame.instance == inst
+                vs, us = np.nonzero(mask & np.isfinite(frame.depth) & (frame.depth > 0))
+                reference[inst] = (label, (int(us.min()), int(vs.min()), int(us.max()), int(vs.max())),
+                                   (float(us.mean()), float(vs.mean())), len(us), float(np.median(frame.depth[vs, us])))
+        found = detector.detect(frame, categories)
+        assert sorted(d.instance for d in found) == sorted(reference)
+        for d in found:
+            label, box, pixel, pixels, depth = reference[d.instance]
+            assert (d.label, d.box, d.pixels) == (label, box, pixels)
+            assert d.pixel == pytest.approx(pixel) and d.depth == pytest.approx(depth, abs=0.01)
+            only = detector.detect(frame, categories, labels=[d.label])
+            assert d in only and all(o.label == d.label for o in only)
+            compared += 1
+        world.act("turn", math.radians(30))
+    assert compared >= 10
 
 
 def test_answer_pixel_sentence(facing_wall) -> None:

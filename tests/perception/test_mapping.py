@@ -7,12 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from agentvln.services.perception.candidates import CandidateConfig, candidates_from_map
+from agentvln.services.perception.candidates import CandidateConfig, Proposal, candidates_from_map, visible_candidates
 from agentvln.services.perception.occupancy import FREE, OCCUPIED, MapConfig, OccupancyMap
 from agentvln.services.sim.navigation import NavGrid
 from agentvln.services.sim.world import SimWorld
 from agentvln.shared.geometry import project_to_image
-from tests.perception.helpers import box_room, explored_iou, scan
+from tests.perception.helpers import box_room, depth_points, explored_iou, scan, seen_pixel
 
 
 @pytest.fixture(scope="module")
@@ -81,6 +81,8 @@ def test_memory_is_bounded() -> None:
 
 @pytest.mark.parametrize("scene_id", ["apt1-000002", "apt1-000005", "apt1-500001"])
 def test_candidates_are_free_visible_and_reproject(world: SimWorld, scene_id: str) -> None:
+    """Checked against the simulator, not against the code that made them: the true navigability
+    grid says the point is free; the rendered depth says the camera sees that floor point at that pixel."""
     world.load(scene_id)
     omap = OccupancyMap()
     config = CandidateConfig()
@@ -93,9 +95,19 @@ def test_candidates_are_free_visible_and_reproject(world: SimWorld, scene_id: st
         assert [c.id for c in candidates] == list(range(len(candidates)))
         for c in candidates:
             x, y, z = c.world
-            assert world.grid.footprints.clearance(np.array([[x, y]]))[0] > 0.05, c  # free floor, off obstacles
-            proj = project_to_image(frame.intrinsics, frame.pose, np.array([c.world]))
-            assert proj.in_image[0] and np.hypot(*(proj.pixels[0] - np.array(c.pixel))) <= 2.0
+            assert world.grid.navigable[world.grid.cell_of(x, y)], c  # truly navigable for the robot's disc
+            assert abs(z) < 0.02  # on the floor
+            # Visible, not occluded: the depth rendered at the candidate's pixel back-projects onto the
+            # candidate's floor point (an obstacle in front would give a nearer point off the floor).
+            u, v = (int(round(p)) for p in c.pixel)
+            _, _, at_pixel = depth_points(frame, u, v, 0)
+            hit = at_pixel[0, 0]
+            assert abs(hit[2]) < 0.03, (c, hit)
+            assert math.hypot(hit[0] - frame.pose.position[0], hit[1] - frame.pose.position[1]) == \
+                pytest.approx(c.distance, rel=0.05)
+            # Re-projection: the pixel where the renderer shows that point is within 2 px of c.pixel.
+            su, sv, gap = seen_pixel(frame, c.world, c.pixel)
+            assert gap < 0.03 * c.distance and math.hypot(su - c.pixel[0], sv - c.pixel[1]) <= 2.0, (c, su, sv, gap)
             assert c.distance >= config.min_distance
         for a in candidates:
             for b in candidates:
@@ -106,6 +118,23 @@ def test_candidates_are_free_visible_and_reproject(world: SimWorld, scene_id: st
         seen += len(candidates)
         world.act("turn", math.radians(30))
     assert seen >= 12
+
+
+def test_the_occlusion_test_rejects_a_candidate_behind_an_obstacle(world: SimWorld) -> None:
+    """A fridge 2 m ahead: a floor point behind it projects into the image but is hidden; one before it is not."""
+    scene = box_room(6.0, 4.0, furniture=[("fridge", 3.5, 2.0, 0)])
+    world.use(scene, NavGrid(scene), 1.5, 2.0, 0.0)
+    frame = world.observe()
+    config = CandidateConfig()
+    before, behind = Proposal(2.9, 2.0, "path", 0.0), Proposal(4.6, 2.0, "path", 0.0)
+    proj = project_to_image(frame.intrinsics, frame.pose, np.array([[p.x, p.y, 0.0] for p in (before, behind)]))
+    assert proj.in_image.all()  # both are in the field of view: only the depth can tell them apart
+    kept = visible_candidates([before, behind], frame, 0.0, config)
+    assert [c.world[:2] for c in kept] == [(2.9, 2.0)]
+    assert visible_candidates([behind], frame, 0.0, config) == []
+    # with the tolerance wider than the fridge-to-point gap, the hidden point would pass: the test is the depth
+    loose = CandidateConfig(occlusion_tolerance=3.0)
+    assert len(visible_candidates([behind], frame, 0.0, loose)) == 1
 
 
 def test_a_fully_explored_room_still_offers_open_directions(world: SimWorld) -> None:
