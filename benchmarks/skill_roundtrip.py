@@ -5,8 +5,15 @@
 Three processes besides this one: `agentvln router`, `agentvln serve` of the skills below, and a
 TCP echo server. Each round measures, one call at a time, a tiny request and a 640x480 RGB +
 float32 depth frame (RGBDFrame, msgpack, ~2.1 MB each way) through the skill framework, and the
-same payload bytes echoed over a plain TCP socket (length-prefixed, TCP_NODELAY). Rounds
-interleave the cases so machine noise hits them alike; the ratios are the figures to compare.
+same payload bytes echoed over a plain TCP socket (length-prefixed, TCP_NODELAY, scatter-gather
+sends, no copies in the echo server). Rounds interleave the cases so machine noise hits them
+alike; the ratios are the figures to compare.
+
+Every skill comes twice: an ``async def`` handler (run on the service's event loop) and a plain
+``def`` handler (``_worker``: run on a worker thread straight from zenoh's callback); ``_sync``
+cases call with the blocking ``SkillClient.call_sync`` instead of ``await call``. The issue's frame
+case is the frame echoed each way; a robot's usual shape, a tiny request answered with a frame
+(``frame_reply``), is measured too, against TCP sending the same reply bytes.
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ import sys
 import time
 from collections.abc import AsyncIterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import zenoh
@@ -51,12 +59,49 @@ async def ping(request: Ping) -> Ping:
 
 
 @skills.skill(tau=Tau.PERCEPTION)
+def ping_worker(request: Ping) -> Ping:
+    """Answer at once, from a worker thread (a def handler)."""
+    return request
+
+
+@skills.skill(tau=Tau.PERCEPTION)
 async def echo_frame(request: RGBDFrame) -> RGBDFrame:
     """Return the frame it was sent (the RGB-D round trip)."""
     return request
 
 
-RAW_PING, RAW_ECHO = "agentvln/bench/raw/ping", "agentvln/bench/raw/echo"
+@skills.skill(tau=Tau.PERCEPTION)
+def echo_frame_worker(request: RGBDFrame) -> RGBDFrame:
+    """Return the frame it was sent, from a worker thread."""
+    return request
+
+
+class FrameRequest(BaseModel):
+    seq: int = 0
+
+
+_FRAME: list[RGBDFrame] = []
+
+
+def latest_frame() -> RGBDFrame:
+    if not _FRAME:
+        _FRAME.append(make_frame())
+    return _FRAME[0]
+
+
+@skills.skill(tau=Tau.PERCEPTION)
+async def get_frame(request: FrameRequest) -> RGBDFrame:
+    """Return the latest frame (a tiny request answered with a frame, as a camera skill is)."""
+    return latest_frame()
+
+
+@skills.skill(tau=Tau.PERCEPTION)
+def get_frame_worker(request: FrameRequest) -> RGBDFrame:
+    """Return the latest frame, from a worker thread."""
+    return latest_frame()
+
+
+RAW_PING, RAW_ECHO, RAW_FRAME = "agentvln/bench/raw/ping", "agentvln/bench/raw/echo", "agentvln/bench/raw/frame"
 
 
 @contextlib.asynccontextmanager
@@ -69,8 +114,14 @@ async def raw_floor(settings: object, session: zenoh.Session) -> AsyncIterator[N
     def echo(query: zenoh.Query) -> None:  # the one copy any decoder must make, then straight back
         query.reply(query.key_expr, query.payload.to_bytes(), encoding="application/msgpack")
 
+    frame_bytes = encode(latest_frame(), Encoding.MSGPACK)
+
+    def frame(query: zenoh.Query) -> None:  # the frame's bytes, encoded once
+        query.reply(query.key_expr, frame_bytes, encoding="application/msgpack")
+
     entities = [session.declare_queryable(RAW_PING, zenoh.handlers.Callback(ping, indirect=False)),
-                session.declare_queryable(RAW_ECHO, zenoh.handlers.Callback(echo, indirect=False))]
+                session.declare_queryable(RAW_ECHO, zenoh.handlers.Callback(echo, indirect=False)),
+                session.declare_queryable(RAW_FRAME, zenoh.handlers.Callback(frame, indirect=False))]
     try:
         yield None
     finally:
@@ -93,19 +144,34 @@ def _recv_exact(sock: socket.socket, buf: memoryview) -> None:
 
 
 def tcp_echo_server(port: int) -> None:
+    """Echo each length-prefixed message; a message ``SEND`` + n asks for n bytes back instead.
+
+    As strong as plain sockets get: the body is received into a reused buffer and sent back with
+    its header in one scatter-gather ``sendmsg``, no copies in Python.
+    """
     with socket.create_server(("127.0.0.1", port)) as server:
         conn, _ = server.accept()
         conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         header = bytearray(4)
+        body = bytearray(1 << 16)
         with conn:
             while True:
                 try:
                     _recv_exact(conn, memoryview(header))
                 except ConnectionError:
                     return
-                body = bytearray(struct.unpack("!I", header)[0])
-                _recv_exact(conn, memoryview(body))
-                conn.sendall(header + body)
+                n = struct.unpack("!I", header)[0]
+                if n > len(body):
+                    body = bytearray(n)
+                view = memoryview(body)[:n]
+                _recv_exact(conn, view)
+                if n == 8 and view[:4] == b"SEND":
+                    size = struct.unpack("!I", view[4:])[0]
+                    if size > len(body):
+                        body = bytearray(size)
+                    view = memoryview(body)[:size]
+                    header = bytearray(struct.pack("!I", size))
+                conn.sendmsg([header, view])
 
 
 class TcpEcho:
@@ -121,12 +187,18 @@ class TcpEcho:
                 time.sleep(0.05)
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
 
-    def roundtrip(self, payload: bytes) -> None:
-        self.sock.sendall(struct.pack("!I", len(payload)) + payload)
+    def roundtrip(self, payload: bytes) -> bytearray:
+        """Send ``payload`` and receive the answer into a fresh buffer (what a caller keeps)."""
+        self.sock.sendmsg([struct.pack("!I", len(payload)), payload])
         header = bytearray(4)
         _recv_exact(self.sock, memoryview(header))
         body = bytearray(struct.unpack("!I", header)[0])
         _recv_exact(self.sock, memoryview(body))
+        return body
+
+    def fetch(self, size: int) -> bytearray:
+        """A tiny request answered with ``size`` bytes."""
+        return self.roundtrip(b"SEND" + struct.pack("!I", size))
 
 
 # -- harness ---------------------------------------------------------------------------------
@@ -149,62 +221,102 @@ def percentiles(samples: list[float]) -> dict[str, float]:
     return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)), "n": len(samples)}
 
 
-async def measure(endpoint: str, tcp_port: int, rounds: int, tiny_n: int, frame_n: int) -> dict[str, list[float]]:
+async def wait_ready(client: object, deadline_s: float = 60.0) -> None:
+    """Wait until the benchmark's service answers (processes start slowly on a busy machine)."""
+    from agentvln.shared.skills import SkillUnavailable
+
+    deadline = time.monotonic() + deadline_s
+    while True:
+        try:
+            await client.call("bench/ping", Ping(n=1), output=Ping, timeout=2.0)
+            return
+        except SkillUnavailable:
+            if time.monotonic() > deadline:
+                raise
+            await asyncio.sleep(0.1)
+
+
+CASES = ("skill_tiny", "skill_tiny_worker", "skill_tiny_worker_sync", "raw_zenoh_tiny", "tcp_tiny",
+         "skill_frame", "skill_frame_worker", "skill_frame_worker_sync", "raw_zenoh_frame", "tcp_frame",
+         "skill_frame_reply", "skill_frame_reply_worker", "raw_zenoh_frame_reply", "tcp_frame_reply")
+
+
+def measure(endpoint: str, tcp_port: int, rounds: int, tiny_n: int, frame_n: int,
+            only: set[str] | None = None) -> dict[str, list[float]]:
+    """Time every case; async calls run on one event loop, blocking ones on this thread with no loop."""
     from agentvln.shared.config import ZenohSettings
     from agentvln.shared.skills import SkillClient
     from agentvln.shared.zenoh_session import open_session
 
-    settings = ZenohSettings(zenoh_connect=[endpoint], robot="bench", zenoh_connect_retry=False)
+    loop = asyncio.new_event_loop()
+    settings = ZenohSettings(zenoh_connect=[endpoint], robot="bench")  # retry: the router may be slow to start
     session = open_session(settings)
     client = SkillClient(session, settings.keys)
+    loop.run_until_complete(wait_ready(client))
     tcp = TcpEcho(tcp_port)
     frame = make_frame()
     frame_bytes = encode(frame, Encoding.MSGPACK)
     tiny_bytes = encode(Ping(n=1), Encoding.MSGPACK)
-    samples: dict[str, list[float]] = {
-        k: [] for k in ("skill_tiny", "raw_zenoh_tiny", "tcp_tiny", "skill_frame", "raw_zenoh_frame", "tcp_frame")}
+    samples: dict[str, list[float]] = {k: [] for k in CASES if not only or k in only}
 
     def raw(key: str, payload: bytes) -> None:  # sync get, as light as a zenoh client gets
         replies = list(session.get(key, payload=payload, encoding="application/msgpack"))
         replies[0].ok.payload.to_bytes()
 
+    async def skill_frame(name: str) -> None:
+        back = await client.call(name, frame, output=RGBDFrame)
+        assert back.depth.shape == (480, 640)
+
+    async def skill_frame_reply(name: str) -> None:
+        back = await client.call(name, FrameRequest(seq=1), output=RGBDFrame)
+        assert back.depth.shape == (480, 640)
+
+    async def timed_async(fn: Any, n: int, out: list[float]) -> None:
+        for _ in range(n):
+            t = time.perf_counter()
+            await fn()
+            out.append(time.perf_counter() - t)
+
+    def timed(is_async: bool, fn: Any, n: int, out: list[float]) -> None:
+        if is_async:
+            loop.run_until_complete(timed_async(fn, n, out))
+            return
+        for _ in range(n):
+            t = time.perf_counter()
+            fn()
+            out.append(time.perf_counter() - t)
+
+    # (name, is_async, fn, calls per round)
+    plan = [
+        ("skill_tiny", True, lambda: client.call("bench/ping", Ping(n=1), output=Ping), tiny_n),
+        ("skill_tiny_worker", True, lambda: client.call("bench/ping_worker", Ping(n=1), output=Ping), tiny_n),
+        ("skill_tiny_worker_sync", False, lambda: client.call_sync("bench/ping_worker", Ping(n=1), output=Ping),
+         tiny_n),
+        ("raw_zenoh_tiny", False, lambda: raw(RAW_PING, tiny_bytes), tiny_n),
+        ("tcp_tiny", False, lambda: tcp.roundtrip(tiny_bytes), tiny_n),
+        ("skill_frame", True, lambda: skill_frame("bench/echo_frame"), frame_n),
+        ("skill_frame_worker", True, lambda: skill_frame("bench/echo_frame_worker"), frame_n),
+        ("skill_frame_worker_sync", False, lambda: client.call_sync("bench/echo_frame_worker", frame, output=RGBDFrame),
+         frame_n),
+        ("raw_zenoh_frame", False, lambda: raw(RAW_ECHO, frame_bytes), frame_n),
+        ("tcp_frame", False, lambda: tcp.roundtrip(frame_bytes), frame_n),
+        ("skill_frame_reply", True, lambda: skill_frame_reply("bench/get_frame"), frame_n),
+        ("skill_frame_reply_worker", True, lambda: skill_frame_reply("bench/get_frame_worker"), frame_n),
+        ("raw_zenoh_frame_reply", False, lambda: raw(RAW_FRAME, tiny_bytes), frame_n),
+        ("tcp_frame_reply", False, lambda: tcp.fetch(len(frame_bytes)), frame_n),
+    ]
+    plan = [case for case in plan if case[0] in samples]
     try:
-        for _ in range(50):  # warm up both paths and the shared-memory pools
-            await client.call("bench/ping", Ping(n=1), output=Ping)
-            tcp.roundtrip(tiny_bytes)
-        for _ in range(5):
-            await client.call("bench/echo_frame", frame, output=RGBDFrame)
-            tcp.roundtrip(frame_bytes)
+        for name, is_async, fn, n in plan:  # warm up every path and the shared-memory pools
+            timed(is_async, fn, 50 if n == tiny_n else 10, [])
         for r in range(rounds):
-            for _ in range(tiny_n):
-                t = time.perf_counter()
-                await client.call("bench/ping", Ping(n=1), output=Ping)
-                samples["skill_tiny"].append(time.perf_counter() - t)
-            for _ in range(tiny_n):
-                t = time.perf_counter()
-                raw(RAW_PING, tiny_bytes)
-                samples["raw_zenoh_tiny"].append(time.perf_counter() - t)
-            for _ in range(tiny_n):
-                t = time.perf_counter()
-                tcp.roundtrip(tiny_bytes)
-                samples["tcp_tiny"].append(time.perf_counter() - t)
-            for _ in range(frame_n):
-                t = time.perf_counter()
-                back = await client.call("bench/echo_frame", frame, output=RGBDFrame)
-                samples["skill_frame"].append(time.perf_counter() - t)
-            assert back.depth.shape == (480, 640)
-            for _ in range(frame_n):
-                t = time.perf_counter()
-                raw(RAW_ECHO, frame_bytes)
-                samples["raw_zenoh_frame"].append(time.perf_counter() - t)
-            for _ in range(frame_n):
-                t = time.perf_counter()
-                tcp.roundtrip(frame_bytes)
-                samples["tcp_frame"].append(time.perf_counter() - t)
+            for name, is_async, fn, n in plan:
+                timed(is_async, fn, n, samples[name])
             print(f"round {r + 1}/{rounds} done", file=sys.stderr)
     finally:
         tcp.sock.close()
         session.close()
+        loop.close()
     samples["_frame_bytes"] = [float(len(frame_bytes))]
     return samples
 
@@ -215,6 +327,7 @@ def main() -> None:
     parser.add_argument("--tiny", type=int, default=500, help="tiny calls per case per round")
     parser.add_argument("--frames", type=int, default=40, help="frame calls per case per round")
     parser.add_argument("--json", type=Path, help="also write the figures here")
+    parser.add_argument("--only", help="comma-separated cases to run (default: all)")
     args = parser.parse_args()
 
     agentvln = str(Path(sys.executable).parent / "agentvln")
@@ -227,33 +340,45 @@ def main() -> None:
         subprocess.Popen([sys.executable, __file__, "--tcp-echo-server", str(tcp_port)]),
     ]
     try:
-        time.sleep(2.0)
-        samples = asyncio.run(measure(endpoint, tcp_port, args.rounds, args.tiny, args.frames))
+        only = set(args.only.split(",")) if args.only else None
+        samples = measure(endpoint, tcp_port, args.rounds, args.tiny, args.frames, only)
     finally:
-        for p in procs:
+        for p in reversed(procs):  # the service first, while its router is still there
             p.terminate()
-        for p in procs:
-            p.wait(10)
+        for p in reversed(procs):
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
     frame_bytes = int(samples.pop("_frame_bytes")[0])
     stats = {name: percentiles(s) for name, s in samples.items()}
-    ratios = {
-        "frame_p50_vs_tcp": stats["skill_frame"]["p50_ms"] / stats["tcp_frame"]["p50_ms"],
-        "frame_p99_vs_tcp": stats["skill_frame"]["p99_ms"] / stats["tcp_frame"]["p99_ms"],
-        "raw_frame_p50_vs_tcp": stats["raw_zenoh_frame"]["p50_ms"] / stats["tcp_frame"]["p50_ms"],
-        "tiny_p50_vs_raw_zenoh": stats["skill_tiny"]["p50_ms"] / stats["raw_zenoh_tiny"]["p50_ms"],
-    }
+
+    # (case, what it is compared with): the tiny target is absolute, the frame targets are ratios to TCP
+    comparisons = [(c, "raw_zenoh_tiny") for c in ("skill_tiny", "skill_tiny_worker", "skill_tiny_worker_sync")]
+    comparisons += [(c, "tcp_frame") for c in ("skill_frame", "skill_frame_worker", "skill_frame_worker_sync",
+                                                 "raw_zenoh_frame")]
+    comparisons += [(c, "tcp_frame_reply") for c in ("skill_frame_reply", "skill_frame_reply_worker",
+                                                       "raw_zenoh_frame_reply")]
+    comparisons = [(c, base) for c, base in comparisons if c in stats and base in stats]
+    ratios = {f"{c}_p50_vs_{base}": stats[c]["p50_ms"] / stats[base]["p50_ms"] for c, base in comparisons}
     machine = f"{platform.node()} {platform.machine()} {os.cpu_count()} cores, Python {platform.python_version()}"
-    print(f"\nskill round trip via the Python router ({machine}); frame = {frame_bytes:,} B msgpack each way")
-    print(f"{'case':<18}{'p50 ms':>10}{'p99 ms':>10}{'n':>8}")
-    for name, s in stats.items():
-        print(f"{name:<18}{s['p50_ms']:>10.3f}{s['p99_ms']:>10.3f}{s['n']:>8}")
-    print(f"tiny  skill p50 {stats['skill_tiny']['p50_ms']:.3f} ms (target <= 0.5 ms); "
-          f"x{ratios['tiny_p50_vs_raw_zenoh']:.2f} the bare zenoh floor")
-    print(f"frame skill p50 x{ratios['frame_p50_vs_tcp']:.2f} the raw TCP echo (target <= 1.5), "
-          f"p99 x{ratios['frame_p99_vs_tcp']:.2f}; bare zenoh floor x{ratios['raw_frame_p50_vs_tcp']:.2f}")
+    load = " ".join(f"{x:.1f}" for x in os.getloadavg())
+    print(f"\nskill round trip via the Python router ({machine}, load {load}); "
+          f"frame = {frame_bytes:,} B msgpack")
+    print(f"{'case':<26}{'p50 ms':>10}{'p99 ms':>10}{'n':>8}")
+    for name, st in stats.items():
+        print(f"{name:<26}{st['p50_ms']:>10.3f}{st['p99_ms']:>10.3f}{st['n']:>8}")
+    for c, base in comparisons:
+        r50 = stats[c]["p50_ms"] / stats[base]["p50_ms"]
+        r99 = stats[c]["p99_ms"] / stats[base]["p99_ms"]
+        if base == "raw_zenoh_tiny":
+            print(f"{c:<26} p50 {stats[c]['p50_ms']:.3f} ms (target <= 0.5 ms); x{r50:.2f} the bare zenoh floor")
+        else:
+            print(f"{c:<26} p50 x{r50:.2f} {base} (target <= 1.5), p99 x{r99:.2f}")
     if args.json:
-        args.json.write_text(json.dumps({"machine": machine, "frame_bytes": frame_bytes, "stats": stats,
-                                         "ratios": ratios}, indent=2))
+        args.json.write_text(json.dumps({"machine": machine, "load": load, "frame_bytes": frame_bytes,
+                                         "stats": stats, "ratios": ratios}, indent=2))
 
 
 if __name__ == "__main__":

@@ -92,6 +92,15 @@ def encode(value: Any, encoding: Encoding) -> bytes:
     return msgpack_fast.packb(value, default=_msgpack_default)
 
 
+def encode_message(value: Any, encoding: Encoding) -> bytes | msgpack_fast.Packed:
+    """Like ``encode``, but msgpack comes back unjoined (``Packed``), for the sender to place."""
+    if encoding is Encoding.JSON:
+        return encode(value, encoding)
+    if isinstance(value, BaseModel):
+        value = value.model_dump(mode="python")
+    return msgpack_fast.pack_parts(value, default=_msgpack_default)
+
+
 def decode(data: bytes | bytearray | memoryview, encoding: Encoding, *, max_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES) -> Any:
     """Decode to plain values, refusing payloads over ``max_bytes`` before parsing them."""
     size = len(data)

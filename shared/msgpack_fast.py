@@ -5,7 +5,8 @@ consumed differs from ``msgpack.packb``/``unpackb``:
 
 - packing: large array buffers are replaced by unique 16-byte placeholders, the skeleton is packed
   by msgpack's C packer, and the placeholders are then swapped for bin headers plus the array
-  bytes, written once into a preallocated buffer;
+  bytes, written once: joined into one ``bytes`` (``packb``), or left as pieces (``pack_parts``)
+  for the sender to write where it wants them (a shared-memory buffer, ``zenoh_session.outgoing``);
 - unpacking: for large payloads a small parser walks the structure and returns large bins as
   zero-copy memoryview slices (so ``np.frombuffer`` views the payload itself). Its work is bounded:
   a payload with too many small items, ext types or deep nesting is handed to msgpack's C
@@ -44,16 +45,48 @@ def _bin_header(n: int) -> bytes:
     return b"\xc6" + n.to_bytes(4, "big")
 
 
-def packb(value: Any, default: Callable[[Any], Any]) -> bytes:
-    """Pack ``value``; large memoryviews in what ``default`` returns for an object are spliced in."""
-    salt = os.urandom(12)
+class Packed:
+    """A packed message as the pieces it is made of: skeleton slices, bin headers and array buffers.
+
+    ``join()`` gives one ``bytes`` (the one copy of each array); ``write_into(buf)`` copies the
+    pieces into a buffer the caller owns (a reused scratch buffer, shared memory staging) instead.
+    """
+
+    __slots__ = ("pieces", "nbytes")
+
+    def __init__(self, pieces: list[bytes | memoryview], nbytes: int) -> None:
+        self.pieces = pieces
+        self.nbytes = nbytes
+
+    def join(self) -> bytes:
+        if len(self.pieces) == 1 and isinstance(self.pieces[0], bytes):
+            return self.pieces[0]
+        return b"".join(self.pieces)
+
+    def write_into(self, buf: bytearray | memoryview) -> None:
+        """Copy the message into ``buf[:nbytes]``."""
+        with memoryview(buf) as out:
+            pos = 0
+            for piece in self.pieces:
+                n = len(piece) if isinstance(piece, bytes) else piece.nbytes
+                out[pos:pos + n] = piece
+                pos += n
+        assert pos == self.nbytes
+
+
+def pack_parts(value: Any, default: Callable[[Any], Any]) -> Packed:
+    """Pack ``value`` without joining: large memoryviews from ``default`` stay as pieces."""
+    salt = b""
     spliced: list[_Placeholder] = []
 
     def hook(obj: Any) -> Any:
+        nonlocal salt
         wire = default(obj)
         if isinstance(wire, dict):
             for key, item in wire.items():
                 if isinstance(item, memoryview) and item.nbytes >= SPLICE_MIN_BYTES:
+                    if not salt:
+                        salt = os.urandom(12)
                     token = salt + len(spliced).to_bytes(4, "big")
                     spliced.append(_Placeholder(token, item))
                     wire[key] = token
@@ -61,16 +94,24 @@ def packb(value: Any, default: Callable[[Any], Any]) -> bytes:
 
     skeleton = msgpack.packb(value, default=hook, use_bin_type=True)
     if not spliced:
-        return skeleton
+        return Packed([skeleton], len(skeleton))
     pieces: list[bytes | memoryview] = []
     view = memoryview(skeleton)
     src = 0
+    nbytes = len(skeleton)
     for p in spliced:
         at = skeleton.index(b"\xc4\x10" + p.token, src)
-        pieces += (view[src:at], _bin_header(p.buffer.nbytes), p.buffer)
+        header = _bin_header(p.buffer.nbytes)
+        pieces += (view[src:at], header, p.buffer)
+        nbytes += len(header) + p.buffer.nbytes - 18
         src = at + 18  # bin8 header + 16-byte token
     pieces.append(view[src:])
-    return b"".join(pieces)  # the one copy of each array
+    return Packed(pieces, nbytes)
+
+
+def packb(value: Any, default: Callable[[Any], Any]) -> bytes:
+    """Pack ``value``; large memoryviews in what ``default`` returns for an object are spliced in."""
+    return pack_parts(value, default).join()  # the one copy of each array
 
 
 class _HandOver(Exception):

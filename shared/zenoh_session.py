@@ -1,17 +1,21 @@
 """Opening Zenoh sessions the way every AgentVLN process needs them (../shared/reference/zenoh.md).
 
 Client mode to a router by default, multicast scouting off, a short lease so a hung peer is
-noticed in about two seconds, and connect retry so start order does not matter.
+noticed in about two seconds, and connect retry so start order does not matter. ``outgoing``
+turns an encoded message into the payload to send (large ones staged in shared memory).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import threading
+from typing import Any
 
 import zenoh
 
 from agentvln.shared.config import ZenohSettings
+from agentvln.shared.msgpack_fast import Packed
 
 log = logging.getLogger(__name__)
 
@@ -52,3 +56,83 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
         _logging_ready = True
     return zenoh.open(zenoh_config(settings))
 
+
+# -- outgoing payloads -----------------------------------------------------------------------
+
+SHM_MIN_BYTES = 64 * 1024
+"""Payloads at least this large are staged in shared memory by the sender (see ``outgoing``)."""
+SHM_POOL_BYTES = 16 * 1024 * 1024
+"""Size of the process's staging pool; a payload that does not fit goes as plain bytes."""
+_SCRATCH_MAX_BYTES = 16 * 1024 * 1024  # larger messages use a one-off buffer, not a kept one
+
+
+class _Staging:
+    """A process-wide zenoh shared-memory pool and a per-thread scratch buffer.
+
+    zenoh-python 1.10 copies a ``bytes`` payload into a ``ZBytes`` and then, for large messages to
+    a peer on the same host, once more into its own shared memory. Writing the message once into a
+    reused scratch buffer and once into a shared-memory buffer we allocate saves one copy of the
+    payload and the fresh allocations, and zenoh sends the buffer as it is (to a remote peer it
+    copies it onto the wire, as it would any payload).
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._provider: Any = None
+        self._broken = False
+        self._local = threading.local()
+
+    def provider(self) -> Any:
+        if self._provider is None and not self._broken:
+            with self._lock:
+                if self._provider is None and not self._broken:
+                    try:
+                        from zenoh import shm
+
+                        self._policy = shm.GarbageCollect()  # never blocks: a full pool means plain bytes
+                        self._provider = shm.ShmProvider.default_backend(SHM_POOL_BYTES)
+                    except Exception as exc:  # no /dev/shm, a build without SHM, ...
+                        self._broken = True
+                        log.warning("no shared memory for large payloads (%s): sending them as bytes", exc)
+        return self._provider
+
+    def scratch(self, nbytes: int) -> bytearray:
+        """This thread's scratch buffer, exactly ``nbytes`` long (ZShmMut takes whole bytearrays only)."""
+        if nbytes > _SCRATCH_MAX_BYTES:
+            return bytearray(nbytes)
+        buf: bytearray | None = getattr(self._local, "buf", None)
+        if buf is None or not nbytes // 2 < len(buf) < nbytes * 2:
+            buf = self._local.buf = bytearray(nbytes)
+        elif len(buf) > nbytes:
+            del buf[nbytes:]  # keeps its allocation: messages of one kind differ by a few bytes
+        elif len(buf) < nbytes:
+            buf.extend(bytes(nbytes - len(buf)))
+        return buf
+
+    def stage(self, message: Packed) -> zenoh.ZBytes | None:
+        provider = self.provider()
+        if provider is None:
+            return None
+        try:
+            shm_buf = provider.alloc(message.nbytes, self._policy)
+        except Exception:  # the pool is full (receivers still hold buffers): zenoh copies instead
+            return None
+        scratch = self.scratch(message.nbytes)
+        message.write_into(scratch)
+        shm_buf[0:message.nbytes] = scratch  # ZShmMut only takes bytes / bytearray in zenoh-python 1.10
+        return zenoh.ZBytes(shm_buf)
+
+
+_staging = _Staging()
+
+
+def outgoing(message: Packed | bytes) -> bytes | zenoh.ZBytes:
+    """The payload to hand zenoh for an encoded message: small ones as bytes, large ones staged
+    in shared memory when there is room (fewer copies on the same host)."""
+    if isinstance(message, (bytes, bytearray)):
+        return message
+    if message.nbytes >= SHM_MIN_BYTES:
+        staged = _staging.stage(message)
+        if staged is not None:
+            return staged
+    return message.join()

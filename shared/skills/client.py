@@ -5,11 +5,13 @@ Zero replies means the skill is not there or died mid-call (``SkillUnavailable``
 saying no (``SkillReplyError``, or ``SkillInputRejected`` when the request never reached the
 handler). A call that times out or whose awaiting task is cancelled also sends ``?cancel`` for its
 call id, so a planning skill does not keep driving the robot for a caller that has gone.
+``client.call_sync(...)`` is the same call for code without an event loop (it blocks its thread).
 """
 
 from __future__ import annotations
 
 import asyncio
+import itertools
 import json
 import logging
 import uuid
@@ -20,7 +22,7 @@ from typing import Any, TypeVar, overload
 import zenoh
 from pydantic import BaseModel, ValidationError
 
-from agentvln.shared.codec import CodecError, Encoding, decode, encode, parse_encoding
+from agentvln.shared.codec import CodecError, Encoding, decode, encode_message, parse_encoding
 from agentvln.shared.keys import Keys
 from agentvln.shared.skills.errors import (
     SkillBadReply,
@@ -39,6 +41,7 @@ from agentvln.shared.skills.protocol import (
     ProgressEvent,
     SkillDescription,
 )
+from agentvln.shared.zenoh_session import outgoing
 
 log = logging.getLogger(__name__)
 ModelT = TypeVar("ModelT", bound=BaseModel)
@@ -46,6 +49,7 @@ ModelT = TypeVar("ModelT", bound=BaseModel)
 _INPUT_CODES = {c.value for c in (ErrorCode.MALFORMED_PAYLOAD, ErrorCode.INVALID_INPUT, ErrorCode.PAYLOAD_TOO_LARGE,
                                   ErrorCode.UNSUPPORTED_ENCODING, ErrorCode.BAD_PARAMETERS)}
 _GRACE_S = 1.0  # beyond the zenoh timeout, in case the query is never finalised
+_ZENOH_ENCODING = {e: zenoh.Encoding(e.value) for e in Encoding}
 
 
 @dataclass(frozen=True)
@@ -61,19 +65,33 @@ class SkillRef:
         return f"{self.service}/{self.name}"
 
 
+def _settle(done: asyncio.Future[None]) -> None:
+    if not done.done():
+        done.set_result(None)
+
+
+def _expire(done: asyncio.Future[None]) -> None:
+    if not done.done():
+        done.set_exception(asyncio.TimeoutError())
+
+
 async def gather_replies(start: Callable[[zenoh.handlers.Callback], Any], timeout: float) -> list[Any]:
-    """Run a zenoh get-like call with callbacks, and await all its replies without blocking the loop."""
+    """Run a zenoh get-like call with callbacks, and await all its replies without blocking the loop.
+
+    Replies are collected on zenoh's thread; only the query's finalisation wakes the loop, once,
+    and the awaiting task resumes in the next loop iteration (no ``wait_for`` task in between).
+    """
     loop = asyncio.get_running_loop()
     done: asyncio.Future[None] = loop.create_future()
     replies: list[Any] = []
-
-    def finish() -> None:
-        if not done.done():
-            done.set_result(None)
-
-    handler = zenoh.handlers.Callback(replies.append, lambda: loop.call_soon_threadsafe(finish), indirect=False)
+    handler = zenoh.handlers.Callback(replies.append, lambda: loop.call_soon_threadsafe(_settle, done),
+                                      indirect=False)
     start(handler)
-    await asyncio.wait_for(done, timeout + _GRACE_S)
+    timer = loop.call_later(timeout + _GRACE_S, _expire, done)
+    try:
+        await done
+    finally:
+        timer.cancel()
     return replies
 
 
@@ -83,6 +101,12 @@ class SkillClient:
     def __init__(self, session: zenoh.Session, keys: Keys) -> None:
         self.session = session
         self.keys = keys
+        self._id_prefix = uuid.uuid4().hex[:16]  # call ids: unique per client, cheap per call
+        self._ids = itertools.count()
+        self._refs: dict[str, SkillRef] = {}  # "service/skill" -> its ref (a pure function of the name)
+
+    def _new_call_id(self) -> str:
+        return f"{self._id_prefix}-{next(self._ids)}"
 
     # -- calling -----------------------------------------------------------------------------
 
@@ -101,16 +125,16 @@ class SkillClient:
                    encoding: Encoding = Encoding.MSGPACK, call_id: str | None = None,
                    on_progress: Callable[[ProgressEvent], Any] | None = None) -> Any:
         """Call a skill and return its result (validated into ``output`` when given)."""
-        payload = encode(request if request is not None else {}, encoding)
+        payload = outgoing(encode_message(request if request is not None else {}, encoding))
         return await self.call_raw(skill, payload, output=output, timeout=timeout, encoding=encoding,
                                    call_id=call_id, on_progress=on_progress)
 
-    async def call_raw(self, skill: str, payload: bytes, *, output: type[ModelT] | None = None,
+    async def call_raw(self, skill: str, payload: bytes | zenoh.ZBytes, *, output: type[ModelT] | None = None,
                        timeout: float = 10.0, encoding: Encoding = Encoding.JSON, call_id: str | None = None,
                        on_progress: Callable[[ProgressEvent], Any] | None = None) -> Any:
         """Call with a payload already encoded (the CLI sends what a person typed, for the skill to judge)."""
         ref = await self.resolve(skill)
-        call_id = call_id or uuid.uuid4().hex
+        call_id = call_id or self._new_call_id()
         progress_sub = self._subscribe_progress(ref, call_id, on_progress) if on_progress else None
         try:
             replies = await self._get(ref, f"{PARAM_CALL_ID}={call_id}", payload, encoding, timeout)
@@ -127,6 +151,40 @@ class SkillClient:
             return self._result(ref, replies, output, timeout)
         except SkillTimeout:
             await self._cancel_quietly(ref, call_id)
+            raise
+
+    def call_sync(self, skill: str, request: BaseModel | dict[str, Any] | None = None, *,
+                  output: type[ModelT] | None = None, timeout: float = 10.0,
+                  encoding: Encoding = Encoding.MSGPACK, call_id: str | None = None,
+                  on_progress: Callable[[ProgressEvent], Any] | None = None) -> Any:
+        """``call`` for code without an event loop (a script, a CLI, a control thread): it blocks the
+        calling thread, raises the same typed errors and cancels a timed-out call the same way.
+
+        Skipping the hand-over to an event loop makes a tiny call about 0.1 ms cheaper on a busy
+        machine. ``on_progress`` runs on a zenoh callback thread of its own. Calling it on a
+        running event loop's thread is refused: it would stall every task on that loop.
+        """
+        _refuse_on_event_loop("call_sync")
+        ref = self._resolve_sync(skill)
+        payload = outgoing(encode_message(request if request is not None else {}, encoding))
+        call_id = call_id or self._new_call_id()
+        progress_sub = None
+        if on_progress is not None:
+            key = self.keys.progress(ref.service, ref.name, call_id)
+            progress_sub = self.session.declare_subscriber(key, zenoh.handlers.Callback(
+                lambda sample: _deliver_progress(sample, on_progress), indirect=True))
+        try:
+            replies = self._get_sync(ref, f"{PARAM_CALL_ID}={call_id}", payload, encoding, timeout)
+        except BaseException:  # Ctrl-C in the middle: the skill must not go on for a caller that has gone
+            self._cancel_sync_quietly(ref, call_id)
+            raise
+        finally:
+            if progress_sub is not None:
+                progress_sub.undeclare()
+        try:
+            return self._result(ref, replies, output, timeout)
+        except SkillTimeout:
+            self._cancel_sync_quietly(ref, call_id)
             raise
 
     async def cancel(self, skill: str, call_id: str | None = None, timeout: float = 2.0) -> list[str]:
@@ -147,6 +205,9 @@ class SkillClient:
         """Live skills of this robot, from their liveliness tokens."""
         replies = await gather_replies(
             lambda h: self.session.liveliness().get(self.keys.all_alive, h, timeout=timeout), timeout)
+        return self._refs_from(replies)
+
+    def _refs_from(self, replies: list[Any]) -> list[SkillRef]:
         refs = set()
         for reply in replies:
             if reply.ok is not None and (parsed := self.keys.parse_alive(str(reply.ok.key_expr))):
@@ -162,12 +223,30 @@ class SkillClient:
     async def resolve(self, skill: str) -> SkillRef:
         """``service/skill`` is used as is; a bare ``skill`` must match exactly one live skill."""
         if "/" in skill:
+            return self._qualified_ref(skill)
+        return self._only_match(skill, await self.list_skills())
+
+    def _resolve_sync(self, skill: str, timeout: float = 1.0) -> SkillRef:
+        if "/" in skill:
+            return self._qualified_ref(skill)
+        replies = list(self.session.liveliness().get(self.keys.all_alive, timeout=timeout))
+        return self._only_match(skill, self._refs_from(replies))
+
+    def _qualified_ref(self, skill: str) -> SkillRef:
+        ref = self._refs.get(skill)
+        if ref is None:
             service, _, name = skill.partition("/")
             try:
-                return SkillRef(service, name, self.keys.skill(service, name))
+                ref = SkillRef(service, name, self.keys.skill(service, name))
             except ValueError as exc:
                 raise SkillNotFound(skill, str(exc)) from None
-        matches = [r for r in await self.list_skills() if r.name == skill]
+            if len(self._refs) < 1024:
+                self._refs[skill] = ref
+        return ref
+
+    @staticmethod
+    def _only_match(skill: str, refs: list[SkillRef]) -> SkillRef:
+        matches = [r for r in refs if r.name == skill]
         if len(matches) != 1:
             have = ", ".join(r.qualified_name for r in matches) or "none is live"
             raise SkillNotFound(skill, f"need exactly one live skill of that name ({have})")
@@ -175,13 +254,28 @@ class SkillClient:
 
     # -- plumbing ----------------------------------------------------------------------------
 
-    async def _get(self, ref: SkillRef, parameters: str, payload: bytes | None, encoding: Encoding,
+    async def _get(self, ref: SkillRef, parameters: str, payload: bytes | zenoh.ZBytes | None, encoding: Encoding,
                    timeout: float) -> list[zenoh.Reply]:
         kwargs: dict[str, Any] = {"timeout": timeout}
         if payload is not None:
-            kwargs.update(payload=payload, encoding=encoding.value)
+            kwargs.update(payload=payload, encoding=_ZENOH_ENCODING[encoding])
         selector = f"{ref.key}?{parameters}" if parameters else ref.key
         return await gather_replies(lambda h: self.session.get(selector, h, **kwargs), timeout)
+
+    def _get_sync(self, ref: SkillRef, parameters: str, payload: bytes | zenoh.ZBytes | None, encoding: Encoding,
+                  timeout: float) -> list[zenoh.Reply]:
+        """Blocking get: zenoh's own timeout finalises the query, so the iteration always ends."""
+        kwargs: dict[str, Any] = {"timeout": timeout}
+        if payload is not None:
+            kwargs.update(payload=payload, encoding=_ZENOH_ENCODING[encoding])
+        selector = f"{ref.key}?{parameters}" if parameters else ref.key
+        return list(self.session.get(selector, **kwargs))
+
+    def _cancel_sync_quietly(self, ref: SkillRef, call_id: str) -> None:
+        try:
+            self._get_sync(ref, f"{PARAM_CANCEL}={call_id}", None, Encoding.JSON, 1.0)
+        except BaseException:  # best effort: the caller is already leaving
+            log.debug("cancel of %s %s not delivered", ref.qualified_name, call_id)
 
     def _result(self, ref: SkillRef, replies: list[zenoh.Reply], output: type[ModelT] | None, timeout: float) -> Any:
         name = ref.qualified_name
@@ -207,14 +301,26 @@ class SkillClient:
         loop = asyncio.get_running_loop()
 
         def deliver(sample: zenoh.Sample) -> None:
-            try:
-                event = ProgressEvent.model_validate_json(sample.payload.to_bytes())
-            except ValidationError:
-                return
-            loop.call_soon_threadsafe(on_progress, event)
+            _deliver_progress(sample, lambda event: loop.call_soon_threadsafe(on_progress, event))
 
         key = self.keys.progress(ref.service, ref.name, call_id)
         return self.session.declare_subscriber(key, zenoh.handlers.Callback(deliver, indirect=False))
+
+
+def _deliver_progress(sample: zenoh.Sample, to: Callable[[ProgressEvent], Any]) -> None:
+    try:
+        event = ProgressEvent.model_validate_json(sample.payload.to_bytes())
+    except ValidationError:
+        return
+    to(event)
+
+
+def _refuse_on_event_loop(what: str) -> None:
+    try:
+        asyncio.get_running_loop()
+    except RuntimeError:
+        return
+    raise RuntimeError(f"{what} blocks its thread and would stall this event loop: await call() instead")
 
 
 def _error_from(name: str, err: zenoh.ReplyError, timeout: float) -> Exception:

@@ -120,6 +120,12 @@ class Skill(Generic[InputT, OutputT]):
             return await run_blocking(lambda: self.handler(*args))
         return await self.handler(*args)
 
+    def call(self, request: InputT, ctx: SkillContext) -> Any:
+        """Run a def handler on the calling thread (a server worker thread)."""
+        if not self.blocking:
+            raise TypeError(f"skill {self.qualified_name} has an async handler: await invoke() instead")
+        return self.handler(request, ctx) if self.takes_context else self.handler(request)
+
 
 class SkillSet:
     """The skills of one service, in declaration order."""

@@ -1,27 +1,39 @@
-"""Serving skills as Zenoh queryables, from an asyncio event loop.
+"""Serving skills as Zenoh queryables, from an asyncio event loop and a pool of worker threads.
 
-Zenoh hands each query to a tiny callback on its own thread; the callback only schedules the
-work onto the service's event loop, so many queries are in flight at once (a plain callback
-queryable would serialise them, ../shared/reference/zenoh.md pitfall 7). Every query is answered
+Zenoh hands each query to a tiny callback on its own thread; the callback only hands the work
+over, so many queries are in flight at once (a plain callback queryable would serialise them,
+../shared/reference/zenoh.md pitfall 7). Queries of ``async def`` skills go to the service's event
+loop; queries of plain ``def`` skills (blocking or CPU-heavy handlers) go straight to a worker
+thread, which decodes, validates, runs the handler, encodes and replies with no event loop in
+between. Either way a call costs one thread hand-over, and no handler, slow or blocking, ever runs
+on zenoh's own thread (pitfall 8: that would stall the whole session). Every query is answered
 exactly once - a reply or a JSON ``reply_err`` - and then finalised, so a caller never waits for a
-reply that is not coming.
+reply that is not coming. Large replies are staged in shared memory (``zenoh_session.outgoing``).
 """
 
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import logging
+import queue
 import threading
 import time
 import uuid
 from collections.abc import Callable, Iterable
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import zenoh
 from pydantic import BaseModel, ValidationError
 
-from agentvln.shared.codec import DEFAULT_MAX_PAYLOAD_BYTES, CodecError, Encoding, decode, encode, parse_encoding
+from agentvln.shared.codec import (
+    DEFAULT_MAX_PAYLOAD_BYTES,
+    CodecError,
+    Encoding,
+    decode,
+    encode_message,
+    parse_encoding,
+)
 from agentvln.shared.keys import Keys, check_segment
 from agentvln.shared.skills.declare import Skill, SkillContext
 from agentvln.shared.skills.errors import SkillError
@@ -34,15 +46,17 @@ from agentvln.shared.skills.protocol import (
     ProgressEvent,
     SkillErrorBody,
 )
+from agentvln.shared.zenoh_session import outgoing
 
 log = logging.getLogger(__name__)
 _JSON = zenoh.Encoding.APPLICATION_JSON
+_ZENOH_ENCODING = {Encoding.JSON: _JSON, Encoding.MSGPACK: zenoh.Encoding(Encoding.MSGPACK.value)}
 
 
 class _Reply:
     """One query's single answer; the first reply wins, later ones are dropped."""
 
-    def __init__(self, query: zenoh.Query, key: str) -> None:
+    def __init__(self, query: zenoh.Query, key: zenoh.KeyExpr) -> None:
         self.query = query
         self.key = key
         self._lock = threading.Lock()
@@ -55,10 +69,10 @@ class _Reply:
             self._done = True
             return True
 
-    def ok(self, payload: bytes, encoding: Encoding) -> None:
+    def ok(self, payload: bytes | zenoh.ZBytes, encoding: Encoding) -> None:
         if self._claim():
             try:
-                self.query.reply(self.key, payload, encoding=encoding.value)
+                self.query.reply(self.key, payload, encoding=_ZENOH_ENCODING[encoding])
             finally:
                 self.query.drop()
 
@@ -80,6 +94,65 @@ def _call_id(given: str | None) -> str:
         raise SkillError(ErrorCode.BAD_PARAMETERS.value, str(exc)) from None
 
 
+class _Workers(concurrent.futures.Executor):
+    """Worker threads for def handlers, as daemons.
+
+    ``ThreadPoolExecutor`` joins its threads at interpreter exit, so one handler that never returns
+    would keep a stopped service alive; here ``close()`` answers such a call with shutting_down and
+    the process exits without waiting for it.
+    """
+
+    def __init__(self, max_workers: int, name: str) -> None:
+        self._max = max_workers
+        self._name = name
+        self._work: queue.SimpleQueue[tuple[concurrent.futures.Future[Any], Callable[[], Any]] | None]
+        self._work = queue.SimpleQueue()
+        self._idle = threading.Semaphore(0)
+        self._lock = threading.Lock()
+        self._threads: list[threading.Thread] = []
+        self._closed = False
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> concurrent.futures.Future[Any]:
+        future: concurrent.futures.Future[Any] = concurrent.futures.Future()
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("cannot schedule new work after shutdown")
+            self._work.put((future, lambda: fn(*args, **kwargs)))
+            if not self._idle.acquire(timeout=0) and len(self._threads) < self._max:
+                thread = threading.Thread(target=self._run, name=f"{self._name}_{len(self._threads)}", daemon=True)
+                thread.start()
+                self._threads.append(thread)
+        return future
+
+    def _run(self) -> None:
+        while (item := self._work.get()) is not None:
+            future, call = item
+            if future.set_running_or_notify_cancel():
+                try:
+                    future.set_result(call())
+                except BaseException as exc:  # the future carries it to whoever waits
+                    future.set_exception(exc)
+            del item, future, call
+            self._idle.release()
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        with self._lock:
+            self._closed = True
+            if cancel_futures:
+                while True:
+                    try:
+                        item = self._work.get_nowait()
+                    except queue.Empty:
+                        break
+                    if item is not None:
+                        item[0].cancel()
+            for _ in self._threads:
+                self._work.put(None)
+        if wait:
+            for thread in self._threads:
+                thread.join()
+
+
 class SkillServer:
     """Serves a set of skills for one robot until ``close()``."""
 
@@ -92,12 +165,13 @@ class SkillServer:
         self.state = state
         self.max_payload_bytes = max_payload_bytes
         self._slots = asyncio.Semaphore(max_concurrency)
-        self._executor = ThreadPoolExecutor(max_workers=worker_threads, thread_name_prefix="skill-worker")
+        self._executor = _Workers(worker_threads, "skill-worker")
         self._loop: asyncio.AbstractEventLoop | None = None
         self._entities: list[Any] = []
         self._inflight: dict[str, SkillContext] = {}  # call id -> its context, for ?cancel
         self._tasks: set[asyncio.Task[None]] = set()  # strong refs: the loop only keeps weak ones
         self._closing = False
+        self._jobs: dict[concurrent.futures.Future[None], _Reply] = {}  # blocking calls on the workers
 
     # -- lifecycle ---------------------------------------------------------------------------
 
@@ -122,6 +196,11 @@ class SkillServer:
         self._entities.clear()
         for ctx in list(self._inflight.values()):
             ctx.cancel()
+        if self._jobs:
+            await asyncio.to_thread(concurrent.futures.wait, list(self._jobs), grace)
+        for job, reply in list(self._jobs.items()):  # still running, or queued and never to start
+            job.cancel()
+            reply.err(ErrorCode.SHUTTING_DOWN.value, "the service is shutting down")
         tasks = list(self._tasks)
         if tasks:  # a task cancelled here answers its query with shutting_down
             _, pending = await asyncio.wait(tasks, timeout=grace)
@@ -134,13 +213,14 @@ class SkillServer:
 
     def _on_query_for(self, skill: Skill[Any, Any], key: str) -> Callable[[zenoh.Query], None]:
         description = skill.describe(key).model_dump_json().encode()
+        key_expr = zenoh.KeyExpr(key)
 
         def on_query(query: zenoh.Query) -> None:
-            """On a zenoh thread: answer control queries at once, schedule calls onto the loop.
+            """On a zenoh thread: answer control queries at once, hand calls to the loop or a worker.
 
             ``describe`` and ``cancel`` never wait behind busy handlers (a cancel is a safety path).
             """
-            reply = _Reply(query, key)
+            reply = _Reply(query, key_expr)
             try:
                 params = query.parameters
                 if PARAM_DESCRIBE in params:
@@ -153,14 +233,22 @@ class SkillServer:
                 if loop is None or loop.is_closed() or self._closing:
                     reply.err(ErrorCode.SHUTTING_DOWN.value, "the service is shutting down")
                     return
+                if skill.blocking:  # a def handler: straight to a worker thread, no event loop in between
+                    job = self._executor.submit(self._answer_sync, skill, query, reply)
+                    self._jobs[job] = reply
+                    job.add_done_callback(self._job_done)
+                    return
                 loop.call_soon_threadsafe(self._spawn, skill, query, reply)
-            except RuntimeError:  # the loop closed between the check and the call
+            except RuntimeError:  # the loop or the executor closed between the check and the call
                 reply.err(ErrorCode.SHUTTING_DOWN.value, "the service is shutting down")
             except Exception as exc:  # never leave a query unanswered
                 log.exception("control query on %s failed", key)
                 reply.err(ErrorCode.SKILL_FAILED.value, f"{type(exc).__name__}: {exc}")
 
         return on_query
+
+    def _job_done(self, job: concurrent.futures.Future[None]) -> None:
+        self._jobs.pop(job, None)
 
     def _spawn(self, skill: Skill[Any, Any], query: zenoh.Query, reply: _Reply) -> None:
         task = asyncio.ensure_future(self._answer(skill, query, reply))
@@ -169,19 +257,39 @@ class SkillServer:
 
     async def _answer(self, skill: Skill[Any, Any], query: zenoh.Query, reply: _Reply) -> None:
         try:
-            await self._run(skill, query, reply, _call_id(query.parameters.get(PARAM_CALL_ID)))
-        except SkillError as exc:
-            reply.err(exc.code, exc.detail, exc.data)
-        except CodecError as exc:
-            reply.err(exc.code, exc.detail)
+            await self._run(skill, query, reply)
         except asyncio.CancelledError:
             reply.err(ErrorCode.SHUTTING_DOWN.value, "the service is shutting down")
             raise
-        except Exception as exc:  # a handler bug must not take the service down
-            log.exception("skill %s failed", skill.qualified_name)
-            reply.err(ErrorCode.SKILL_FAILED.value, f"{type(exc).__name__}: {exc}")
+        except Exception as exc:
+            self._fail(skill, reply, exc)
         finally:
             reply.err(ErrorCode.SKILL_FAILED.value, "the skill ended without replying")  # no-op if answered
+
+    def _answer_sync(self, skill: Skill[Any, Any], query: zenoh.Query, reply: _Reply) -> None:
+        """On a worker thread: a def handler's whole call, with no event loop in between."""
+        try:
+            encoding, request, ctx = self._prepare(skill, query)
+            try:
+                started = time.perf_counter()
+                result = skill.call(request, ctx)
+                log.debug("%s %s took %.1f ms", skill.qualified_name, ctx.call_id, (time.perf_counter() - started) * 1e3)
+            finally:
+                self._inflight.pop(ctx.call_id, None)
+            self._send(skill, result, encoding, reply)
+        except Exception as exc:
+            self._fail(skill, reply, exc)
+        finally:
+            reply.err(ErrorCode.SKILL_FAILED.value, "the skill ended without replying")  # no-op if answered
+
+    def _fail(self, skill: Skill[Any, Any], reply: _Reply, exc: Exception) -> None:
+        if isinstance(exc, SkillError):
+            reply.err(exc.code, exc.detail, exc.data)
+        elif isinstance(exc, CodecError):
+            reply.err(exc.code, exc.detail)
+        else:  # a handler bug must not take the service down
+            log.error("skill %s failed", skill.qualified_name, exc_info=exc)
+            reply.err(ErrorCode.SKILL_FAILED.value, f"{type(exc).__name__}: {exc}")
 
     def _cancel(self, skill: Skill[Any, Any], call_id: str) -> CancelReply:
         """Thread-safe: runs on a zenoh thread; ``SkillContext.cancel`` hands over to the loop."""
@@ -193,22 +301,31 @@ class SkillServer:
                 ctx.cancel()
         return CancelReply(cancelled=hits)
 
-    async def _run(self, skill: Skill[Any, Any], query: zenoh.Query, reply: _Reply, call_id: str) -> None:
+    def _prepare(self, skill: Skill[Any, Any], query: zenoh.Query) -> tuple[Encoding, BaseModel, SkillContext]:
+        """Decode and validate the request, and register the call (thread-safe)."""
+        call_id = _call_id(query.parameters.get(PARAM_CALL_ID))
         encoding = parse_encoding(str(query.encoding) if query.encoding is not None else None)
-        raw = query.payload.to_bytes() if query.payload is not None else b""
+        payload = query.payload
+        raw = payload.to_bytes() if payload is not None else b""
         request = self._validate_input(skill, decode(raw, encoding, max_bytes=self.max_payload_bytes))
-        if call_id in self._inflight:
-            raise SkillError(ErrorCode.BAD_PARAMETERS.value, f"call_id {call_id!r} is already in flight")
         ctx = SkillContext(skill, call_id, self.state, self._publisher(skill, call_id))
-        self._inflight[call_id] = ctx
+        if self._inflight.setdefault(call_id, ctx) is not ctx:  # setdefault: one atomic step under the GIL
+            raise SkillError(ErrorCode.BAD_PARAMETERS.value, f"call_id {call_id!r} is already in flight")
+        return encoding, request, ctx
+
+    def _send(self, skill: Skill[Any, Any], result: Any, encoding: Encoding, reply: _Reply) -> None:
+        reply.ok(outgoing(encode_message(self._validate_output(skill, result), encoding)), encoding)
+
+    async def _run(self, skill: Skill[Any, Any], query: zenoh.Query, reply: _Reply) -> None:
+        encoding, request, ctx = self._prepare(skill, query)
         try:
             async with self._slots:
                 started = time.perf_counter()
                 result = await skill.invoke(request, ctx, self._run_blocking)
-                log.debug("%s %s took %.1f ms", skill.qualified_name, call_id, (time.perf_counter() - started) * 1e3)
+                log.debug("%s %s took %.1f ms", skill.qualified_name, ctx.call_id, (time.perf_counter() - started) * 1e3)
         finally:
-            self._inflight.pop(call_id, None)
-        reply.ok(encode(self._validate_output(skill, result), encoding), encoding)
+            self._inflight.pop(ctx.call_id, None)
+        self._send(skill, result, encoding, reply)
 
     async def _run_blocking(self, fn: Callable[[], Any]) -> Any:
         return await asyncio.get_running_loop().run_in_executor(self._executor, fn)
@@ -233,9 +350,8 @@ class SkillServer:
             raise SkillError(ErrorCode.INVALID_OUTPUT.value, f"the skill returned an invalid result: {exc}") from None
 
     def _publisher(self, skill: Skill[Any, Any], call_id: str) -> Callable[[ProgressEvent], None]:
-        key = self.keys.progress(skill.service, skill.name, call_id)
-
         def publish(event: ProgressEvent) -> None:
+            key = self.keys.progress(skill.service, skill.name, call_id)
             try:
                 self.session.put(key, event.model_dump_json(), encoding=_JSON)
             except zenoh.ZError:

@@ -4,29 +4,99 @@ from __future__ import annotations
 
 import asyncio
 import json
+import threading
 import time
+from pathlib import Path
 
 import msgpack
 import numpy as np
 import pytest
 import zenoh
+from pydantic import BaseModel
 
 from agentvln.shared.codec import Encoding
 from agentvln.shared.keys import Keys
-from agentvln.shared.messages import RGBDFrame
+from agentvln.shared.messages import CameraIntrinsics, Pose, RGBDFrame
+from agentvln.shared.service import Service
 from agentvln.shared.skills import (
     SkillClient,
     SkillDescription,
+    SkillError,
     SkillInputRejected,
     SkillNotFound,
     SkillReplyError,
+    SkillSet,
     SkillTimeout,
     SkillUnavailable,
     Tau,
 )
-from tests.support import Proc
+from tests.support import REPO, Proc
 
 pytestmark = pytest.mark.usefixtures("demo")
+
+# -- a service of def (blocking) handlers, served from this file by `agentvln serve` ---------
+
+sync_skills = SkillSet("sync")
+
+
+class Nap(BaseModel):
+    n: int = 0
+    seconds: float = 0.0
+    fail: str = ""
+
+
+class Napped(BaseModel):
+    n: int
+    thread: str
+
+
+@sync_skills.skill(tau=Tau.PERCEPTION)
+def quick(request: Nap) -> Napped:
+    """Answer at once; sleeps (blocks its thread) when asked to."""
+    if request.seconds:
+        time.sleep(request.seconds)
+    if request.fail == "domain":
+        raise SkillError("no_such_thing", "asked to fail")
+    if request.fail == "bug":
+        raise ZeroDivisionError("division by zero")
+    return Napped(n=request.n, thread=threading.current_thread().name)
+
+
+@sync_skills.skill(tau=Tau.PERCEPTION)
+def echo_frame(request: RGBDFrame) -> RGBDFrame:
+    """Return the frame it was sent."""
+    return request
+
+
+SYNC_SERVICE = Service(name="sync", skills=sync_skills)
+
+stopper_skills = SkillSet("stopper")
+
+
+@stopper_skills.skill(tau=Tau.PERCEPTION)
+def nap(request: Nap) -> Napped:
+    """Block a worker thread for a while."""
+    time.sleep(request.seconds)
+    return Napped(n=request.n, thread=threading.current_thread().name)
+
+
+STOPPER_SERVICE = Service(name="stopper", skills=stopper_skills)
+
+
+@pytest.fixture(scope="module")
+def sync_service(network, session: zenoh.Session, tmp_path_factory: pytest.TempPathFactory) -> Proc:
+    from tests.conftest import start_service
+
+    log = tmp_path_factory.mktemp("sync") / "sync.log"
+    return start_service(network, session, f"{Path(__file__).resolve()}:SYNC_SERVICE", "sync", 2, log,
+                         env={"PYTHONPATH": str(REPO), "AGENTVLN_WORKER_THREADS": "4"})
+
+
+def big_frame() -> RGBDFrame:
+    rng = np.random.default_rng(1)
+    return RGBDFrame(seq=3, stamp=1.5, intrinsics=CameraIntrinsics.from_hfov(), pose=Pose(),
+                     rgb=rng.integers(0, 255, (480, 640, 3), dtype=np.uint8),
+                     depth=rng.random((480, 640), dtype=np.float32))
 
 
 def raw_get(session: zenoh.Session, key: str, payload: bytes | None = None, encoding: str | None = None) -> zenoh.Reply:
@@ -214,3 +284,99 @@ async def test_missing_skill_is_unavailable_at_once(client: SkillClient) -> None
     with pytest.raises(SkillUnavailable):
         await client.call("demo/not_served", {})
     assert time.monotonic() - start < 1.0
+
+
+# -- def handlers: from zenoh's thread straight to a worker --------------------------------
+
+@pytest.mark.parametrize("encoding", [Encoding.JSON, Encoding.MSGPACK])
+async def test_def_handlers_run_on_worker_threads(client: SkillClient, sync_service: Proc, encoding: Encoding) -> None:
+    reply = await client.call("sync/quick", {"n": 4}, encoding=encoding)
+    assert reply["n"] == 4 and reply["thread"].startswith("skill-worker")
+
+
+async def test_def_handler_errors_stay_typed(client: SkillClient, sync_service: Proc) -> None:
+    with pytest.raises(SkillReplyError) as domain:
+        await client.call("sync/quick", {"fail": "domain"})
+    assert domain.value.code == "no_such_thing" and not isinstance(domain.value, SkillInputRejected)
+    with pytest.raises(SkillReplyError) as bug:
+        await client.call("sync/quick", {"fail": "bug"})
+    assert bug.value.code == "skill_failed" and "ZeroDivisionError" in bug.value.detail
+    with pytest.raises(SkillInputRejected) as bad:
+        await client.call("sync/quick", {"n": "four"})
+    assert bad.value.code == "invalid_input"
+    assert (await client.call("sync/quick", {"n": 1}))["n"] == 1 and sync_service.alive()
+
+
+async def test_a_blocking_def_handler_stalls_nothing(client: SkillClient, sync_service: Proc) -> None:
+    slow = asyncio.create_task(client.call("sync/quick", {"n": -1, "seconds": 1.5}, timeout=10))
+    await asyncio.sleep(0.3)  # the slow call now holds one worker thread
+    start = time.monotonic()
+    quick = await asyncio.gather(*(client.call("sync/quick", {"n": i}) for i in range(20)))
+    description = await client.describe("sync/quick")
+    assert time.monotonic() - start < 1.0 and not slow.done()  # answered while the slow call sleeps
+    assert [r["n"] for r in quick] == list(range(20)) and description.name == "quick"
+    assert (await slow)["n"] == -1
+
+
+async def test_fifty_concurrent_def_handler_calls(client: SkillClient, sync_service: Proc) -> None:
+    results = await asyncio.gather(*(client.call("sync/quick", {"n": i}) for i in range(50)))
+    assert [r["n"] for r in results] == list(range(50))
+
+
+async def test_a_frame_crosses_intact_both_ways(client: SkillClient, sync_service: Proc) -> None:
+    frame = big_frame()  # 2.1 MB each way: staged in shared memory by both ends
+    for _ in range(3):
+        back = await client.call("sync/echo_frame", frame, output=RGBDFrame)
+        assert np.array_equal(back.rgb, frame.rgb) and np.array_equal(back.depth, frame.depth)
+        assert back.seq == 3 and back.intrinsics == frame.intrinsics
+
+
+async def test_sigterm_answers_a_running_def_handler(client: SkillClient, network, session: zenoh.Session,
+                                                     tmp_path: Path) -> None:
+    from tests.conftest import start_service
+
+    proc = start_service(network, session, f"{Path(__file__).resolve()}:STOPPER_SERVICE", "stopper", 1,
+                         tmp_path / "stopper.log", env={"PYTHONPATH": str(REPO)})
+    short = asyncio.create_task(client.call("stopper/nap", {"n": 1, "seconds": 0.8}, timeout=20))
+    stuck = asyncio.create_task(client.call("stopper/nap", {"n": 2, "seconds": 30}, timeout=20))
+    await asyncio.sleep(0.4)
+    start = time.monotonic()
+    proc.popen.terminate()
+    assert (await short)["n"] == 1  # finished within the grace period: its reply still went out
+    with pytest.raises((SkillReplyError, SkillUnavailable)) as gone:
+        await stuck
+    assert getattr(gone.value, "code", "shutting_down") == "shutting_down"
+    assert time.monotonic() - start < 5.0
+    assert proc.popen.wait(10) == 0
+
+
+# -- the blocking client call ----------------------------------------------------------------
+
+async def test_call_sync_behaves_like_call(client: SkillClient, sync_service: Proc) -> None:
+    assert (await asyncio.to_thread(client.call_sync, "demo/add", {"a": 2, "b": 40}))["sum"] == 42.0
+    back = await asyncio.to_thread(client.call_sync, "sync/echo_frame", big_frame(), output=RGBDFrame)
+    assert back.depth.shape == (480, 640)
+    assert (await asyncio.to_thread(client.call_sync, "add", {"a": 1, "b": 1}))["sum"] == 2.0
+    with pytest.raises(SkillUnavailable):
+        await asyncio.to_thread(client.call_sync, "demo/not_served", {})
+    with pytest.raises(SkillReplyError):
+        await asyncio.to_thread(client.call_sync, "demo/fail", {"kind": "domain"})
+    with pytest.raises(RuntimeError, match="event loop"):  # it would block this loop
+        client.call_sync("demo/add", {"a": 1, "b": 1})
+
+
+async def test_a_timed_out_sync_call_is_cancelled_on_the_skill(client: SkillClient, session: zenoh.Session,
+                                                               network) -> None:
+    events = []
+
+    def call() -> None:
+        with pytest.raises(SkillTimeout):
+            client.call_sync("demo/wait", {"seconds": 30, "tick": 0.05}, call_id="sync-slowpoke", timeout=0.5,
+                             on_progress=events.append)
+
+    async def start() -> float:
+        await asyncio.to_thread(call)
+        return time.monotonic()
+
+    assert await _progress_stops(session, network.keys, "sync-slowpoke", start) < 0.5
+    assert events and events[0].call_id == "sync-slowpoke"

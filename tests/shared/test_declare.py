@@ -88,3 +88,18 @@ async def test_context_cancellation_and_progress() -> None:
     assert ctx.cancelled and await ctx.wait_cancelled(1.0)
     with pytest.raises(Exception, match="cancelled"):
         ctx.raise_if_cancelled()
+
+
+def test_call_runs_a_def_handler_on_the_calling_thread() -> None:
+    def lookup(request: In, ctx: SkillContext) -> Out:
+        """Look a value up."""
+        return Out(y=request.x + 1)
+
+    async def awaits(request: In) -> Out:
+        """Awaits something."""
+        return Out(y=1)
+
+    skill = make_skill(lookup, "svc", tau=Tau.PERCEPTION)
+    assert skill.call(In(x=1), SkillContext(skill, "c1")) == Out(y=2)
+    with pytest.raises(TypeError, match="async handler"):
+        make_skill(awaits, "svc", tau=Tau.PERCEPTION).call(In(x=1), SkillContext(skill, "c2"))

@@ -83,3 +83,16 @@ def test_deep_nesting_is_refused_not_a_crash() -> None:
 def test_malformed_large_payloads_raise(packed: bytes) -> None:
     with pytest.raises((ValueError, msgpack.ExtraData, msgpack.FormatError)):
         msgpack_fast.unpackb(packed)
+
+
+def test_pack_parts_joins_and_writes_the_same_bytes() -> None:
+    doc = {"rgb": np.arange(30_000, dtype=np.uint8), "depth": np.ones((50, 60), np.float32), "seq": 3,
+           "small": np.arange(4, dtype=np.int16)}
+    expected = msgpack.packb(doc, default=_msgpack_default, use_bin_type=True)
+    packed = msgpack_fast.pack_parts(doc, default=_msgpack_default)
+    assert packed.nbytes == len(expected) and packed.join() == expected
+    buf = bytearray(packed.nbytes)
+    packed.write_into(buf)
+    assert bytes(buf) == expected
+    tiny = msgpack_fast.pack_parts({"n": 1}, default=_msgpack_default)
+    assert tiny.join() == msgpack.packb({"n": 1}) and len(tiny.pieces) == 1
