@@ -106,8 +106,8 @@ def write_command(rec: McapRecorder, command: BodyCommand, log_time_ns: int) -> 
 class BodyRecorder:
     """Subscribes to one robot's topics and writes them to MCAP from a single writer thread.
 
-    Zenoh callbacks only enqueue (they must never block the session); a full queue drops the
-    oldest frame rather than stall, and says so.
+    Zenoh callbacks only enqueue (they must never block the session); a full queue drops its
+    oldest message rather than stall, and counts it (``dropped``, printed at the end).
     """
 
     def __init__(self, path: Path, settings: ZenohSettings, body: str = "sim", max_queue: int = 256) -> None:
