@@ -10,10 +10,10 @@ from __future__ import annotations
 import json
 import logging
 import threading
+from collections.abc import Callable
 from typing import Any
 
 import zenoh
-
 from agentvln.shared.config import ZenohSettings
 from agentvln.shared.msgpack_fast import Packed
 
@@ -55,6 +55,22 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
         zenoh.init_log_from_env_or("error")
         _logging_ready = True
     return zenoh.open(zenoh_config(settings))
+
+
+def subscribe_estop(session: zenoh.Session, key: str, on_change: Callable[[bool], None]) -> zenoh.Subscriber:
+    """Call ``on_change(engaged)`` for every e-stop message on ``key``, on zenoh's thread (no hop:
+    an e-stop must not wait behind anything). A malformed message is logged and ignored."""
+    from agentvln.shared.messages import parse_estop
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        try:
+            engaged = parse_estop(sample.payload.to_bytes())
+        except ValueError as exc:
+            log.warning("ignoring %s", exc)
+            return
+        on_change(engaged)
+
+    return session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=False))
 
 
 # -- outgoing payloads -----------------------------------------------------------------------

@@ -10,12 +10,12 @@ from collections.abc import AsyncIterator
 from typing import Any
 
 import zenoh
-from pydantic import ValidationError
-
 from agentvln.services.planner.search import KeepOut
 from agentvln.services.planner.settings import PlannerSettings
-from agentvln.shared.messages import BodyState, parse_estop
+from agentvln.shared.messages import BodyState
 from agentvln.shared.skills import SkillCallError, SkillClient, SkillContext, SkillError
+from agentvln.shared.zenoh_session import subscribe_estop
+from pydantic import ValidationError
 
 log = logging.getLogger(__name__)
 
@@ -34,12 +34,7 @@ class PlannerState:
 
     # -- inputs -------------------------------------------------------------------------------
 
-    def on_estop(self, sample: zenoh.Sample) -> None:
-        try:
-            engaged = parse_estop(sample.payload.to_bytes())
-        except ValueError as exc:
-            log.warning("ignoring %s", exc)
-            return
+    def on_estop(self, engaged: bool) -> None:
         self.estop = engaged
         if engaged and self.active is not None:
             self.active.cancel()  # the motion loop ends with reason estop at its next step
@@ -95,7 +90,7 @@ class PlannerState:
 async def planner_lifespan(settings: PlannerSettings, session: zenoh.Session) -> AsyncIterator[PlannerState]:
     state = PlannerState(settings, session)
     keys = settings.keys
-    subs = [session.declare_subscriber(keys.estop, zenoh.handlers.Callback(state.on_estop, indirect=False)),
+    subs = [subscribe_estop(session, keys.estop, state.on_estop),
             session.declare_subscriber(keys.body_state, zenoh.handlers.Callback(state.on_body_state, indirect=False)),
             session.declare_subscriber(keys.candidates, zenoh.handlers.Callback(state.on_candidates, indirect=False))]
     try:

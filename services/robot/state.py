@@ -19,15 +19,15 @@ from typing import Any
 
 import numpy as np
 import zenoh
-
 from agentvln.services.robot import ros2
 from agentvln.services.robot.camera import CameraFrame, FramePairer, RealSenseCamera
 from agentvln.services.robot.motion import Limits, VelocityGate
 from agentvln.services.robot.pose import PoseHistory, StampedPose, yaw_of
 from agentvln.services.robot.settings import RobotSettings
 from agentvln.shared.codec import Encoding, encode
-from agentvln.shared.messages import BodyCommand, BodyState, Pose, RGBDFrame, parse_estop
+from agentvln.shared.messages import BodyCommand, BodyState, Pose, RGBDFrame
 from agentvln.shared.skills import SkillError
+from agentvln.shared.zenoh_session import subscribe_estop
 
 log = logging.getLogger(__name__)
 
@@ -154,12 +154,7 @@ class RobotState:
             self._last_frame_put = now
             self._put(self.keys.rgbd, encode(rgbd, Encoding.MSGPACK), "application/msgpack")
 
-    def on_estop(self, sample: zenoh.Sample) -> None:
-        try:
-            engaged = parse_estop(sample.payload.to_bytes())
-        except ValueError as exc:
-            log.warning("ignoring %s", exc)
-            return
+    def on_estop(self, engaged: bool) -> None:
         self.gate.set_estop(engaged)
         self.publish_state(force=True)
         log.warning("e-stop %s", "ENGAGED" if engaged else "released")
@@ -257,7 +252,7 @@ async def robot_lifespan(settings: RobotSettings, session: zenoh.Session) -> Asy
     else:
         camera = RosCamera(state, session)
     subscribers = [
-        session.declare_subscriber(settings.keys.estop, zenoh.handlers.Callback(state.on_estop, indirect=False)),
+        subscribe_estop(session, settings.keys.estop, state.on_estop),
         session.declare_subscriber(key(settings.odom_topic), zenoh.handlers.Callback(state.on_odometry, indirect=False)),
     ]
     if settings.localization_topic:

@@ -12,13 +12,13 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import TypeVar
 
 import zenoh
-
 from agentvln.services.sim.mjcf import CameraSpec
 from agentvln.services.sim.settings import SimSettings
 from agentvln.services.sim.world import SimWorld
 from agentvln.shared.codec import Encoding, encode
-from agentvln.shared.messages import BodyCommand, BodyState, parse_estop
+from agentvln.shared.messages import BodyCommand, BodyState
 from agentvln.shared.skills import SkillError
+from agentvln.shared.zenoh_session import subscribe_estop
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -49,13 +49,8 @@ class SimState:
 
     # -- safety ---------------------------------------------------------------------------------
 
-    def on_estop(self, sample: zenoh.Sample) -> None:
+    def on_estop(self, engaged: bool) -> None:
         """Latched e-stop from ``<ns>/<robot>/safety/estop``: JSON {"engaged": bool} (or true/false)."""
-        try:
-            engaged = parse_estop(sample.payload.to_bytes())
-        except ValueError as exc:
-            log.warning("ignoring %s", exc)
-            return
         self.estop = engaged
         if engaged:
             self.stop_velocity()
@@ -172,7 +167,7 @@ class SimState:
 async def sim_lifespan(settings: SimSettings, session: zenoh.Session) -> AsyncIterator[SimState]:
     state = SimState(settings, session)
     await state.run(lambda: state.world.load(settings.scene))
-    subscriber = session.declare_subscriber(settings.keys.estop, zenoh.handlers.Callback(state.on_estop, indirect=False))
+    subscriber = subscribe_estop(session, settings.keys.estop, state.on_estop)
     control = asyncio.create_task(state.control_loop())
     await state.publish_after_motion()
     try:
