@@ -11,6 +11,7 @@ which the vision-feature cache is tested on.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 SPECIAL = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|object_ref_start|>", "<|object_ref_end|>",
            "<|box_start|>", "<|box_end|>", "<|quad_start|>", "<|quad_end|>", "<|vision_start|>", "<|vision_end|>",
@@ -84,18 +85,40 @@ def build_tokenizer():  # noqa: ANN201 - transformers types are optional imports
     return tokenizer
 
 
-def build_tiny_qwen(folder: Path, seed: int = 0) -> Path:
-    """Write a tiny Qwen2.5-VL checkpoint folder (model, tokenizer, processor, chat template)."""
+def _tokens() -> tuple[Any, dict[str, int], int]:
+    """The tokenizer, its special tokens' ids, and the vocabulary size padded to a multiple of 64."""
+    tokenizer = build_tokenizer()
+    ids = {t: tokenizer.convert_tokens_to_ids(t) for t in SPECIAL}
+    return tokenizer, ids, ((len(tokenizer) + 63) // 64) * 64
+
+
+def _write(folder: Path, model_class: Any, config: Any, image_processor: Any, tokenizer: Any,
+           ids: dict[str, int], seed: int) -> Path:
+    """A seeded random model of ``model_class`` with its processor and tokenizer, saved as one folder."""
     import torch
-    from transformers import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
-    from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
     from agentvln.services.brain.vlm.loader import ImageOnlyQwen2_5_VLProcessor
 
+    torch.manual_seed(seed)
+    model = model_class(config).eval()
+    model.generation_config.eos_token_id = ids["<|im_end|>"]
+    model.generation_config.pad_token_id = ids["<|endoftext|>"]
+    processor = ImageOnlyQwen2_5_VLProcessor(image_processor=image_processor, tokenizer=tokenizer,
+                                             chat_template=CHAT_TEMPLATE)
     folder = Path(folder)
-    tokenizer = build_tokenizer()
-    ids = {t: tokenizer.convert_tokens_to_ids(t) for t in SPECIAL}
-    vocab = ((len(tokenizer) + 63) // 64) * 64
+    folder.mkdir(parents=True, exist_ok=True)
+    model.save_pretrained(folder)
+    processor.save_pretrained(folder)
+    tokenizer.save_pretrained(folder)
+    return folder
+
+
+def build_tiny_qwen(folder: Path, seed: int = 0) -> Path:
+    """Write a tiny Qwen2.5-VL checkpoint folder (model, tokenizer, processor, chat template)."""
+    from transformers import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
+    from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
+
+    tokenizer, ids, vocab = _tokens()
     config = Qwen2_5_VLConfig(
         text_config={"hidden_size": 128, "num_hidden_layers": 2, "num_attention_heads": 4, "num_key_value_heads": 2,
                      "intermediate_size": 256, "vocab_size": vocab, "max_position_embeddings": 8192,
@@ -109,34 +132,18 @@ def build_tiny_qwen(folder: Path, seed: int = 0) -> Path:
         vision_start_token_id=ids["<|vision_start|>"], vision_end_token_id=ids["<|vision_end|>"],
         tie_word_embeddings=True,
     )
-    torch.manual_seed(seed)
-    model = Qwen2_5_VLForConditionalGeneration(config).eval()
-    model.generation_config.eos_token_id = ids["<|im_end|>"]
-    model.generation_config.pad_token_id = ids["<|endoftext|>"]
     image_processor = Qwen2VLImageProcessorPil(min_pixels=56 * 56, max_pixels=128 * 28 * 28)
-    processor = ImageOnlyQwen2_5_VLProcessor(image_processor=image_processor, tokenizer=tokenizer,
-                                             chat_template=CHAT_TEMPLATE)
-    folder.mkdir(parents=True, exist_ok=True)
-    model.save_pretrained(folder)
-    processor.save_pretrained(folder)
-    tokenizer.save_pretrained(folder)
-    return folder
+    return _write(folder, Qwen2_5_VLForConditionalGeneration, config, image_processor, tokenizer, ids, seed)
 
 
 def build_tiny_qwen3_vl(folder: Path, seed: int = 0) -> Path:
     """Write a tiny Qwen3-VL checkpoint folder: Qwen3-VL's vision tower (patch 16, learned position
     embeddings, deepstack features into the first text layers) and text model, with the same tokenizer,
     template and an image-only processor at Qwen3-VL's patch size."""
-    import torch
     from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
     from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
-    from agentvln.services.brain.vlm.loader import ImageOnlyQwen2_5_VLProcessor
-
-    folder = Path(folder)
-    tokenizer = build_tokenizer()
-    ids = {t: tokenizer.convert_tokens_to_ids(t) for t in SPECIAL}
-    vocab = ((len(tokenizer) + 63) // 64) * 64
+    tokenizer, ids, vocab = _tokens()
     config = Qwen3VLConfig(
         text_config={"hidden_size": 128, "num_hidden_layers": 3, "num_attention_heads": 4, "num_key_value_heads": 2,
                      "head_dim": 32, "intermediate_size": 256, "vocab_size": vocab, "max_position_embeddings": 8192,
@@ -151,16 +158,6 @@ def build_tiny_qwen3_vl(folder: Path, seed: int = 0) -> Path:
         vision_start_token_id=ids["<|vision_start|>"], vision_end_token_id=ids["<|vision_end|>"],
         tie_word_embeddings=True,
     )
-    torch.manual_seed(seed)
-    model = Qwen3VLForConditionalGeneration(config).eval()
-    model.generation_config.eos_token_id = ids["<|im_end|>"]
-    model.generation_config.pad_token_id = ids["<|endoftext|>"]
     image_processor = Qwen2VLImageProcessorPil(patch_size=16, merge_size=2, temporal_patch_size=2, min_pixels=64 * 64,
                                                max_pixels=128 * 32 * 32, image_mean=[0.5] * 3, image_std=[0.5] * 3)
-    processor = ImageOnlyQwen2_5_VLProcessor(image_processor=image_processor, tokenizer=tokenizer,
-                                             chat_template=CHAT_TEMPLATE)
-    folder.mkdir(parents=True, exist_ok=True)
-    model.save_pretrained(folder)
-    processor.save_pretrained(folder)
-    tokenizer.save_pretrained(folder)
-    return folder
+    return _write(folder, Qwen3VLForConditionalGeneration, config, image_processor, tokenizer, ids, seed)
