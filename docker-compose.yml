@@ -8,8 +8,9 @@
 #   agentvln skills list --connect tcp/127.0.0.1:7447
 #
 # Wiring is explicit: every process connects to tcp/router:7447 (no multicast scouting, which
-# Docker bridge networks drop). Zenoh shared memory needs one /dev/shm, so every service joins
-# the router's IPC namespace. The body is a profile:
+# Docker bridge networks drop). Zenoh shared memory and the services' payload inboxes (frames
+# passed by reference, docs/skill-protocol.md) need one /dev/shm, so every service joins the
+# router's IPC namespace. The body is a profile:
 #   sim   (default, .env)  the simulator
 #   robot                  a real robot: the RealSense + ROS 2 body and zenoh-bridge-ros2dds to the
 #                          robot's ROS graph (Unitree Go2 + D455 by default; docs/deploy-go2.md):
@@ -39,7 +40,7 @@ services:
     ports:
       - "127.0.0.1:7447:7447"
     ipc: shareable
-    shm_size: "512m"
+    shm_size: "1g"  # zenoh's pools (16 MiB a process) + payload inboxes (only blocks in use take memory)
 
   sim:
     <<: *agentvln

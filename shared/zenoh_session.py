@@ -15,6 +15,7 @@ from typing import Any
 
 import zenoh
 from agentvln.shared.config import ZenohSettings
+from agentvln.shared.local_payloads import local_payloads
 from agentvln.shared.msgpack_fast import Packed
 
 log = logging.getLogger(__name__)
@@ -54,6 +55,7 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
     if not _logging_ready:
         zenoh.init_log_from_env_or("error")
         _logging_ready = True
+    local_payloads.configure(enabled=settings.local_payloads, inbox_bytes=settings.payload_inbox_mib * 1024 * 1024)
     return zenoh.open(zenoh_config(settings))
 
 
