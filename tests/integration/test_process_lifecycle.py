@@ -4,11 +4,17 @@ from __future__ import annotations
 
 import asyncio
 import signal
+import sys
+import threading
 import time
+from pathlib import Path
 
 import pytest
 import zenoh
 
+from agentvln.shared import service as service_module
+from agentvln.shared.config import ZenohSettings
+from agentvln.shared.service import open_session_or_stop
 from agentvln.shared.skills import SkillClient, SkillTimeout, SkillUnavailable
 from tests.conftest import Network, live_skill_count, start_service
 from tests.support import AGENTVLN, DEMO_SERVICE, Proc, free_port, port_open, run_cli, wait_for
@@ -49,13 +55,77 @@ def test_sigint_stops_a_service_started_in_the_background(network: Network, sess
     assert service.stop(signal.SIGINT) == 0
 
 
+def waiting_for_router(proc: Proc) -> bool:
+    """True once ``proc`` is inside ``zenoh.open``: zenoh starts its runtime threads (net-0, app-0)
+    there, after ``run_service`` installed the stop signals - so a signal now is the case under test."""
+    if not proc.alive():
+        raise RuntimeError(f"exited early:\n{proc.output()}")
+    if not Path("/proc/self/task").is_dir():  # not Linux: give it time to get there
+        time.sleep(1.0)
+        return True
+    names = set()
+    for comm in Path(f"/proc/{proc.pid}/task").glob("*/comm"):
+        try:
+            names.add(comm.read_text().strip())
+        except OSError:  # a thread that just ended
+            pass
+    return "net-0" in names
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="watches /proc for zenoh's threads")
+@pytest.mark.parametrize(("target", "sig"), [(DEMO_SERVICE, signal.SIGTERM), (DEMO_SERVICE, signal.SIGINT),
+                                             ("sim", signal.SIGTERM)], ids=["demo-sigterm", "demo-sigint", "sim-sigterm"])
+def test_a_service_with_no_router_stops_promptly(target: str, sig: int, tmp_path) -> None:
+    env = {"AGENTVLN_ZENOH_CONNECT": f"tcp/127.0.0.1:{free_port()}", "AGENTVLN_ROBOT": "nobody"}  # nothing listens
+    service = Proc([AGENTVLN, "serve", target], env=env, log=tmp_path / "alone.log")
+    try:
+        wait_for(lambda: waiting_for_router(service), 30, "the service to wait for its router")
+        time.sleep(0.3)  # well inside the connect retries
+        stopped = time.monotonic()
+        service.popen.send_signal(sig)
+        code = service.popen.wait(10)
+        took = time.monotonic() - stopped
+    finally:
+        service.stop()  # only if the checks above failed: kills what is still running
+    output = service.output()
+    assert code == 0, output
+    assert took < 3.0, f"took {took:.1f} s to stop"
+    assert output.count("stopped before connecting") == 1 and "Traceback" not in output, output
+
+
+async def test_a_session_that_opens_after_stop_is_closed(network: Network, monkeypatch) -> None:
+    gate, opened = threading.Event(), []
+    real_open = service_module.open_session
+
+    def slow_open(settings: ZenohSettings) -> zenoh.Session:
+        gate.wait(10)  # the router "appears" only after the service was told to stop
+        opened.append(real_open(settings))
+        return opened[-1]
+
+    monkeypatch.setattr(service_module, "open_session", slow_open)
+    stop = asyncio.Event()
+    pending = asyncio.create_task(open_session_or_stop(network.settings(), stop))
+    await asyncio.sleep(0.1)
+    stop.set()
+    assert await asyncio.wait_for(pending, 2) is None
+    gate.set()
+    await asyncio.to_thread(wait_for, lambda: bool(opened) and opened[0].is_closed(), 5, "the late session to close")
+
+
+async def test_opening_errors_are_raised_not_waited_on() -> None:
+    settings = ZenohSettings(zenoh_connect=[f"tcp/127.0.0.1:{free_port()}"], zenoh_connect_retry=False)
+    with pytest.raises(zenoh.ZError):
+        await asyncio.wait_for(open_session_or_stop(settings, asyncio.Event()), 5)
+
+
 def test_a_service_waits_for_a_router_that_starts_later(tmp_path) -> None:
     port = free_port()
     env = {"AGENTVLN_ZENOH_CONNECT": f"tcp/127.0.0.1:{port}", "AGENTVLN_ROBOT": "late"}
     service = Proc([AGENTVLN, "serve", DEMO_SERVICE], env=env, log=tmp_path / "early.log")
     router = None
     try:
-        time.sleep(1.0)
+        wait_for(lambda: waiting_for_router(service), 30, "the service to wait for its router")
+        time.sleep(0.5)
         assert service.alive(), service.output()
         router = Proc([AGENTVLN, "router", "--listen", f"tcp/127.0.0.1:{port}"], log=tmp_path / "late-router.log")
         wait_for(lambda: port_open(port), 20, "the router")
@@ -69,6 +139,7 @@ def test_a_service_waits_for_a_router_that_starts_later(tmp_path) -> None:
         assert service.stop() == 0
         if router is not None:
             router.stop()
+    assert "service demo ready" in service.output() and "stopped before connecting" not in service.output()
 
 
 def test_router_refuses_a_busy_port(network: Network) -> None:
