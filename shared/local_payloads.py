@@ -188,6 +188,7 @@ class _Mapped:
             raise ValueError("not a payload inbox")
         self.view = memoryview(self.mm)
         self.tlock = threading.Lock()  # record locks exclude processes, not this process's threads
+        self.reserved_to = _DATA_START  # pages up to here are allocated (by us: others may have more)
 
     def entry(self, index: int) -> tuple[int, int, int, int, int, float]:
         return _ENTRY.unpack_from(self.mm, _TABLE_AT + index * _ENTRY.size)
@@ -390,12 +391,15 @@ class LocalPayloads:
         if block is None:
             return None
         index, generation, offset = block
-        try:  # give the block real pages now: writing to a full tmpfs through a mapping is a SIGBUS
-            os.posix_fallocate(target.fd, offset, nbytes)
-        except OSError as exc:
-            target.abandon(index, generation)
-            log.warning("inbox %s has no room in %s (%s): sending inline", target.name, SHM_DIR, exc)
-            return None
+        end = offset + nbytes
+        if end > target.reserved_to:  # give the block real pages first: a write to a full tmpfs
+            try:                      # through a mapping is a SIGBUS (pages, once given, stay)
+                os.posix_fallocate(target.fd, target.reserved_to, end - target.reserved_to)
+            except OSError as exc:
+                target.abandon(index, generation)
+                log.warning("inbox %s has no room in %s (%s): sending inline", target.name, SHM_DIR, exc)
+                return None
+            target.reserved_to = max(target.reserved_to, end)
         view = target.view[offset:offset + nbytes]
         try:
             if isinstance(message, Packed):

@@ -7,10 +7,11 @@ handler). A call that times out or whose awaiting task is cancelled also sends `
 call id, so a planning skill does not keep driving the robot for a caller that has gone.
 ``client.call_sync(...)`` is the same call for code without an event loop (it blocks its thread).
 
-Every call tells the skill this process's host key (an attachment), and every reply tells it
-back: a large request to a skill on the same host then goes by reference (``local_payloads``),
-and the skill answers the same way. A skill that cannot resolve the reference (it moved to
-another host, or the slot expired) refuses it before running, and the call is resent inline.
+Every call tells the skill this process's host key and inbox (an attachment), and every reply
+tells them back: a large request to a skill on the same host is then written into the skill's
+inbox and sent by reference (``local_payloads``), and the skill answers into ours the same way. A
+skill that cannot resolve the reference (it moved to another host, or the block was reclaimed)
+refuses it before running, and the call is resent inline.
 """
 
 from __future__ import annotations
@@ -329,8 +330,9 @@ class SkillClient:
         sample = reply.ok
         attachment = sample.attachment
         peer = parse_attachment(attachment.to_bytes() if attachment is not None else None)
-        if self._peers.get(ref.key) != peer and len(self._peers) < _MAX_PEERS:
-            self._peers[ref.key] = PeerInfo(peer.host, peer.inbox) if peer.ref else peer
+        known = PeerInfo(peer.host, peer.inbox)
+        if self._peers.get(ref.key) != known and (ref.key in self._peers or len(self._peers) < _MAX_PEERS):
+            self._peers[ref.key] = known
         raw = sample.payload.to_bytes()
         if peer.ref:
             try:
