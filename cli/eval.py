@@ -17,10 +17,13 @@ from typing import Annotated
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from agentvln.cli.common import ConnectOpt, NamespaceOpt, err_console, fail, out_console
+from agentvln.cli.common import NamespaceOpt, err_console, fail, out_console
+from agentvln.shared.service import exit_now_if_opening
 
-app = typer.Typer(help="Evaluate a brain on episodes (VLN-CE metrics); compare runs.")
+app = typer.Typer(help="Evaluate a brain on episodes (VLN-CE metrics); compare runs. Ctrl-C or SIGTERM stop a run "
+                       "at any point, also while it waits for its router (exit 130); the same command resumes.")
 
+ROUTER_WAIT_S = 120.0  # with --connect: how long to wait for the router (and then for the services)
 Ablation = Annotated[list[str] | None, typer.Option("--ablate", help="rules brain: self_correction and/or queries")]
 
 
@@ -42,11 +45,17 @@ def evaluate(
     episode_timeout: Annotated[float, typer.Option(min=1, help="seconds per episode")] = 900.0,
     plots: Annotated[int, typer.Option(min=0, help="top-down trajectory pictures to keep")] = 12,
     label: Annotated[str, typer.Option(help="the run's name in tables")] = "",
-    connect: ConnectOpt = None,
+    connect: Annotated[str | None, typer.Option(
+        "--connect", "-c", show_default=False,
+        help="router endpoint(s) of a running stack, comma separated: nothing is started here; eval waits "
+             f"up to {ROUTER_WAIT_S:.0f} s for the router (then exits 1), and as long again for the services")] = None,
     robots: Annotated[str | None, typer.Option(help="with --connect: robots to use, comma separated")] = None,
     namespace: NamespaceOpt = None,
 ) -> None:
-    """Run every episode through the services (started here unless --connect) and write the results."""
+    """Run every episode through the services (started here unless --connect) and write the results.
+
+    Ctrl-C or SIGTERM stop it at any point, also while it waits for the router (exit 130); the same command resumes.
+    """
     if ctx.invoked_subcommand is not None:
         return
     from agentvln.evaluation.runner import RunConfig
@@ -66,13 +75,17 @@ def evaluate(
     except ValueError as exc:
         fail(f"bad options: {exc}", code=2)
     signal.signal(signal.SIGTERM, _interrupt)  # stop like Ctrl-C: the launched services are shut down too
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C, also when started in the background
     try:
         summary = asyncio.run(_run(config, loaded, episode_file, out, workers, plots, connect, robots, namespace))
     except KeyboardInterrupt:
-        fail(f"interrupted; the finished episodes are in {out}/episodes.jsonl - rerun the same command to resume",
-             code=130)
+        _leave(f"interrupted; the finished episodes are in {out}/episodes.jsonl - rerun the same command to resume",
+               130)
     except OSError as exc:  # the output folder went away or filled up
-        fail(f"cannot write the results in {out}: {exc}", code=1)
+        _leave(f"cannot write the results in {out}: {exc}", 1)
+    except typer.Exit as exc:
+        exit_now_if_opening(exc.exit_code)
+        raise
     from agentvln.evaluation.report import markdown
 
     out_console.print(markdown([summary]), highlight=False, markup=False, soft_wrap=True)
@@ -88,6 +101,14 @@ def _service_environment() -> dict[str, str]:
 
 def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
+
+
+def _leave(message: str, code: int) -> None:
+    """``fail``, also while a session is still being opened on its thread (see exit_now_if_opening)."""
+    try:
+        fail(message, code=code)
+    finally:
+        exit_now_if_opening(code)
 
 
 def _episodes(episodes: Path | None, split: str, scenes: int, per_scene: int, out: Path) -> tuple[Path, list]:
@@ -121,7 +142,6 @@ async def _run(config, episodes: list, episode_file: Path, out: Path, workers: i
     from agentvln.shared.config import ZenohSettings
     from agentvln.shared.keys import Keys
     from agentvln.shared.skills import SkillClient
-    from agentvln.shared.zenoh_session import open_session
 
     try:
         results = ResultLog(out, config)
@@ -139,9 +159,10 @@ async def _run(config, episodes: list, episode_file: Path, out: Path, workers: i
         stack = LocalStack(workers, out / "logs", env).__enter__()
         endpoints, names = stack.endpoint, stack.robots
     settings = ZenohSettings(zenoh_connect=endpoints, **({"namespace": namespace} if namespace else {}))
-    session = open_session(settings)
+    session = None
     started = time.monotonic()
     try:
+        session = await _open_session(settings)
         clients = {r: SkillClient(session, Keys(settings.namespace, r)) for r in names}
         await _wait_live(clients, stack)
         columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
@@ -160,12 +181,34 @@ async def _run(config, episodes: list, episode_file: Path, out: Path, workers: i
 
             await run_all(clients, todo, config, episode_file, results, plots, done, before)
     finally:
-        session.close()
+        if session is not None:
+            session.close()
         if stack is not None:
             stack.__exit__(None, None, None)
     wanted = {str(e.episode_id) for e in episodes}
     records = [r for k, r in results.records.items() if k in wanted]
     return write_outputs(out, config, records, (len(todo), time.monotonic() - started))
+
+
+async def _open_session(settings, timeout: float = ROUTER_WAIT_S):  # noqa: ANN001, ANN202
+    """A session to the router, waiting up to ``timeout`` s for it; interruptible (Ctrl-C, SIGTERM)."""
+    import zenoh
+
+    from agentvln.shared.service import open_session_or_stop
+
+    given_up = asyncio.Event()
+    timer = asyncio.get_running_loop().call_later(timeout, given_up.set)
+    where = ", ".join(settings.zenoh_connect)
+    try:
+        session = await open_session_or_stop(settings, given_up)
+    except zenoh.ZError as exc:  # connect retry turned off (AGENTVLN_ZENOH_CONNECT_RETRY=false)
+        fail(f"cannot reach a Zenoh router at {where}: {exc}", code=1)
+    finally:
+        timer.cancel()
+    if session is None:
+        fail(f"no Zenoh router answered at {where} within {timeout:g} s; start the stack "
+             "(`agentvln up`, docker compose) or check --connect", code=1)
+    return session
 
 
 async def _wait_live(clients: dict, stack, timeout: float = 120.0) -> None:  # noqa: ANN001

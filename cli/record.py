@@ -8,18 +8,31 @@ from typing import Annotated
 
 import typer
 
-from agentvln.cli.common import ConnectOpt, NamespaceOpt, RobotOpt, fail, out_console, setup_logging, zenoh_settings
-from agentvln.shared.service import StartupError, install_stop_signals
+from agentvln.cli.common import (
+    ConnectOpt,
+    NamespaceOpt,
+    RobotOpt,
+    err_console,
+    fail,
+    out_console,
+    setup_logging,
+    zenoh_settings,
+)
+from agentvln.shared.service import StartupError, exit_now_if_opening, install_stop_signals
 
 
 def record(
     out: Annotated[Path, typer.Argument(help="MCAP file to write (opens in Foxglove)")],
-    duration: Annotated[float | None, typer.Option(help="stop after this many seconds (default: Ctrl-C)")] = None,
+    duration: Annotated[float | None, typer.Option(
+        help="stop this many seconds after the start, the wait for a router included (default: Ctrl-C)")] = None,
     body: Annotated[str, typer.Option(help="the body service, asked once per scene for instance categories")] = "sim",
     force: Annotated[bool, typer.Option("--force", help="overwrite OUT if it exists")] = False,
     connect: ConnectOpt = None, robot: RobotOpt = None, namespace: NamespaceOpt = None,
 ) -> None:
-    """Record frames, poses, commands, body states and task events of one robot until Ctrl-C / SIGTERM."""
+    """Record frames, poses, commands, body states and task events of one robot until Ctrl-C / SIGTERM.
+
+    Waits for a Zenoh router if none answers yet; stopped before one does, it writes no file (exit 0; 1 when --duration ran out).
+    """
     from agentvln.services.robot.recording import BodyRecorder
 
     setup_logging()
@@ -32,8 +45,9 @@ def record(
     settings = zenoh_settings(connect, robot, namespace)
     recorder = BodyRecorder(out, settings, body=body)
 
-    async def main() -> dict[str, int]:
-        stop = asyncio.Event()
+    stop = asyncio.Event()
+
+    async def main() -> dict[str, int] | None:
         install_stop_signals(stop)
         out_console.print(f"recording {settings.keys.prefix} to {out} (Ctrl-C to stop)")
         return await recorder.run(stop, duration)
@@ -42,6 +56,17 @@ def record(
         counts = asyncio.run(main())
     except OSError as exc:
         fail(f"cannot write {out}: {exc.strerror or exc}")
+    if counts is None:  # stopped while still waiting for the router; the open goes on on its thread
+        where = ", ".join(settings.zenoh_connect)
+        if stop.is_set():
+            err_console.print(f"stopped before a Zenoh router answered at {where}: nothing recorded, {out} not written",
+                              highlight=False, markup=False, soft_wrap=True)
+            exit_now_if_opening(0)
+            raise typer.Exit(0)
+        try:
+            fail(f"no Zenoh router answered at {where} within {duration:g} s: nothing recorded, {out} not written")
+        finally:
+            exit_now_if_opening(1)
     out_console.print("recorded " + ", ".join(f"{v} {k}" for k, v in counts.items()) + f" to {out}")
 
 

@@ -119,21 +119,21 @@ async def open_session_or_stop(settings: ZenohSettings, stop: asyncio.Event) -> 
     return session
 
 
-def exit_now_if_opening() -> None:
-    """End the process with status 0 at once if a session is still being opened.
+def exit_now_if_opening(code: int = 0) -> None:
+    """End the process with status ``code`` (0 unless told) at once if a session is still being opened.
 
     Python 3.11 ends a daemon thread that wants the GIL back during interpreter shutdown with
     ``pthread_exit``, and unwinding that through zenoh's Rust frames aborts the process ("FATAL:
     exception not rethrown", status 134) - which is what happens when the router appears just as
     a stopped service exits. ``os._exit`` skips the shutdown; nothing ran that needs it (no
-    session, no lifespan), and the log is flushed first.
+    session; the caller has closed whatever else it opened), and the log is flushed first.
     """
     if _opening:
         logging.shutdown()
         for stream in (sys.stdout, sys.stderr):
             with contextlib.suppress(Exception):
                 stream.flush()
-        os._exit(0)
+        os._exit(code)
 
 
 async def serve(service: Service, settings: ServiceSettings, stop: asyncio.Event,

@@ -109,3 +109,20 @@ class TaskEvents:
     def __exit__(self, *exc: object) -> None:
         time.sleep(0.3)  # the last events in flight
         self._sub.undeclare()
+
+
+def waiting_for_router(proc: Proc) -> bool:
+    """True once ``proc`` is inside ``zenoh.open``: zenoh starts its runtime threads (net-0, app-0)
+    there, after ``run_service`` installed the stop signals - so a signal now is the case under test."""
+    if not proc.alive():
+        raise RuntimeError(f"exited early:\n{proc.output()}")
+    if not Path("/proc/self/task").is_dir():  # not Linux: give it time to get there
+        time.sleep(1.0)
+        return True
+    names = set()
+    for comm in Path(f"/proc/{proc.pid}/task").glob("*/comm"):
+        try:
+            names.add(comm.read_text().strip())
+        except OSError:  # a thread that just ended
+            pass
+    return "net-0" in names

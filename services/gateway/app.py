@@ -6,10 +6,11 @@ import asyncio
 import contextlib
 import logging
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import Any
 
+import zenoh
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
@@ -18,7 +19,7 @@ from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from agentvln.services.gateway.deps import GatewayState
+from agentvln.services.gateway.deps import Connection, GatewayState
 from agentvln.services.gateway.hub import EventHub
 from agentvln.services.gateway.metrics import Metrics
 from agentvln.services.gateway.routes import health, robots, tasks
@@ -33,7 +34,7 @@ from agentvln.shared.skills import (
     SkillTimeout,
     SkillUnavailable,
 )
-from agentvln.shared.zenoh_session import open_session
+from agentvln.shared.service import open_session_or_stop
 
 log = logging.getLogger(__name__)
 STATIC = Path(__file__).parent / "static"
@@ -41,24 +42,61 @@ STATIC = Path(__file__).parent / "static"
 SKILL_CODES = {"queue_full": 429, "unknown_task": 404, "bad_options": 422, "invalid_input": 422}
 
 
-def create_app(settings: GatewaySettings | None = None) -> FastAPI:
+def create_app(settings: GatewaySettings | None = None,
+               on_connect_error: Callable[[BaseException], None] | None = None) -> FastAPI:
+    """The gateway's ASGI app. Its HTTP side serves at once; the Zenoh side joins when the router
+    answers (until then what needs Zenoh is 503, ``/readyz`` too). ``on_connect_error`` is told when
+    the session cannot be opened at all (a bad config, or no router with connect retry off)."""
     settings = settings or GatewaySettings()
     token = settings.resolve_token()  # refuses a non-loopback bind without one, before anything opens
+    where = ", ".join(settings.zenoh_connect)
+
+    async def connect(app: FastAPI, store: TaskStore, stop: asyncio.Event) -> GatewayState | None:
+        """Open the session (or give up when ``stop`` is set first) and start the Zenoh side."""
+        try:
+            session = await open_session_or_stop(settings, stop)
+        except Exception as exc:  # noqa: BLE001 - ends the gateway (on_connect_error), said in one line
+            app.state.connection.error = str(exc)
+            log.error("gateway cannot connect to Zenoh at %s: %s", where, exc,
+                      exc_info=not isinstance(exc, (zenoh.ZError, ValueError)))
+            if on_connect_error is not None:
+                on_connect_error(exc)
+            return None
+        if session is None:
+            log.info("gateway stopped before connecting to %s", where)
+            return None
+        try:
+            metrics = Metrics(store.counts)
+            hub = EventHub(settings, session, store, metrics)
+            await hub.start()
+        except Exception as exc:
+            await asyncio.to_thread(session.close)
+            app.state.connection.error = f"its Zenoh side did not start ({exc})"
+            log.exception("gateway: the Zenoh side did not start")
+            if on_connect_error is not None:
+                on_connect_error(exc)
+            return None
+        app.state.gateway = GatewayState(settings, session, store, hub, metrics, token)
+        log.info("gateway connected to Zenoh at %s", where)
+        return app.state.gateway
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         store = TaskStore(settings.database)
-        session = await asyncio.to_thread(open_session, settings)
-        metrics = Metrics(store.counts)
-        hub = EventHub(settings, session, store, metrics)
-        await hub.start()
-        app.state.gateway = GatewayState(settings, session, store, hub, metrics, token)
-        log.info("gateway on http://%s:%d (database %s)", settings.host, settings.port, settings.database)
+        app.state.settings = settings
+        app.state.connection = Connection(list(settings.zenoh_connect))
+        stop = asyncio.Event()
+        connecting = asyncio.ensure_future(connect(app, store, stop))
+        log.info("gateway on http://%s:%d (database %s), connecting to Zenoh at %s", settings.host, settings.port,
+                 settings.database, where)
         try:
             yield
         finally:
-            await hub.stop()
-            await asyncio.to_thread(session.close)
+            stop.set()  # a gateway stopped while still waiting for its router stops at once
+            state = await connecting
+            if state is not None:
+                await state.hub.stop()
+                await asyncio.to_thread(state.session.close)
             store.close()
 
     app = FastAPI(title="AgentVLN gateway", version=__version__, lifespan=lifespan,

@@ -25,8 +25,37 @@ class GatewayState:
     token: str
 
 
+@dataclass
+class Connection:
+    """The Zenoh side as the HTTP side sees it: the gateway serves HTTP while it waits for its router."""
+
+    endpoints: list[str]
+    error: str | None = None  # zenoh.open failed (the gateway is exiting)
+
+    def not_ready(self) -> str:
+        where = ", ".join(self.endpoints)
+        if self.error is not None:
+            return f"the gateway cannot connect to Zenoh at {where}: {self.error}"
+        return f"not connected yet: the gateway is waiting for its Zenoh router at {where}"
+
+
+def connected_state(app: object) -> GatewayState | None:
+    """The gateway's state once its Zenoh session is open, else None."""
+    return getattr(app.state, "gateway", None)  # type: ignore[attr-defined]
+
+
+def not_connected(app: object) -> HTTPException:
+    connection: Connection | None = getattr(app.state, "connection", None)  # type: ignore[attr-defined]
+    detail = connection.not_ready() if connection is not None else "the gateway is not started"
+    return HTTPException(503, detail, headers={"Retry-After": "1"})
+
+
 def get_state(request: Request) -> GatewayState:
-    return request.app.state.gateway  # type: ignore[no-any-return]
+    """503 (with Retry-After) until the Zenoh session is open."""
+    state = connected_state(request.app)
+    if state is None:
+        raise not_connected(request.app)
+    return state
 
 
 StateDep = Annotated[GatewayState, Depends(get_state)]

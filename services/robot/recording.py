@@ -28,7 +28,7 @@ from agentvln.shared.codec import Encoding, decode
 from agentvln.shared.config import ZenohSettings
 from agentvln.shared.messages import BodyCommand, BodyState, Pose, RGBDFrame, parse_estop
 from agentvln.shared.skills.client import SkillClient
-from agentvln.shared.zenoh_session import open_session
+from agentvln.shared.service import open_session_or_stop
 
 log = logging.getLogger(__name__)
 
@@ -175,10 +175,32 @@ class BodyRecorder:
             if reply.get("categories"):
                 self._put("categories", {str(k): v for k, v in reply["categories"].items()})
 
-    async def run(self, stop: asyncio.Event, duration: float | None = None) -> dict[str, int]:
-        """Record until ``stop`` is set (or ``duration`` seconds); returns the counts."""
+    async def run(self, stop: asyncio.Event, duration: float | None = None) -> dict[str, int] | None:
+        """Record until ``stop`` is set or ``duration`` seconds have passed; returns the counts.
+
+        ``duration`` counts from this call, the wait for the router included. A stop or a duration
+        that ends before a router answers returns None: nothing recorded, no file written. A
+        caller returning then leaves through ``exit_now_if_opening`` (shared/service.py).
+        """
         self._loop = asyncio.get_running_loop()
-        session = await asyncio.to_thread(open_session, self.settings)
+        halt = asyncio.Event()  # ``stop``, or the end of ``duration``
+        watch = asyncio.ensure_future(stop.wait())
+        watch.add_done_callback(lambda _: halt.set())
+        timer = self._loop.call_later(duration, halt.set) if duration is not None else None
+        try:
+            session = await open_session_or_stop(self.settings, halt)
+            if session is None:
+                return None
+            try:
+                return await self._record(session, halt)
+            finally:
+                session.close()
+        finally:
+            watch.cancel()
+            if timer is not None:
+                timer.cancel()
+
+    async def _record(self, session: zenoh.Session, halt: asyncio.Event) -> dict[str, int]:
         rec = McapRecorder(self.path, metadata={"robot": self.keys.prefix, "body": self.body})
         writer = threading.Thread(target=self._writer, args=(rec,), name="mcap-writer", daemon=True)
         writer.start()
@@ -196,11 +218,7 @@ class BodyRecorder:
         client = SkillClient(session, self.keys)
         categories = asyncio.create_task(self._fetch_categories(client))
         try:
-            if duration is None:
-                await stop.wait()
-            else:
-                with contextlib.suppress(asyncio.TimeoutError):
-                    await asyncio.wait_for(stop.wait(), duration)
+            await halt.wait()
         finally:
             categories.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -211,7 +229,6 @@ class BodyRecorder:
             self._queue.put(None)
             await asyncio.to_thread(writer.join, 30)
             rec.close()
-            session.close()
         return self.counts
 
 

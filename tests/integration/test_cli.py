@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -13,7 +14,7 @@ import pytest
 
 from agentvln.shared import __version__
 from tests.conftest import Network
-from tests.support import BIN, REPO, run_cli
+from tests.support import AGENTVLN, BIN, REPO, Proc, free_port, run_cli, wait_for
 
 pytestmark = pytest.mark.usefixtures("demo")
 ZENOH_CLI = str(BIN / "zenoh")
@@ -130,3 +131,64 @@ def test_module_entry_point() -> None:
     done = subprocess.run([sys.executable, "-m", "agentvln.cli", "--version"], capture_output=True, text=True,
                           timeout=60)
     assert done.returncode == 0 and __version__ in done.stdout
+
+
+@pytest.fixture(scope="module")
+def one_episode(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from agentvln.services.sim.episodes import generate_split, save_episodes
+
+    path = tmp_path_factory.mktemp("episodes") / "one.json.gz"
+    save_episodes(path, [e for _, es in generate_split("val_unseen", 1, 1) for e in es])
+    return path
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="watches /proc for zenoh's threads")
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
+def test_eval_waiting_for_its_router_stops_on_a_signal(sig: int, one_episode: Path, tmp_path: Path) -> None:
+    from tests.support import waiting_for_router
+
+    run = Proc([AGENTVLN, "eval", "--episodes", str(one_episode), "--out", str(tmp_path / "out"),
+                "--connect", f"tcp/127.0.0.1:{free_port()}"], log=tmp_path / "eval.log")  # nothing listens there
+    try:
+        wait_for(lambda: waiting_for_router(run), 30, "eval to wait for its router")
+        time.sleep(0.3)  # well inside the connect retries
+        stopped = time.monotonic()
+        run.popen.send_signal(sig)
+        code = run.popen.wait(10)
+        took = time.monotonic() - stopped
+    finally:
+        run.stop()  # only if the checks above failed: ends what is still running
+    output = run.output()
+    assert code == 130, output
+    assert took < 3.0, f"took {took:.1f} s to stop"
+    assert "interrupted; the finished episodes are in" in output and "Traceback" not in output, output
+
+
+async def test_eval_gives_up_on_a_router_that_never_answers(monkeypatch: pytest.MonkeyPatch,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    import threading
+
+    import typer
+
+    from agentvln.cli.eval import _open_session
+    from agentvln.shared import service as service_module
+    from agentvln.shared.config import ZenohSettings
+
+    never = threading.Event()
+
+    class Late:
+        def close(self) -> None:
+            pass
+
+    def no_router(settings: ZenohSettings) -> Late:
+        never.wait(10)
+        return Late()
+
+    monkeypatch.setattr(service_module, "open_session", no_router)
+    try:
+        with pytest.raises(typer.Exit) as exited:
+            await _open_session(ZenohSettings(zenoh_connect=["tcp/127.0.0.1:9"]), timeout=0.3)
+    finally:
+        never.set()
+    assert exited.value.exit_code == 1
+    assert "no Zenoh router answered at tcp/127.0.0.1:9 within 0.3 s" in capsys.readouterr().err

@@ -7,7 +7,6 @@ import signal
 import sys
 import threading
 import time
-from pathlib import Path
 
 import pytest
 import zenoh
@@ -17,7 +16,7 @@ from agentvln.shared.config import ZenohSettings
 from agentvln.shared.service import open_session_or_stop
 from agentvln.shared.skills import SkillClient, SkillTimeout, SkillUnavailable
 from tests.conftest import Network, live_skill_count, start_service
-from tests.support import AGENTVLN, DEMO_SERVICE, Proc, free_port, port_open, run_cli, wait_for
+from tests.support import AGENTVLN, DEMO_SERVICE, Proc, free_port, port_open, run_cli, wait_for, waiting_for_router
 
 
 async def test_sigkill_mid_call_gives_unavailable_within_two_seconds(network: Network, session: zenoh.Session,
@@ -53,23 +52,6 @@ async def test_sigterm_answers_in_flight_calls_and_exits_cleanly(network: Networ
 def test_sigint_stops_a_service_started_in_the_background(network: Network, session: zenoh.Session, tmp_path) -> None:
     service = start_service(network, session, DEMO_SERVICE, "demo", 5, tmp_path / "int.log")
     assert service.stop(signal.SIGINT) == 0
-
-
-def waiting_for_router(proc: Proc) -> bool:
-    """True once ``proc`` is inside ``zenoh.open``: zenoh starts its runtime threads (net-0, app-0)
-    there, after ``run_service`` installed the stop signals - so a signal now is the case under test."""
-    if not proc.alive():
-        raise RuntimeError(f"exited early:\n{proc.output()}")
-    if not Path("/proc/self/task").is_dir():  # not Linux: give it time to get there
-        time.sleep(1.0)
-        return True
-    names = set()
-    for comm in Path(f"/proc/{proc.pid}/task").glob("*/comm"):
-        try:
-            names.add(comm.read_text().strip())
-        except OSError:  # a thread that just ended
-            pass
-    return "net-0" in names
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="watches /proc for zenoh's threads")

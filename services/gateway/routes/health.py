@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from agentvln.shared import __version__
-from agentvln.services.gateway.deps import Reading, StateDep
+from agentvln.services.gateway.deps import Reading, StateDep, connected_state
 from agentvln.services.gateway.models import Health, Readiness
 from agentvln.shared.skills import SkillCallError
 
@@ -21,8 +21,13 @@ async def healthz() -> Health:
 
 
 @router.get("/readyz", response_model=Readiness, responses={503: {"model": Readiness}})
-async def readyz(state: StateDep) -> Response:
+async def readyz(request: Request) -> Response:
     """Ready when a Zenoh router is connected and every required service has live skills."""
+    state = connected_state(request.app)
+    if state is None:  # still waiting for the router: nothing is live yet
+        s = request.app.state.settings
+        body = Readiness(ready=False, router=False, services={name: False for name in [*s.required_services, s.body]})
+        return JSONResponse(body.model_dump(), status_code=503, headers={"Retry-After": "1"})
     s = state.settings
     router_ok = s.zenoh_mode != "client" or bool(list(state.session.info.routers_zid()))
     live: set[str] = set()

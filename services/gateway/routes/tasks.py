@@ -10,7 +10,15 @@ from typing import Annotated
 from fastapi import APIRouter, Header, HTTPException, Path, Query, Response, WebSocket, WebSocketDisconnect, status
 from sse_starlette import EventSourceResponse
 
-from agentvln.services.gateway.deps import GatewayState, Mutating, Reading, StateDep, websocket_allowed
+from agentvln.services.gateway.deps import (
+    GatewayState,
+    Mutating,
+    Reading,
+    StateDep,
+    connected_state,
+    not_connected,
+    websocket_allowed,
+)
 from agentvln.services.gateway.models import ErrorBody, TaskCreate, TaskLinks, TaskPublic, TasksPublic
 from agentvln.services.gateway.store import TaskRow
 from agentvln.shared.messages import Task, TaskEvent, TaskState
@@ -129,7 +137,11 @@ async def read_frame(task_id: TaskId, seq: Annotated[int, Path(ge=0, le=10_000_0
 @router.websocket("/{task_id}/ws")
 async def task_websocket(websocket: WebSocket, task_id: str, after: int = -1) -> None:
     """The same events as /events, one JSON text message each; closes with the task."""
-    state: GatewayState = websocket.app.state.gateway
+    state = connected_state(websocket.app)
+    if state is None:  # 1013: try again later
+        reason = str(not_connected(websocket.app).detail).encode()[:123].decode(errors="ignore")  # a close reason's limit
+        await websocket.close(code=1013, reason=reason)
+        return
     if not websocket_allowed(websocket, state):
         await websocket.close(code=1008, reason="missing or wrong bearer token")
         return
