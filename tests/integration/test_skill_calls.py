@@ -370,6 +370,23 @@ async def test_frames_between_processes_on_one_host_go_by_reference(client: Skil
     assert local_payloads.held_blocks() == held  # freed with its arrays
 
 
+async def test_concurrent_frames_overflowing_the_inboxes_all_arrive_intact(client: SkillClient,
+                                                                            sync_service: Proc) -> None:
+    frames = []
+    for k in range(40):  # 86 MB each way at once: more than either inbox holds, so some go inline
+        frame = big_frame()
+        frame.rgb[0, 0, 0] = k
+        frame.seq = k
+        frames.append(frame)
+    await client.call("sync/echo_frame", frames[0], output=RGBDFrame)  # learn the skill's inbox
+    backs = await asyncio.gather(*(client.call("sync/echo_frame", f, output=RGBDFrame, timeout=60) for f in frames))
+    for k, back in enumerate(backs):
+        assert back.seq == k and back.rgb[0, 0, 0] == k
+        assert np.array_equal(back.depth, frames[k].depth)
+    del backs
+    gc.collect()
+
+
 async def test_a_refused_reference_is_resent_inline(client: SkillClient, sync_service: Proc) -> None:
     from agentvln.shared.local_payloads import PeerInfo, local_payloads
 
