@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import atexit
 import collections
+import errno
 import fcntl
 import logging
 import mmap
@@ -67,6 +68,7 @@ _ALIGN = 64
 _FREE, _WRITING, _HELD = 0, 1, 2
 _LEASE_S = 30.0  # a block written and never claimed for this long is reclaimed
 _ALIVE_BYTE, _ALLOC_BYTE = 0, 1
+_LOCK_WAIT_S = 0.05  # a peer holding the inbox lock longer is stopped or hung: go inline instead of waiting
 _MAX_PEER_INBOXES = 16
 
 ATTACHMENT_PREFIX = b"avln1 "
@@ -149,6 +151,24 @@ def _unlock(fd: int, byte: int) -> None:
     fcntl.lockf(fd, fcntl.LOCK_UN, 1, byte)
 
 
+def _try_lock(fd: int, byte: int, wait: float) -> bool:
+    """Take a record lock, giving up after ``wait`` seconds (a SIGSTOPped peer must not hang us)."""
+    deadline = 0.0
+    while True:
+        try:
+            fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB, 1, byte)
+            return True
+        except OSError as exc:
+            if exc.errno not in (errno.EAGAIN, errno.EACCES):
+                raise
+        now = time.monotonic()
+        if not deadline:
+            deadline = now + wait
+        elif now >= deadline:
+            return False
+        time.sleep(0.0002)
+
+
 def _sweep_orphans() -> None:
     """Unlink inboxes of processes that died without removing them (nobody holds their byte 0)."""
     own = f"{SEGMENT_PREFIX}{os.getpid()}-"
@@ -201,7 +221,8 @@ class _Mapped:
         need = -(-nbytes // _ALIGN) * _ALIGN
         now = time.time()
         with self.tlock:
-            _lock(self.fd, _ALLOC_BYTE)
+            if not _try_lock(self.fd, _ALLOC_BYTE, _LOCK_WAIT_S):
+                return None
             try:
                 used: list[tuple[int, int]] = []
                 slot = -1
@@ -227,9 +248,10 @@ class _Mapped:
                 _unlock(self.fd, _ALLOC_BYTE)
 
     def abandon(self, index: int, generation: int) -> None:
-        """Give back a block we allocated and will not write."""
+        """Give back a block we allocated and will not write (else the lease reclaims it)."""
         with self.tlock:
-            _lock(self.fd, _ALLOC_BYTE)
+            if not _try_lock(self.fd, _ALLOC_BYTE, _LOCK_WAIT_S):
+                return
             try:
                 offset, size, e_generation, state, _, _ = self.entry(index)
                 if (e_generation, state) == (generation, _WRITING):
@@ -278,7 +300,8 @@ class _Inbox(_Mapped):
         if not 0 <= index < MAX_BLOCKS:
             raise PayloadRefError("malformed_payload", "the reference names no block")
         with self.tlock:
-            _lock(self.fd, _ALLOC_BYTE)
+            if not _try_lock(self.fd, _ALLOC_BYTE, _LOCK_WAIT_S):
+                raise PayloadRefError(UNREACHABLE, "the inbox is locked by a process that does not let go")
             try:
                 self._drain()
                 e_offset, size, e_generation, state, _, _ = self.entry(index)
@@ -300,11 +323,11 @@ class _Inbox(_Mapped):
         if not self.tlock.acquire(blocking=False):
             return
         try:
-            _lock(self.fd, _ALLOC_BYTE)
-            try:
-                self._drain()
-            finally:
-                _unlock(self.fd, _ALLOC_BYTE)
+            if _try_lock(self.fd, _ALLOC_BYTE, 0.0):  # else the next claim frees it
+                try:
+                    self._drain()
+                finally:
+                    _unlock(self.fd, _ALLOC_BYTE)
         finally:
             self.tlock.release()
 

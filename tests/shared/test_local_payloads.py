@@ -259,3 +259,29 @@ def test_frees_from_other_threads_are_not_lost(receiver: LocalPayloads) -> None:
         gc.collect()
     assert receiver.held_blocks() == 0
     assert os.path.exists(lp.SHM_DIR / receiver.inbox_name)
+
+
+def test_a_peer_that_holds_the_inbox_lock_and_stops_does_not_hang_anyone(receiver: LocalPayloads) -> None:
+    [ref] = send_from_child(receiver, [1])
+    code = textwrap.dedent("""
+        import fcntl, os, sys, time
+        fd = os.open(sys.argv[1], os.O_RDWR)
+        fcntl.lockf(fd, fcntl.LOCK_EX, 1, 1)  # the allocation lock, as a peer stopped mid-allocation holds it
+        print("locked", flush=True)
+        time.sleep(60)
+    """)
+    holder = subprocess.Popen([sys.executable, "-c", code, str(lp.SHM_DIR / receiver.inbox_name)],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        started = time.monotonic()
+        with pytest.raises(PayloadRefError) as err:
+            receiver.take(ref, 1 << 30)
+        assert err.value.code == UNREACHABLE  # the caller then resends inline
+        peer = parse_attachment(receiver.attachment())
+        assert receiver.put(peer, b"x" * (2 * MIN_REF_BYTES)) is None  # senders go inline
+        assert time.monotonic() - started < 1.0
+    finally:
+        holder.kill()
+        holder.wait(10)
+    assert data_of(receiver, ref).sum() == 3 * MIN_REF_BYTES  # once it is gone, the block is there
