@@ -506,3 +506,14 @@ def _parse_ref(ref: bytes) -> tuple[str, int, int, int, int, int]:
 
 
 local_payloads = LocalPayloads()
+
+
+def _after_fork_in_child() -> None:
+    """A forked child must not advertise (or, at exit, remove) its parent's inbox: it makes its own."""
+    fresh = LocalPayloads()
+    fresh.enabled, fresh.inbox_bytes = local_payloads.enabled, local_payloads.inbox_bytes
+    local_payloads.__dict__.update(fresh.__dict__)  # same object: modules hold references to it
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork_in_child)

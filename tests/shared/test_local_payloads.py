@@ -285,3 +285,26 @@ def test_a_peer_that_holds_the_inbox_lock_and_stops_does_not_hang_anyone(receive
         holder.kill()
         holder.wait(10)
     assert data_of(receiver, ref).sum() == 3 * MIN_REF_BYTES  # once it is gone, the block is there
+
+
+def test_a_forked_child_makes_its_own_inbox_and_leaves_the_parents_alone() -> None:
+    from agentvln.shared.local_payloads import local_payloads
+
+    local_payloads.attachment()
+    parent_inbox = local_payloads.inbox_name
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: report its inbox, then exit through the normal atexit path
+        try:
+            local_payloads.attachment()
+            os.write(write, (local_payloads.inbox_name or "-").encode())
+        finally:
+            local_payloads.close()
+            os._exit(0)
+    os.close(write)
+    child_inbox = os.read(read, 200).decode()
+    os.close(read)
+    os.waitpid(pid, 0)
+    assert child_inbox.startswith("agentvln-") and child_inbox != parent_inbox
+    assert (lp.SHM_DIR / parent_inbox).exists()
+    assert not (lp.SHM_DIR / child_inbox).exists()
