@@ -448,10 +448,19 @@ class LocalPayloads:
         except (OSError, ValueError):
             os.close(fd)
             return None
+        evicted: list[_Mapped] = []
         with self._lock:
-            self._peers[name] = mapped
-            while len(self._peers) > _MAX_PEER_INBOXES:
-                self._peers.popitem(last=False)[1].close()
+            raced = self._peers.get(name)
+            if raced is None:
+                self._peers[name] = mapped
+                while len(self._peers) > _MAX_PEER_INBOXES:
+                    evicted.append(self._peers.popitem(last=False)[1])
+        if raced is not None:  # another thread mapped it meanwhile
+            evicted.append(mapped)
+            mapped = raced
+        for old in evicted:
+            with old.tlock:  # closing a descriptor drops this process's record locks on the file:
+                old.close()  # never while another thread is inside an allocation
         return mapped
 
     def take(self, ref: bytes, max_bytes: int) -> memoryview:
@@ -473,7 +482,8 @@ class LocalPayloads:
             peers = list(self._peers.values())
             self._peers.clear()
         for mapped in peers:
-            mapped.close()
+            with mapped.tlock:
+                mapped.close()
         if inbox is not None:
             inbox.path.unlink(missing_ok=True)
             inbox.close()

@@ -308,3 +308,20 @@ def test_a_forked_child_makes_its_own_inbox_and_leaves_the_parents_alone() -> No
     assert child_inbox.startswith("agentvln-") and child_inbox != parent_inbox
     assert (lp.SHM_DIR / parent_inbox).exists()
     assert not (lp.SHM_DIR / child_inbox).exists()
+
+
+def test_a_sender_writing_to_more_inboxes_than_it_keeps_mapped_remaps_them() -> None:
+    receivers = [LocalPayloads() for _ in range(lp._MAX_PEER_INBOXES + 2)]
+    sender = LocalPayloads()
+    try:
+        for rounds in range(2):  # the second round writes to inboxes evicted in the first
+            for k, receiver in enumerate(receivers):
+                message = encode_message({"data": np.full(2 * MIN_REF_BYTES, k, np.uint8)}, Encoding.MSGPACK)
+                ref = sender.put(parse_attachment(receiver.attachment()), message)
+                assert ref is not None, (rounds, k)
+                assert (data_of(receiver, ref) == k).all()
+        assert len(sender._peers) == lp._MAX_PEER_INBOXES
+    finally:
+        sender.close()
+        for receiver in receivers:
+            receiver.close()
