@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agentvln.services.sim.furniture import CATEGORIES
-from agentvln.services.sim.navigation import NavGrid
+from agentvln.services.sim.navigation import NavGrid, _segment_hits_rects
 from agentvln.services.sim.scene import Scene, SceneObject
 
 LANDMARK_REACH = 1.2  # metres from the path to the object's footprint
@@ -248,7 +248,15 @@ def goal_candidates(scene: Scene) -> list[SceneObject]:
 
 
 def goal_point(grid: NavGrid, obj: SceneObject, rng: np.random.Generator, reach: float = 0.6) -> tuple[float, float] | None:
-    """A navigable spot within ``reach`` of the object's footprint (where "stop next to it" is true)."""
+    """A navigable spot beside the object, where "stop next to it" is true, or None when there is none.
+
+    Beside: within ``reach`` of the object's footprint, in the object's own room, and with no wall
+    on the straight line to the nearest point of the footprint (an object against a wall is not
+    "next to" the cells on the wall's other side). The draw is uniform over those cells; it is made
+    as one draw over every navigable cell within reach followed, only when that one is not beside
+    the object, by a second draw among the ones that are, so a goal point that was beside its object
+    before walls were taken into account is drawn exactly as it was.
+    """
     cells = np.argwhere(grid.navigable)
     centres = (cells[:, ::-1] + 0.5) * grid.resolution
     d = footprint_distance(obj, centres)
@@ -256,4 +264,52 @@ def goal_point(grid: NavGrid, obj: SceneObject, rng: np.random.Generator, reach:
     if len(near) == 0:
         return None
     i = int(rng.choice(near))
+    beside = near[beside_object(grid.scene, obj, centres[near])]
+    if len(beside) == 0:
+        return None
+    if i not in beside:
+        i = int(rng.choice(beside))
     return float(centres[i, 0]), float(centres[i, 1])
+
+
+def nearest_footprint_point(obj: SceneObject, points: np.ndarray) -> np.ndarray:
+    """For each point, the nearest point of the object's footprint (the parts ``footprint_distance`` uses)."""
+    parts = [p for p in obj.parts if p.blocks_floor] or obj.parts
+    pts = np.atleast_2d(np.asarray(points, float))
+    best, best_d = np.zeros_like(pts), np.full(len(pts), np.inf)
+    for p in parts:
+        x, y = p.center[0], p.center[1]
+        if p.kind == "box":
+            q = np.stack([np.clip(pts[:, 0], x - p.size[0], x + p.size[0]),
+                          np.clip(pts[:, 1], y - p.size[1], y + p.size[1])], axis=1)
+        else:
+            v = pts - (x, y)
+            n = np.hypot(v[:, 0], v[:, 1])
+            scale = np.where(n > p.size[0], p.size[0] / np.maximum(n, 1e-12), 1.0)
+            q = np.array([x, y]) + v * scale[:, None]
+        d = np.hypot(*(pts - q).T)
+        closer = d < best_d
+        best[closer], best_d[closer] = q[closer], d[closer]
+    return best
+
+
+def beside_object(scene: Scene, obj: SceneObject, points: np.ndarray) -> np.ndarray:
+    """Which points are in the object's room with no wall between them and the nearest point of its footprint."""
+    pts = np.atleast_2d(np.asarray(points, float))
+    if not 0 <= obj.room < len(scene.rooms):
+        return np.zeros(len(pts), bool)
+    room = scene.rooms[obj.room]
+    ok = (pts[:, 0] >= room.x0) & (pts[:, 0] <= room.x1) & (pts[:, 1] >= room.y0) & (pts[:, 1] <= room.y1)
+    walls = _wall_rects(scene)
+    if len(walls):
+        targets = nearest_footprint_point(obj, pts)
+        for k in np.nonzero(ok)[0]:
+            ok[k] = not _segment_hits_rects(pts[k], targets[k], walls).any()
+    return ok
+
+
+def _wall_rects(scene: Scene) -> np.ndarray:
+    """Floor footprints (x0, y0, x1, y1) of the wall pieces that block a robot (not the lintels over doorways)."""
+    rects = [(p.center[0] - p.size[0], p.center[1] - p.size[1], p.center[0] + p.size[0], p.center[1] + p.size[1])
+             for o in scene.objects if o.category == "wall" for p in o.parts if p.kind == "box" and p.blocks_floor]
+    return np.array(rects, float).reshape(-1, 4)

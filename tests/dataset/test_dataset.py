@@ -112,7 +112,12 @@ def test_the_chat_export_round_trips_through_the_brains_parsers(dataset: Path, t
     assert done.returncode == 0, done.stderr
     records = [json.loads(line) for line in (out / "train.jsonl").read_text().splitlines()]
     data = load(dataset)
-    assert len(records) == sum(len(samples(t)) for t in data["tasks"])
+    questions = 0  # the tools dialect exports a QD-PCoT sample as two records: the question, then the answer
+    if dialect == "tools":
+        questions = sum(1 for t in data["tasks"] for s in samples(t)
+                        if s["mode"] == "target" and (t.get("qd_pcot") or [None] * (s["step"] + 1))[s["step"]])
+    assert len(records) == sum(len(samples(t)) for t in data["tasks"]) + questions
+    assert sum(r["mode"] == "question" for r in records) == questions
     for r in records:
         user, answer = r["messages"][-2], r["messages"][-1]["content"]
         images = [c["image"] for c in user["content"] if c["type"] == "image"]
@@ -120,6 +125,8 @@ def test_the_chat_export_round_trips_through_the_brains_parsers(dataset: Path, t
         if dialect == "agentvln":
             kind = parse(answer).kind
             assert kind == {"stop": "stop", "target": "target", "waypoint": "waypoint", "action": "actions"}[r["mode"]]
+        elif r["mode"] == "question":
+            assert parse_tool_call(answer).skill.startswith("perception/")
         else:
             call = parse_tool_call(answer)
             assert call.skill == ("done" if r["mode"] == "stop" else
