@@ -126,3 +126,22 @@ def waiting_for_router(proc: Proc) -> bool:
         except OSError:  # a thread that just ended
             pass
     return "net-0" in names
+
+
+def stop_while_waiting_for_router(proc: Proc, sig: int, what: str,
+                                  before: Callable[[], None] | None = None) -> tuple[int, float, str]:
+    """Wait until ``proc`` is inside ``zenoh.open`` (``waiting_for_router``), run ``before``, send
+    ``sig`` and wait for the exit: (exit code, seconds from signal to exit, output). A process still
+    running when a check fails is ended by its pid."""
+    try:
+        wait_for(lambda: waiting_for_router(proc), 30, what)
+        time.sleep(0.3)  # well inside the connect retries
+        if before is not None:
+            before()
+        stopped = time.monotonic()
+        proc.popen.send_signal(sig)
+        code = proc.popen.wait(10)
+        took = time.monotonic() - stopped
+    finally:
+        proc.stop()  # only if the checks above failed: ends what is still running
+    return code, took, proc.output()

@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import signal
 import sys
-import time
 from pathlib import Path
 
 import httpx
 import pytest
 
 from tests.gateway.stack import TOKEN
-from tests.support import waiting_for_router
+from tests.support import stop_while_waiting_for_router, waiting_for_router
 from tests.support import AGENTVLN, Proc, free_port, port_open, wait_for
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="watches /proc for zenoh's threads")
@@ -38,8 +37,9 @@ def _answers(proc: Proc, url: str) -> bool:
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["sigterm", "sigint"])
 def test_a_gateway_with_no_router_answers_http_and_stops_promptly(sig: int, tmp_path: Path) -> None:
     proc, url = _gateway(tmp_path, free_port())  # nothing listens there
-    try:
-        wait_for(lambda: _answers(proc, url) and waiting_for_router(proc), 30, "the gateway to wait for its router")
+
+    def answers_503_while_waiting() -> None:
+        wait_for(lambda: _answers(proc, url), 30, "the gateway to answer HTTP")
         ready = httpx.get(f"{url}/readyz", timeout=2)
         assert ready.status_code == 503 and ready.json()["router"] is False, ready.text
         tasks = httpx.get(f"{url}/v1/tasks", timeout=2)
@@ -47,13 +47,9 @@ def test_a_gateway_with_no_router_answers_http_and_stops_promptly(sig: int, tmp_
         assert tasks.headers["retry-after"] == "1"
         estop = httpx.post(f"{url}/v1/estop", json={}, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=2)
         assert estop.status_code == 503, estop.text
-        stopped = time.monotonic()
-        proc.popen.send_signal(sig)
-        code = proc.popen.wait(10)
-        took = time.monotonic() - stopped
-    finally:
-        proc.stop()  # only if the checks above failed: ends what is still running
-    output = proc.output()
+
+    code, took, output = stop_while_waiting_for_router(proc, sig, "the gateway to wait for its router",
+                                                       before=answers_503_while_waiting)
     assert code == 0, output
     assert took < 3.0, f"took {took:.1f} s to stop"
     assert output.count("gateway stopped before connecting") == 1 and "Traceback" not in output, output

@@ -14,7 +14,7 @@ import pytest
 
 from agentvln.shared import __version__
 from tests.conftest import Network
-from tests.support import AGENTVLN, BIN, REPO, Proc, free_port, run_cli, wait_for
+from tests.support import AGENTVLN, BIN, REPO, Proc, free_port, run_cli
 
 pytestmark = pytest.mark.usefixtures("demo")
 ZENOH_CLI = str(BIN / "zenoh")
@@ -145,20 +145,11 @@ def one_episode(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="watches /proc for zenoh's threads")
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
 def test_eval_waiting_for_its_router_stops_on_a_signal(sig: int, one_episode: Path, tmp_path: Path) -> None:
-    from tests.support import waiting_for_router
+    from tests.support import stop_while_waiting_for_router
 
     run = Proc([AGENTVLN, "eval", "--episodes", str(one_episode), "--out", str(tmp_path / "out"),
                 "--connect", f"tcp/127.0.0.1:{free_port()}"], log=tmp_path / "eval.log")  # nothing listens there
-    try:
-        wait_for(lambda: waiting_for_router(run), 30, "eval to wait for its router")
-        time.sleep(0.3)  # well inside the connect retries
-        stopped = time.monotonic()
-        run.popen.send_signal(sig)
-        code = run.popen.wait(10)
-        took = time.monotonic() - stopped
-    finally:
-        run.stop()  # only if the checks above failed: ends what is still running
-    output = run.output()
+    code, took, output = stop_while_waiting_for_router(run, sig, "eval to wait for its router")
     assert code == 130, output
     assert took < 3.0, f"took {took:.1f} s to stop"
     assert "interrupted; the finished episodes are in" in output and "Traceback" not in output, output

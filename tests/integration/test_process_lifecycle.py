@@ -16,7 +16,17 @@ from agentvln.shared.config import ZenohSettings
 from agentvln.shared.service import open_session_or_stop
 from agentvln.shared.skills import SkillClient, SkillTimeout, SkillUnavailable
 from tests.conftest import Network, live_skill_count, start_service
-from tests.support import AGENTVLN, DEMO_SERVICE, Proc, free_port, port_open, run_cli, wait_for, waiting_for_router
+from tests.support import (
+    AGENTVLN,
+    DEMO_SERVICE,
+    Proc,
+    free_port,
+    port_open,
+    run_cli,
+    stop_while_waiting_for_router,
+    wait_for,
+    waiting_for_router,
+)
 
 
 async def test_sigkill_mid_call_gives_unavailable_within_two_seconds(network: Network, session: zenoh.Session,
@@ -60,16 +70,7 @@ def test_sigint_stops_a_service_started_in_the_background(network: Network, sess
 def test_a_service_with_no_router_stops_promptly(target: str, sig: int, tmp_path) -> None:
     env = {"AGENTVLN_ZENOH_CONNECT": f"tcp/127.0.0.1:{free_port()}", "AGENTVLN_ROBOT": "nobody"}  # nothing listens
     service = Proc([AGENTVLN, "serve", target], env=env, log=tmp_path / "alone.log")
-    try:
-        wait_for(lambda: waiting_for_router(service), 30, "the service to wait for its router")
-        time.sleep(0.3)  # well inside the connect retries
-        stopped = time.monotonic()
-        service.popen.send_signal(sig)
-        code = service.popen.wait(10)
-        took = time.monotonic() - stopped
-    finally:
-        service.stop()  # only if the checks above failed: kills what is still running
-    output = service.output()
+    code, took, output = stop_while_waiting_for_router(service, sig, "the service to wait for its router")
     assert code == 0, output
     assert took < 3.0, f"took {took:.1f} s to stop"
     assert output.count("stopped before connecting") == 1 and "Traceback" not in output, output

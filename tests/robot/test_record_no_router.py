@@ -9,8 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.support import waiting_for_router
-from tests.support import AGENTVLN, Proc, free_port, wait_for
+from tests.support import AGENTVLN, Proc, free_port, stop_while_waiting_for_router
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="watches /proc for zenoh's threads")
 
@@ -20,16 +19,7 @@ def test_record_with_no_router_stops_on_a_signal(sig: int, tmp_path: Path) -> No
     out = tmp_path / "run.mcap"
     recorder = Proc([AGENTVLN, "record", str(out), "--connect", f"tcp/127.0.0.1:{free_port()}"],
                     log=tmp_path / "record.log")  # nothing listens there
-    try:
-        wait_for(lambda: waiting_for_router(recorder), 30, "the recorder to wait for its router")
-        time.sleep(0.3)  # well inside the connect retries
-        stopped = time.monotonic()
-        recorder.popen.send_signal(sig)
-        code = recorder.popen.wait(10)
-        took = time.monotonic() - stopped
-    finally:
-        recorder.stop()  # only if the checks above failed: ends what is still running
-    output = recorder.output()
+    code, took, output = stop_while_waiting_for_router(recorder, sig, "the recorder to wait for its router")
     assert code == 0, output
     assert took < 3.0, f"took {took:.1f} s to stop"
     assert "stopped before a Zenoh router answered at tcp/127.0.0.1:" in output and "not written" in output, output
