@@ -144,9 +144,8 @@ class SkillClient:
             try:
                 return await self._call(ref, by_ref, True, output, timeout, encoding, call_id, on_progress)
             except SkillReplyError as exc:
-                if exc.code not in _REF_REFUSED:
+                if not self._reference_refused(ref, exc):
                     raise
-                self._peers.pop(ref.key, None)  # the skill did not run: send the bytes themselves
         return await self._call(ref, outgoing(message), False, output, timeout, encoding, call_id, on_progress)
 
     async def call_raw(self, skill: str, payload: bytes | zenoh.ZBytes, *, output: type[ModelT] | None = None,
@@ -198,9 +197,8 @@ class SkillClient:
             try:
                 return self._call_sync(ref, by_ref, True, output, timeout, encoding, call_id, on_progress)
             except SkillReplyError as exc:
-                if exc.code not in _REF_REFUSED:
+                if not self._reference_refused(ref, exc):
                     raise
-                self._peers.pop(ref.key, None)
         return self._call_sync(ref, outgoing(message), False, output, timeout, encoding, call_id, on_progress)
 
     def _call_sync(self, ref: SkillRef, payload: bytes | zenoh.ZBytes, by_ref: bool, output: type[ModelT] | None,
@@ -224,6 +222,13 @@ class SkillClient:
         except SkillTimeout:
             self._cancel_sync_quietly(ref, call_id)
             raise
+
+    def _reference_refused(self, ref: SkillRef, exc: SkillReplyError) -> bool:
+        """Whether the skill refused our reference before running: then forget its inbox and resend inline."""
+        if exc.code not in _REF_REFUSED:
+            return False
+        self._peers.pop(ref.key, None)
+        return True
 
     def _by_reference(self, ref: SkillRef, message: Packed | bytes) -> bytes | None:
         """The request written into the skill's inbox, when its last reply came from this host."""
