@@ -6,7 +6,7 @@ from pydantic import BaseModel, Field
 
 from agentvln.services.brain.state import BrainState
 from agentvln.services.brain.tasks import Task, TaskOptions
-from agentvln.shared.messages import TaskEvent
+from agentvln.shared.messages import TaskEvent, TaskState
 from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
 
 skills = SkillSet("brain")
@@ -77,6 +77,8 @@ async def events(request: EventsRequest, ctx: SkillContext) -> EventList:
     state = _state(ctx)
     task = state.queue.tasks.get(request.task_id)
     found = state.events.since(request.task_id, request.after)
+    if task is not None and found is None and task.state is TaskState.QUEUED:
+        found = []  # waiting behind another task: known, with nothing to tell yet
     if task is None or found is None:
         raise SkillError("unknown_task", f"no events kept for task {request.task_id!r}")
     return EventList(task=task, events=found[:request.limit], more=len(found) > request.limit)

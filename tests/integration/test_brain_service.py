@@ -93,6 +93,9 @@ async def test_tasks_queue_and_cancel(client: SkillClient) -> None:
     second = await client.call("brain/submit", {"instruction": "stop", "options": {"replay": ["STOP"]}}, timeout=10)
     await asyncio.sleep(1.0)
     assert (await client.call("brain/get", {"task_id": second["task_id"]}, timeout=10))["state"] == "queued"
+    # a queued task has no events yet, and is still known (the gateway's catch-up asks for them)
+    waiting = await client.call("brain/events", {"task_id": second["task_id"]}, timeout=10)
+    assert waiting["task"]["state"] == "queued" and waiting["events"] == []
     await client.call("brain/cancel", {"task_id": first["task_id"]}, timeout=10)
     assert (await wait_task(client, first["task_id"]))["state"] == "cancelled"
     assert (await wait_task(client, second["task_id"]))["state"] == "succeeded"
