@@ -55,6 +55,12 @@ class ZenohSettings(BaseSettings):
                                            description="a zenoh JSON5 config applied first (TLS, ACLs, ...)")
     zenoh_admin: bool = Field(default=False, validation_alias=_common("zenoh_admin"),
                               description="answer admin-space queries (@/<zid>/router, ...)")
+    zenoh_shm: Literal["auto", "on", "off"] = Field(
+        default="auto", validation_alias=_common("zenoh_shm"),
+        description="zenoh shared memory for large messages between processes of one host; auto: on "
+                    "when this process may lock the memory zenoh's pools need (RLIMIT_MEMLOCK or "
+                    "CAP_IPC_LOCK), off with a warning otherwise",
+    )
     local_payloads: bool = Field(default=True, validation_alias=_common("local_payloads"),
                                  description="pass large payloads by reference to processes on this host")
     payload_inbox_mib: int = Field(default=64, ge=4, le=4096, validation_alias=_common("payload_inbox_mib"),

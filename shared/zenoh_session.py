@@ -1,4 +1,4 @@
-"""Opening Zenoh sessions the way every AgentVLN process needs them (../shared/reference/zenoh.md).
+"""Opening Zenoh sessions the way every AgentVLN process needs them (docs/skill-protocol.md).
 
 Client mode to a router by default, multicast scouting off, a short lease so a hung peer is
 noticed in about two seconds, and connect retry so start order does not matter. ``outgoing``
@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import resource
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -41,6 +42,8 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
         config.insert_json5("listen/endpoints", json.dumps(settings.zenoh_listen))
     config.insert_json5("scouting/multicast/enabled", json.dumps(settings.zenoh_multicast))
     config.insert_json5("transport/link/tx/lease", json.dumps(settings.zenoh_lease_ms))
+    if not shm_enabled(settings):
+        config.insert_json5("transport/shared_memory/enabled", "false")
     if settings.zenoh_admin:
         config.insert_json5("adminspace/enabled", "true")
     if settings.zenoh_connect_retry and settings.zenoh_mode != "router":
@@ -56,7 +59,67 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
         zenoh.init_log_from_env_or("error")
         _logging_ready = True
     local_payloads.configure(enabled=settings.local_payloads, inbox_bytes=settings.payload_inbox_mib * 1024 * 1024)
-    return zenoh.open(zenoh_config(settings))
+    config = zenoh_config(settings)
+    _staging.enabled = shm_enabled(settings)
+    return zenoh.open(config)
+
+
+# -- shared memory and the memory-lock limit -------------------------------------------------
+
+SHM_TRANSPORT_POOL_BYTES = 16 * 1024 * 1024
+"""zenoh's own pool for large messages (``transport/shared_memory/transport_optimization``)."""
+SHM_LOCK_MARGIN_BYTES = 1024 * 1024
+"""What zenoh's metadata segments lock besides the pools (12 KiB each, a few per process)."""
+_CAP_IPC_LOCK = 14
+
+
+def memlock_budget_bytes() -> int | None:
+    """How much memory this process may lock (None: no limit), after raising the soft limit to the
+    hard one. zenoh ``mlock``s every shared-memory segment it creates, so this caps its pools:
+    Docker's default limit (8 MiB) is below one pool, and a process over it gets ENOMEM."""
+    if _has_capability(_CAP_IPC_LOCK):
+        return None
+    soft, hard = resource.getrlimit(resource.RLIMIT_MEMLOCK)
+    if soft != hard:
+        try:
+            resource.setrlimit(resource.RLIMIT_MEMLOCK, (hard, hard))
+            soft = hard
+        except (ValueError, OSError):
+            pass
+    return None if soft == resource.RLIM_INFINITY else soft
+
+
+def _has_capability(bit: int) -> bool:
+    try:
+        for line in open("/proc/self/status", encoding="ascii"):
+            if line.startswith("CapEff:"):
+                return bool(int(line.split()[1], 16) >> bit & 1)
+    except (OSError, ValueError):
+        pass
+    return False
+
+
+_shm_decisions: dict[str, bool] = {}
+
+
+def shm_enabled(settings: ZenohSettings) -> bool:
+    """Whether this process uses zenoh shared memory (``zenoh_shm``: on, off, or auto by the lock
+    limit). Auto turns it off, with one warning, instead of letting zenoh fail to create its
+    pools (an ERROR per connection, and no shared memory anyway)."""
+    if settings.zenoh_shm != "auto":
+        return settings.zenoh_shm == "on"
+    if "auto" not in _shm_decisions:
+        budget = memlock_budget_bytes()
+        needed = SHM_TRANSPORT_POOL_BYTES + SHM_POOL_BYTES + SHM_LOCK_MARGIN_BYTES
+        _shm_decisions["auto"] = budget is None or budget >= needed
+        if not _shm_decisions["auto"]:
+            log.warning(
+                "zenoh shared memory off: this process may lock %.0f MiB of memory (RLIMIT_MEMLOCK) and "
+                "zenoh's pools need %.0f MiB; large messages are copied through the network stack. "
+                "Raise the memlock limit (compose: AGENTVLN_MEMLOCK=-1; systemd: LimitMEMLOCK=infinity) "
+                "or set AGENTVLN_ZENOH_SHM=off to silence this",
+                (budget or 0) / 2**20, needed / 2**20)
+    return _shm_decisions["auto"]
 
 
 def subscribe_estop(session: zenoh.Session, key: str, on_change: Callable[[bool], None]) -> zenoh.Subscriber:
@@ -99,8 +162,11 @@ class _Staging:
         self._provider: Any = None
         self._broken = False
         self._local = threading.local()
+        self.enabled = True
 
     def provider(self) -> Any:
+        if not self.enabled:
+            return None
         if self._provider is None and not self._broken:
             with self._lock:
                 if self._provider is None and not self._broken:
