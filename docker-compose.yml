@@ -6,6 +6,12 @@
 #   docker compose up -d            # profile "sim" (the simulator body) comes from .env
 #   open http://127.0.0.1:8080/     # dashboard; POST /v1/tasks with the token
 #   agentvln skills list --connect tcp/127.0.0.1:7447
+#   docker compose down -v          # containers, network and the gateway's volume
+#
+# No image registry (air-gapped, CI): docker-compose.offline.yml runs the router from this image;
+# docs/deployment.md builds the base image from Debian's packages. tests/deploy/test_compose.py
+# runs this file that way under a real engine. Variables: AGENTVLN_IMAGE, AGENTVLN_GATEWAY_PUBLISH,
+# AGENTVLN_ROUTER_PUBLISH, AGENTVLN_MEMLOCK, AGENTVLN_BODY, AGENTVLN_BRAIN_BACKEND (docs/deployment.md).
 #
 # Wiring is explicit: every process connects to tcp/router:7447 (no multicast scouting, which
 # Docker bridge networks drop). Zenoh shared memory and the services' payload inboxes (frames
@@ -17,10 +23,18 @@
 #       COMPOSE_PROFILES=robot AGENTVLN_BODY=robot docker compose up -d
 
 x-agentvln: &agentvln
-  image: agentvln:latest
+  image: ${AGENTVLN_IMAGE:-agentvln:latest}
   build: .
   restart: unless-stopped
   ipc: "service:router"
+  # Zenoh mlock()s its shared-memory pools (16 MiB each, ~33 MiB a process); Docker's default 8 MiB
+  # limit is below one pool. -1 is no limit. A host whose dockerd may not raise limits (a sandboxed
+  # engine: "error setting rlimit type 8") sets AGENTVLN_MEMLOCK to its own limit in bytes, and the
+  # services then run without zenoh shared memory (docs/deployment.md).
+  ulimits: &memlock
+    memlock:
+      soft: ${AGENTVLN_MEMLOCK:--1}
+      hard: ${AGENTVLN_MEMLOCK:--1}
   environment: &env
     AGENTVLN_ZENOH_CONNECT: tcp/router:7447
     AGENTVLN_ROBOT: ${AGENTVLN_ROBOT:-robot0}
@@ -37,9 +51,11 @@ services:
     image: eclipse/zenoh:1.10.2
     restart: unless-stopped
     command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
+    # for sites without an image registry: docker-compose.offline.yml runs `agentvln router` instead
     ports:
-      - "127.0.0.1:7447:7447"
+      - "${AGENTVLN_ROUTER_PUBLISH:-127.0.0.1:7447}:7447"
     ipc: shareable
+    ulimits: *memlock
     shm_size: "1g"  # zenoh's pools (16 MiB a process) + payload inboxes (only blocks in use take memory)
 
   sim:
@@ -55,7 +71,7 @@ services:
     healthcheck:
       test: ["CMD", "agentvln", "skills", "describe", "sim/observe"]
       interval: 10s
-      timeout: 5s
+      timeout: 15s
       retries: 6
       start_period: 30s
 
@@ -81,7 +97,7 @@ services:
     healthcheck:
       test: ["CMD", "agentvln", "skills", "describe", "robot/observe"]
       interval: 10s
-      timeout: 5s
+      timeout: 15s
       retries: 6
       start_period: 20s
 
@@ -107,7 +123,7 @@ services:
     healthcheck:
       test: ["CMD", "agentvln", "skills", "describe", "perception/perceive"]
       interval: 10s
-      timeout: 5s
+      timeout: 15s
       retries: 6
       start_period: 20s
 
@@ -117,7 +133,7 @@ services:
     healthcheck:
       test: ["CMD", "agentvln", "skills", "describe", "planner/navigate"]
       interval: 10s
-      timeout: 5s
+      timeout: 15s
       retries: 6
       start_period: 20s
 
@@ -133,7 +149,7 @@ services:
     healthcheck:
       test: ["CMD", "agentvln", "skills", "describe", "brain/submit"]
       interval: 10s
-      timeout: 5s
+      timeout: 15s
       retries: 6
       start_period: 20s
 
@@ -151,9 +167,9 @@ services:
     volumes:
       - agentvln-data:/data
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8080/healthz', timeout=3)"]
+      test: ["CMD", "python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8080/healthz', timeout=3)"]
       interval: 10s
-      timeout: 5s
+      timeout: 15s
       retries: 6
       start_period: 10s
     depends_on:

@@ -53,7 +53,7 @@ def test_compose_commands_are_runnable_here() -> None:
     compose = yaml.safe_load(COMPOSE.read_text())
     assert compose["services"]["router"]["image"].startswith("eclipse/zenoh:1.10.")
     for name, service in compose["services"].items():
-        if service.get("image") != "agentvln:latest":
+        if service.get("image") != "${AGENTVLN_IMAGE:-agentvln:latest}":
             continue  # the zenoh router and the ROS 2 bridge are other projects' images
         command = service["command"]
         if command == ["serve", "gateway"]:
@@ -110,3 +110,14 @@ def test_compose_file_validates() -> None:
     refused = subprocess.run([tool, "-f", str(COMPOSE), "config", "-q"], capture_output=True, text=True, timeout=60,
                              cwd=REPO, env=no_token)
     assert refused.returncode != 0 and "AGENTVLN_GATEWAY_TOKEN" in refused.stderr
+
+
+def test_ci_runs_the_readme_install_and_test_commands() -> None:
+    """.ci/run must run exactly what the README gives a newcomer (less the final `agentvln up`)."""
+    readme = (REPO / "README.md").read_text()
+    ci = (REPO / ".ci" / "run").read_text()
+    install = re.search(r"^(python3 -m venv .+?) && \.venv/bin/agentvln up$", readme, re.M)
+    assert install, "the README's install command is not where expected"
+    assert re.search(rf"^{re.escape(install.group(1))}$", ci, re.M), install.group(1)
+    assert re.search(r"^\.venv/bin/python -m pytest$", readme, re.M) and re.search(r"^\.venv/bin/python -m pytest$", ci, re.M)
+    assert "-c constraints.txt" in install.group(1) and (REPO / "constraints.txt").is_file()
