@@ -12,7 +12,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 python="${PYTHON:-python3}"
 venv="$(mktemp -d)"
-trap 'rm -rf "$venv"' EXIT
+# pip builds the project in ./build: removed too, or a later wheel build could pick up stale files
+trap 'rm -rf "$venv" build' EXIT
 "$python" -m venv "$venv"
 "$venv/bin/pip" install --quiet '.[test,vlm]'
 {

@@ -1,4 +1,4 @@
-"""Every Zenoh key expression of the system, built in one place (DESIGN.md, "Zenoh contract")."""
+"""Every Zenoh key expression of the system, built in one place (docs/architecture.md, "Zenoh contract")."""
 
 from __future__ import annotations
 

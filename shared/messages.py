@@ -1,6 +1,6 @@
 """Pydantic models for what crosses a service boundary.
 
-Frames and units follow DESIGN.md: metres, radians, seconds; world frame right-handed with z up;
+Frames and units follow docs/architecture.md: metres, radians, seconds; world frame right-handed with z up;
 camera frame x right, y down, z forward; a pose maps its child frame into the world.
 """
 
@@ -34,7 +34,7 @@ class CameraIntrinsics(BaseModel):
 
     @classmethod
     def from_hfov(cls, width: int = 640, height: int = 480, hfov_deg: float = 110.0) -> CameraIntrinsics:
-        """Square pixels, principal point at the image centre (DESIGN.md default: 640x480, 110 deg)."""
+        """Square pixels, principal point at the image centre (the default camera: 640x480, 110 deg)."""
         if not 0.0 < hfov_deg < 180.0:
             raise ValueError(f"horizontal FOV must be in (0, 180) degrees, got {hfov_deg}")
         f = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)

@@ -1,5 +1,5 @@
-"""Candidate waypoints from a map: frontier midpoints and open-direction path points (section 4 of
-../shared/reference/agentvln-official.md, built from depth and pose instead of a navmesh).
+"""Candidate waypoints from a map: frontier midpoints and open-direction path points (as the
+official AgentVLN code proposes them, built from depth and pose instead of a navmesh).
 
 - Frontiers: known-free cells next to unknown cells, grouped into 8-connected segments; each
   segment offers the known-free cell nearest its centroid that keeps the safety distance from both

@@ -1,6 +1,6 @@
 """The scene description as a MuJoCo model (MJCF), plus the table from geom to instance id.
 
-Settings follow ../shared/reference/simulator.md: no MSAA (``offsamples=0``), explicit clipping
+Settings as measured for speed and exact depth (docs/performance.md, Simulator): no MSAA (``offsamples=0``), explicit clipping
 planes in metres (``statistic extent=1``), the vertical FOV computed from the horizontal one, the
 camera in a mocap body so moving it is a pose write, not a physics step.
 """

@@ -1,4 +1,4 @@
-"""Headless MuJoCo rendering of RGB, metric depth and instance ids (../shared/reference/simulator.md).
+"""Headless MuJoCo rendering of RGB, metric depth and instance ids (services/sim/README.md).
 
 EGL by default, OSMesa as the fallback; the backend must be chosen before mujoco is imported, so
 this module imports it lazily. One colour pass gives RGB and depth together (exact with no MSAA),

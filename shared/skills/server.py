@@ -1,12 +1,12 @@
 """Serving skills as Zenoh queryables, from an asyncio event loop and a pool of worker threads.
 
 Zenoh hands each query to a tiny callback on its own thread; the callback only hands the work
-over, so many queries are in flight at once (a plain callback queryable would serialise them,
-../shared/reference/zenoh.md pitfall 7). Queries of ``async def`` skills go to the service's event
+over, so many queries are in flight at once (a plain callback queryable serialises them on its one
+callback thread: docs/skill-protocol.md). Queries of ``async def`` skills go to the service's event
 loop; queries of plain ``def`` skills (blocking or CPU-heavy handlers) go straight to a worker
 thread, which decodes, validates, runs the handler, encodes and replies with no event loop in
 between. Either way a call costs one thread hand-over, and no handler, slow or blocking, ever runs
-on zenoh's own thread (pitfall 8: that would stall the whole session). Every query is answered
+on zenoh's own thread (that would stall the whole session). Every query is answered
 exactly once - a reply or a JSON ``reply_err`` - and then finalised, so a caller never waits for a
 reply that is not coming. Large payloads between processes on one host go by reference
 (``local_payloads``); large replies to anyone else are staged in zenoh's shared memory

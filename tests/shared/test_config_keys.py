@@ -1,4 +1,4 @@
-"""Settings from env vars and YAML, and the key expressions of DESIGN.md."""
+"""Settings from env vars and YAML, and the key expressions of docs/architecture.md."""
 
 from __future__ import annotations
 

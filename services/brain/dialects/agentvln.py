@@ -1,4 +1,4 @@
-"""The official AgentVLN prompt and output grammar (../shared/reference/agentvln-official.md, section 3).
+"""The official AgentVLN prompt and output grammar (services/brain/README.md).
 
 Byte-exact templates A (candidates visible) and B (none), the same conjunction draw
 (``random.Random(42)`` per builder, continuing across episodes), history as ``<image>``

@@ -1,7 +1,7 @@
 """Loading a Qwen2.5-VL (or Qwen3-VL) checkpoint from a local folder - never from a hub.
 
 PyPI's torchvision does not work beside the CPU torch these machines use, and without it the stock
-processor cannot be built (../shared/reference/vlm.md): ``AutoProcessor`` is used when torchvision
+processor cannot be built (its video processor needs torchvision): ``AutoProcessor`` is used when torchvision
 works (GPU boxes), an image-only processor subclass otherwise.
 """
 

@@ -3,7 +3,7 @@
 No weights can be downloaded on these machines, so the transformers backend (and later the trainer)
 is exercised on this model: the real classes, a Qwen-style byte-level BPE tokenizer trained here in
 a second, a Qwen2.5-style chat template and an image processor built from arguments
-(../shared/reference/vlm.md). ``build_tiny_qwen(folder)`` writes a folder that loads exactly like a
+(training/README.md). ``build_tiny_qwen(folder)`` writes a folder that loads exactly like a
 real checkpoint; ``build_tiny_qwen3_vl(folder)`` the same for Qwen3-VL (patch 16, deepstack features),
 which the vision-feature cache is tested on.
 """
