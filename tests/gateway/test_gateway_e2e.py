@@ -184,9 +184,16 @@ def test_malformed_requests_and_unknown_things_are_4xx(http: httpx.Client) -> No
 
 
 def test_skills_readiness_metrics_and_map(http: httpx.Client, network: Network) -> None:
+    # its own task, so the counters below exist when this test runs alone or first
+    done = wait_terminal(http, submit(http, "stop", options={"backend": "replay", "replay": ["STOP"]})["task_id"])
+    assert done["state"] == "succeeded"
+    wanted = {"brain/submit", "perception/perceive", "planner/navigate", "sim/observe"}
+
+    def listed() -> bool:  # the listing is a liveliness query with a short timeout: a busy machine may miss one
+        return wanted <= {f"{s['service']}/{s['name']}" for s in http.get("/v1/skills").json()}
+
+    wait_for(listed, 30, "every skill to be listed", interval=0.5)
     skills = http.get("/v1/skills").json()
-    names = {f"{s['service']}/{s['name']}" for s in skills}
-    assert {"brain/submit", "perception/perceive", "planner/navigate", "sim/observe"} <= names
     navigate = next(s for s in skills if s["name"] == "navigate")
     assert navigate["tau"] == "planning" and "properties" in navigate["input_schema"]
     ready = http.get("/readyz").json()
