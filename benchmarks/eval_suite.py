@@ -4,7 +4,8 @@
 
 Runs `agentvln eval` on the same val_unseen episodes for: oracle (depth-built map), oracle with the
 simulator's privileged map, rules, rules without self-correction, rules without perception queries,
-the random floor, and both oracles again with the simulator's sliding body; then prints `agentvln eval compare` of all of them, the fidelity ratio
+the random floor, and both oracles again with the simulator's sliding body; then prints `agentvln eval compare`
+of all of them, the fidelity ratio
 SR_depth / SR_privileged (target >= 0.97), and episodes per minute. Each run resumes if interrupted.
 """
 

@@ -64,7 +64,8 @@ def main() -> None:
 
     machine = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
     print(f"simulator throughput ({machine}; MuJoCo {world.backend}, LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS', 'unset')})")
-    print(f"RGB + depth + ids  {np.median(all_three):6.1f} frames/s (rounds: {', '.join(f'{v:.1f}' for v in all_three)}; target >= 40)")
+    rounds = ", ".join(f"{v:.1f}" for v in all_three)
+    print(f"RGB + depth + ids  {np.median(all_three):6.1f} frames/s (rounds: {rounds}; target >= 40)")
     print(f"RGB + depth        {np.median(rgbd):6.1f} frames/s (rounds: {', '.join(f'{v:.1f}' for v in rgbd)}; target >= 75)")
     print(f"episode generation {episodes / gen_s:6.1f} episodes/s ({episodes} episodes, {args.scenes} scenes, "
           f"{gen_s / args.scenes:.2f} s per scene incl. generation and nav grid)")

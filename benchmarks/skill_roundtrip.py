@@ -311,7 +311,7 @@ def measure(endpoint: str, tcp_port: int, rounds: int, tiny_n: int, frame_n: int
     ]
     plan = [case for case in plan if case[0] in samples]
     try:
-        for name, is_async, fn, n in plan:  # warm up every path and the shared-memory pools
+        for _name, is_async, fn, n in plan:  # warm up every path and the shared-memory pools
             timed(is_async, fn, 50 if n == tiny_n else 10, [])
         if any(name.startswith("skill_frame") for name in samples):
             from agentvln.shared.local_payloads import local_payloads

@@ -63,7 +63,8 @@ def load_service(target: str) -> Service:
 
 
 def serve(
-    service: Annotated[str, typer.Argument(help="sim | robot | replay | perception | planner | brain | gateway | path/file.py:NAME")],
+    service: Annotated[str, typer.Argument(
+        help="sim | robot | replay | perception | planner | brain | gateway | path/file.py:NAME")],
     log_level: Annotated[str | None, typer.Option(help="DEBUG, INFO, WARNING [env AGENTVLN_LOG_LEVEL]")] = None,
 ) -> None:
     """Run one service in the foreground until SIGTERM / SIGINT."""

@@ -1,7 +1,8 @@
 """Builds AgentVLN-Instruct from expert rollouts: one LMDB of JPEG frames per scene, one columnar JSON.
 
 Resumable: each finished scene's tasks are appended to ``tasks.jsonl`` (their frames committed to
-the scene's LMDB first), and a rerun skips those (an interruption costs at most the scene in hand); ``exploration_data.json`` is assembled from it at the end.
+the scene's LMDB first), and a rerun skips those (an interruption costs at most the scene in hand);
+``exploration_data.json`` is assembled from it at the end.
 Parallel over scenes: a worker process owns whole scenes, so each LMDB has one writer.
 """
 

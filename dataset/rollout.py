@@ -11,6 +11,7 @@ the expert's later labels show recovery (self-correction samples).
 
 from __future__ import annotations
 
+import itertools
 import math
 import random
 from dataclasses import dataclass, field
@@ -107,7 +108,7 @@ class Expert:
 def trajectory_target(frame: RGBDFrame, path: list[tuple[float, float]], max_distance: float,
                       tolerance: float = 0.2, floor_z: float = 0.0) -> tuple[tuple[float, float] | None, int | None]:
     """The farthest visible point of the remaining path within ``max_distance`` (path length): (pixel, index)."""
-    lengths = np.concatenate([[0.0], np.cumsum([math.dist(a, b) for a, b in zip(path, path[1:])])])
+    lengths = np.concatenate([[0.0], np.cumsum([math.dist(a, b) for a, b in itertools.pairwise(path)])])
     eligible = [i for i in range(len(path)) if lengths[i] <= max_distance]
     if not eligible:
         return None, None

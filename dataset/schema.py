@@ -142,7 +142,7 @@ def validate(data: dict[str, Any]) -> list[str]:
             d = t["trajectory_goal_distances"][i]
             if endpoint and (d is None or d > endpoint_radius + 1e-6):
                 errors.append(f"{name}: step {i} is an endpoint {d} m from the goal")
-        for i, (px, wc, vis) in enumerate(zip(t["pixel_coords"], t["world_coords"], t["visibility_status"])):
+        for i, (px, wc, vis) in enumerate(zip(t["pixel_coords"], t["world_coords"], t["visibility_status"], strict=True)):
             if not (len(px) == len(wc) == len(vis) == len(t["topdown_coords"][i])):
                 errors.append(f"{name}: step {i} candidate lists differ in length")
             k = t["expert_candidate_indices"][i]

@@ -192,7 +192,8 @@ def candidates_from_map(omap: OccupancyMap, frame: RGBDFrame, config: CandidateC
     return visible_candidates(ordered, frame, floor, config)
 
 
-def _window(omap: OccupancyMap, classes: np.ndarray, agent: tuple[float, float], size: float) -> tuple[np.ndarray, tuple[int, int]]:
+def _window(omap: OccupancyMap, classes: np.ndarray, agent: tuple[float, float],
+            size: float) -> tuple[np.ndarray, tuple[int, int]]:
     h, w = classes.shape
     r, c = omap.cell(agent[0], agent[1])
     half = int(size / omap.config.resolution)

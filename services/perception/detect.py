@@ -67,9 +67,9 @@ class Detector(ABC):
     - ``needs_instances``: True only for the simulator stand-in, which reads the renderer's instance ids
       (the service then asks the body for them, and passes ``categories``: instance id -> category).
     - ``detect(frame, categories, labels=None)``: the objects in ``frame``, each a ``Detection`` whose
-      mask statistics ``measure_mask(frame, mask, label, None, name)`` computes from a boolean mask. ``labels`` are the words asked
-      for (``measure`` by label passes one): an open-vocabulary detector uses them as its text prompt,
-      any detector may skip other objects; the service filters the result by label either way.
+      mask statistics ``measure_mask(frame, mask, label, None, name)`` computes from a boolean mask.
+      ``labels`` are the words asked for (``measure`` by label passes one): an open-vocabulary detector
+      uses them as its text prompt, any detector may skip other objects; the service filters the result by label either way.
     """
 
     name: str

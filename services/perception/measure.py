@@ -97,7 +97,8 @@ def answer_object(detections: list[Detection], label: str, pixel: tuple[float, f
         best = min(matches, key=lambda d: math.dist(d.pixel, pixel))
     else:
         best = min(matches, key=lambda d: (abs(d.bearing), d.distance))  # "in front of me": the most central
-    more = f" (I see {len(matches)}; this is the one {'nearest that pixel' if pixel else 'most in front'})" if len(matches) > 1 else ""
+    which = "nearest that pixel" if pixel else "most in front"
+    more = f" (I see {len(matches)}; this is the one {which})" if len(matches) > 1 else ""
     text = f"The {word} is {best.distance:.1f} meters {bearing_words(best.bearing)}{more}."
     return Answer(answered=True, answer=text, kind="object", distance=best.distance, bearing=best.bearing,
                   pixel=best.pixel, world=best.world, label=best.label)

@@ -220,7 +220,8 @@ async def detect(request: DetectRequest, ctx: SkillContext) -> DetectResult:
 class MeasureRequest(BaseModel):
     """A question in words, or one structured form: pixel, label, or direction."""
 
-    question: str | None = Field(default=None, max_length=500, description='e.g. "How far is the sofa <355, 380> in front of me?"')
+    question: str | None = Field(default=None, max_length=500,
+                                 description='e.g. "How far is the sofa <355, 380> in front of me?"')
     pixel: tuple[float, float] | None = None
     label: str | None = Field(default=None, max_length=64, description="an object category or synonym")
     direction: Literal["ahead", "left", "right"] | None = Field(default=None, description="free space that way")
@@ -306,7 +307,8 @@ async def map(request: MapRequest, ctx: SkillContext) -> MapResult:  # noqa: A00
     raw = request.raw and classes.size > 0
     return MapResult(resolution=m.config.resolution, origin=m.origin, shape=classes.shape,  # type: ignore[arg-type]
                      grid=classes if raw else None,
-                     costmap=costmap(classes, clearance, state.settings.robot_radius, state.settings.costmap_margin) if raw else None,
+                     costmap=(costmap(classes, clearance, state.settings.robot_radius, state.settings.costmap_margin)
+                              if raw else None),
                      png=png, explored_m2=float((classes != UNKNOWN).sum()) * m.config.resolution ** 2, frames=m.frames,
                      updated_at=m.updated_at)
 

@@ -185,7 +185,8 @@ def _check_goal(state: PlannerState, grid: Grid, goal: tuple[float, float]) -> N
 
 @skills.skill(tau=Tau.PLANNING)
 async def navigate(request: NavigateRequest, ctx: SkillContext) -> NavigateResult:
-    """Plan on the costmap to a candidate, world point or pixel and drive there; ends reached, blocked, no_path, budget, cancelled or estop."""
+    """Plan on the costmap to a candidate, world point or pixel and drive there; ends reached, blocked, no_path,
+    budget, cancelled or estop."""
     state = _state(ctx)
     settings = state.settings
     goal, toward_unknown = await _resolve_goal(state, request)
@@ -459,7 +460,8 @@ class MoveResult(BaseModel):
 
 @skills.skill(tau=Tau.PLANNING)
 async def move(request: MoveRequest, ctx: SkillContext) -> MoveResult:
-    """Fine-grained self-correction: Forward (0.25 m) / Left / Right (15 degrees), count times; reports collisions; never enters a keep-out zone."""
+    """Fine-grained self-correction: Forward (0.25 m) / Left / Right (15 degrees), count times; reports
+    collisions; never enters a keep-out zone."""
     state = _state(ctx)
     async with state.exclusive(ctx):
         executed = collisions = 0

@@ -157,7 +157,7 @@ class FramePairer:
         with self._lock:
             if self.intrinsics is None or not self._color or not self._depth:
                 return
-            for cs, rgb in reversed(self._color):
+            for cs, rgb in reversed(self._color):  # noqa: B007 - the pair found is used after the break
                 if cs <= self._last_emitted:
                     return
                 match = min(self._depth, key=lambda d: abs(d[0] - cs))

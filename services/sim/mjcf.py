@@ -76,7 +76,8 @@ def to_mjcf(scene: Scene, camera: CameraSpec) -> CompiledScene:
     {chr(10).join('    ' + a for a in assets).strip()}
   </asset>
   <worldbody>
-    <light directional="true" pos="{_f(cx, cy, 3)}" dir="0.3 0.2 -1" diffuse="0.35 0.35 0.35" specular="0 0 0" castshadow="false"/>
+    <light directional="true" pos="{_f(cx, cy, 3)}" dir="0.3 0.2 -1" diffuse="0.35 0.35 0.35" specular="0 0 0"
+           castshadow="false"/>
     <light directional="true" pos="{_f(cx, cy, 3)}" dir="-0.3 -0.2 -1" diffuse="0.2 0.2 0.2" specular="0 0 0" castshadow="false"/>
     {chr(10).join('    ' + g for g in geoms).strip()}
     <body name="agent" mocap="true" pos="0 0 {_f(camera.height_m)}">

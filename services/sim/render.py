@@ -68,7 +68,8 @@ class Renderer:
         mj.mj_camlight(self.model, self.data)
         mj.mjv_updateScene(self.model, self.data, self._opt, None, self._cam, mj.mjtCatBit.mjCAT_ALL, self._scene)
 
-    def render(self, x: float, y: float, yaw: float, *, instances: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    def render(self, x: float, y: float, yaw: float, *,
+               instances: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """RGB (H x W x 3 uint8), depth (H x W float32 metres) and instance ids (H x W int32) or None."""
         if self._closed:
             raise RuntimeError("renderer is closed")

@@ -113,7 +113,8 @@ class Skill(Generic[InputT, OutputT]):
             cancellable=self.cancellable,
         )
 
-    async def invoke(self, request: InputT, ctx: SkillContext, run_blocking: Callable[[Callable[[], Any]], Awaitable[Any]]) -> Any:
+    async def invoke(self, request: InputT, ctx: SkillContext,
+                     run_blocking: Callable[[Callable[[], Any]], Awaitable[Any]]) -> Any:
         """Run the handler: awaited on the loop, or on a worker thread when it is blocking."""
         args = (request, ctx) if self.takes_context else (request,)
         if self.blocking:

@@ -49,7 +49,8 @@ def test_the_tiny_model_loads_like_a_checkpoint(tiny_model: Path) -> None:
 
     config = AutoConfig.from_pretrained(tiny_model, local_files_only=True)
     assert config.model_type == "qwen2_5_vl"
-    assert {"config.json", "model.safetensors", "tokenizer.json", "processor_config.json"} <= {p.name for p in tiny_model.iterdir()}
+    files = {p.name for p in tiny_model.iterdir()}
+    assert {"config.json", "model.safetensors", "tokenizer.json", "processor_config.json"} <= files
 
 
 def test_images_go_in_prompt_order_with_smaller_history(policy) -> None:

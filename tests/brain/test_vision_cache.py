@@ -104,7 +104,7 @@ def test_same_logits_and_text_with_and_without_the_cache(tiny_model: Path, tools
     calls = EncoderCalls(cached.model)
     seen: set[bytes] = set()
     for inp in _decisions(_frames(12), tools):
-        keys = {frame_key(rgb, budget) for rgb, budget in zip(inp.images, cached.budgets(inp))}
+        keys = {frame_key(rgb, budget) for rgb, budget in zip(inp.images, cached.budgets(inp), strict=True)}
         new = len(keys - seen)
         seen |= keys
         before = len(calls.images)

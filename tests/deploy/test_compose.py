@@ -23,7 +23,6 @@ from pathlib import Path
 
 import httpx
 import pytest
-import zenoh
 
 from agentvln.shared.config import ZenohSettings
 from agentvln.shared.keys import Keys

@@ -200,8 +200,8 @@ def test_skills_readiness_metrics_and_map(http: httpx.Client, network: Network) 
     assert ready == {"ready": True, "router": True,
                      "services": {"brain": True, "perception": True, "planner": True, "sim": True}}
     metrics = http.get("/metrics").text
-    assert 'agentvln_tasks_submitted_total{robot="%s"}' % network.robot in metrics
-    assert 'agentvln_skill_latency_seconds_count{phase="perceive",robot="%s"}' % network.robot in metrics
+    assert f'agentvln_tasks_submitted_total{{robot="{network.robot}"}}' in metrics
+    assert f'agentvln_skill_latency_seconds_count{{phase="perceive",robot="{network.robot}"}}' in metrics
     assert 'agentvln_tasks{state="succeeded"}' in metrics
     picture = http.get(f"/v1/robots/{network.robot}/map.png")
     assert picture.status_code == 200 and picture.content[:8] == b"\x89PNG\r\n\x1a\n"

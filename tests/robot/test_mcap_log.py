@@ -126,7 +126,7 @@ def test_independent_ros2_decoder_agrees(recording: Path) -> None:
     seen: dict[str, int] = {}
     with open(recording, "rb") as stream:
         reader = make_reader(stream, decoder_factories=[DecoderFactory()])
-        for schema, channel, message, msg in reader.iter_decoded_messages(topics=list(TOPIC_TYPES)):
+        for schema, channel, _message, msg in reader.iter_decoded_messages(topics=list(TOPIC_TYPES)):
             assert schema.encoding == "ros2msg" and channel.message_encoding == "cdr"
             assert schema.name == TOPIC_TYPES[channel.topic]
             assert schema.data.decode() == ros2.message_definition(schema.name)

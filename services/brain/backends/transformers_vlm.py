@@ -96,7 +96,7 @@ class TransformersPolicy:
         if len(pieces) - 1 != len(inp.images):
             raise ValueError(f"the prompt has {len(pieces) - 1} <image> markers for {len(inp.images)} images")
         if images is None:
-            images = [fit_pixels(rgb, budget) for rgb, budget in zip(inp.images, self.budgets(inp))]
+            images = [fit_pixels(rgb, budget) for rgb, budget in zip(inp.images, self.budgets(inp), strict=True)]
         content: list[dict[str, Any]] = []
         for i, text in enumerate(pieces):
             if text:
@@ -145,7 +145,7 @@ class TransformersPolicy:
 
         assert self.vision is not None
         cache = self.vision.cache
-        frames = list(zip(inp.images, self.budgets(inp)))
+        frames = list(zip(inp.images, self.budgets(inp), strict=True))
         keys = [frame_key(rgb, budget) for rgb, budget in frames]
         found = [cache.get(key) for key in keys]
         missing = [i for i, f in enumerate(found) if f is None]
@@ -165,7 +165,7 @@ class TransformersPolicy:
                 pixel_values = torch.cat([rows[i] for i in missing])
                 grids = full["image_grid_thw"][missing]
             encoded = self.vision.encode(pixel_values.to(self.device), grids.to(self.device))
-            for i, features in zip(missing, encoded):
+            for i, features in zip(missing, encoded, strict=True):
                 found[i] = features
                 cache.put(keys[i], features)
             self.last_call = {"encode_s": time.perf_counter() - started}

@@ -51,7 +51,7 @@ def _corpus() -> list[str]:
         u, v = (i * 37) % 640, (i * 53) % 480
         lines.append(f"<frontiers_coord> ({u}, {v})")
         lines.append(f"<target> ({v}, {u})")
-        lines.append('{"name": "planner__navigate", "arguments": {"candidate": %d}}' % (i % 5))
+        lines.append(f'{{"name": "planner__navigate", "arguments": {{"candidate": {i % 5}}}}}')
         lines.append(" ".join(words[i % len(words):] + words[:i % len(words)]))
     return lines
 
