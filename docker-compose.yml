@@ -13,6 +13,9 @@
 # runs this file that way under a real engine. Variables: AGENTVLN_IMAGE, AGENTVLN_GATEWAY_PUBLISH,
 # AGENTVLN_ROUTER_PUBLISH, AGENTVLN_MEMLOCK, AGENTVLN_BODY, AGENTVLN_BRAIN_BACKEND (docs/deployment.md).
 #
+# Healthchecks: `python3 -m agentvln.shared.probe <service>/<skill>` (a describe query through the
+# router, ~0.15 s of CPU; `agentvln skills describe` answers the same at ~1 s) and the gateway's /healthz.
+#
 # Wiring is explicit: every process connects to tcp/router:7447 (no multicast scouting, which
 # Docker bridge networks drop). Zenoh shared memory and the services' payload inboxes (frames
 # passed by reference, docs/skill-protocol.md) need one /dev/shm, so every service joins the
@@ -69,7 +72,7 @@ services:
     volumes:
       - ./episodes:/opt/agentvln/episodes:ro
     healthcheck:
-      test: ["CMD", "agentvln", "skills", "describe", "sim/observe"]
+      test: ["CMD", "python3", "-m", "agentvln.shared.probe", "sim/observe"]
       interval: 10s
       timeout: 15s
       retries: 6
@@ -95,7 +98,7 @@ services:
     stop_signal: SIGTERM
     stop_grace_period: 5s
     healthcheck:
-      test: ["CMD", "agentvln", "skills", "describe", "robot/observe"]
+      test: ["CMD", "python3", "-m", "agentvln.shared.probe", "robot/observe"]
       interval: 10s
       timeout: 15s
       retries: 6
@@ -121,7 +124,7 @@ services:
       # the camera's height above the floor: 1.25 m in the simulator, ~0.42 m on the Go2's head
       AGENTVLN_PERCEPTION_CAMERA_HEIGHT: ${AGENTVLN_CAMERA_HEIGHT:-1.25}
     healthcheck:
-      test: ["CMD", "agentvln", "skills", "describe", "perception/perceive"]
+      test: ["CMD", "python3", "-m", "agentvln.shared.probe", "perception/perceive"]
       interval: 10s
       timeout: 15s
       retries: 6
@@ -131,7 +134,7 @@ services:
     <<: *agentvln
     command: ["serve", "planner"]
     healthcheck:
-      test: ["CMD", "agentvln", "skills", "describe", "planner/navigate"]
+      test: ["CMD", "python3", "-m", "agentvln.shared.probe", "planner/navigate"]
       interval: 10s
       timeout: 15s
       retries: 6
@@ -147,7 +150,7 @@ services:
     volumes:
       - ./models:/opt/agentvln/models:ro
     healthcheck:
-      test: ["CMD", "agentvln", "skills", "describe", "brain/submit"]
+      test: ["CMD", "python3", "-m", "agentvln.shared.probe", "brain/submit"]
       interval: 10s
       timeout: 15s
       retries: 6
