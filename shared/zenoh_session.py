@@ -7,6 +7,7 @@ turns an encoded message into the payload to send (large ones staged in shared m
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import resource
@@ -99,27 +100,28 @@ def _has_capability(bit: int) -> bool:
     return False
 
 
-_shm_decisions: dict[str, bool] = {}
-
-
 def shm_enabled(settings: ZenohSettings) -> bool:
     """Whether this process uses zenoh shared memory (``zenoh_shm``: on, off, or auto by the lock
     limit). Auto turns it off, with one warning, instead of letting zenoh fail to create its
     pools (an ERROR per connection, and no shared memory anyway)."""
     if settings.zenoh_shm != "auto":
         return settings.zenoh_shm == "on"
-    if "auto" not in _shm_decisions:
-        budget = memlock_budget_bytes()
-        needed = SHM_TRANSPORT_POOL_BYTES + SHM_POOL_BYTES + SHM_LOCK_MARGIN_BYTES
-        _shm_decisions["auto"] = budget is None or budget >= needed
-        if not _shm_decisions["auto"]:
-            log.warning(
-                "zenoh shared memory off: this process may lock %.0f MiB of memory (RLIMIT_MEMLOCK) and "
-                "zenoh's pools need %.0f MiB; large messages are copied through the network stack. "
-                "Raise the memlock limit (compose: AGENTVLN_MEMLOCK=-1; systemd: LimitMEMLOCK=infinity) "
-                "or set AGENTVLN_ZENOH_SHM=off to silence this",
-                (budget or 0) / 2**20, needed / 2**20)
-    return _shm_decisions["auto"]
+    return _shm_fits()
+
+
+@functools.cache
+def _shm_fits() -> bool:
+    """Decided once a process: the limit does not change under it."""
+    budget = memlock_budget_bytes()
+    needed = SHM_TRANSPORT_POOL_BYTES + SHM_POOL_BYTES + SHM_LOCK_MARGIN_BYTES
+    if budget is not None and budget < needed:
+        log.warning(
+            "zenoh shared memory off: this process may lock %.0f MiB of memory (RLIMIT_MEMLOCK) and "
+            "zenoh's pools need %.0f MiB; large messages are copied through the network stack. "
+            "Raise the memlock limit (compose: AGENTVLN_MEMLOCK=-1; systemd: LimitMEMLOCK=infinity) "
+            "or set AGENTVLN_ZENOH_SHM=off to silence this", budget / 2**20, needed / 2**20)
+        return False
+    return True
 
 
 def subscribe_estop(session: zenoh.Session, key: str, on_change: Callable[[bool], None]) -> zenoh.Subscriber:

@@ -83,11 +83,14 @@ def test_the_budget_counts_the_capability_and_raises_the_soft_limit(monkeypatch:
 
 
 def test_explicit_settings_win_over_the_limit(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(zenoh_session, "memlock_budget_bytes", lambda: 1024)
-    monkeypatch.setattr(zenoh_session, "_shm_decisions", {})
-    assert zenoh_session.shm_enabled(ZenohSettings(zenoh_shm="on"))
-    assert not zenoh_session.shm_enabled(ZenohSettings(zenoh_shm="off"))
-    assert not zenoh_session.shm_enabled(ZenohSettings(zenoh_shm="auto"))
-    monkeypatch.setattr(zenoh_session, "_shm_decisions", {})
-    monkeypatch.setattr(zenoh_session, "memlock_budget_bytes", lambda: None)
-    assert zenoh_session.shm_enabled(ZenohSettings(zenoh_shm="auto"))
+    try:
+        monkeypatch.setattr(zenoh_session, "memlock_budget_bytes", lambda: 1024)
+        zenoh_session._shm_fits.cache_clear()
+        assert zenoh_session.shm_enabled(ZenohSettings(zenoh_shm="on"))
+        assert not zenoh_session.shm_enabled(ZenohSettings(zenoh_shm="off"))
+        assert not zenoh_session.shm_enabled(ZenohSettings(zenoh_shm="auto"))
+        zenoh_session._shm_fits.cache_clear()
+        monkeypatch.setattr(zenoh_session, "memlock_budget_bytes", lambda: None)
+        assert zenoh_session.shm_enabled(ZenohSettings(zenoh_shm="auto"))
+    finally:
+        zenoh_session._shm_fits.cache_clear()  # later tests decide with the real limit
