@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import re
+import resource
 import shutil
 import subprocess
 import time
@@ -62,9 +63,9 @@ def docker_engine(log_dir: Path) -> Iterator[None]:
         try:
             wait_for(lambda: _engine_answers() or not daemon.alive(), 90, "dockerd to answer", interval=0.5)
         except TimeoutError:
-            pass
-        if not daemon.alive() or not _engine_answers():
-            pytest.fail(f"dockerd did not start:\n{daemon.output()[-3000:]}")
+            pytest.fail(f"dockerd did not answer in 90 s:\n{daemon.output()[-3000:]}")
+        if not daemon.alive():
+            pytest.fail(f"dockerd exited:\n{daemon.output()[-3000:]}")
         yield
     finally:
         daemon.stop(timeout=30)
@@ -110,7 +111,5 @@ def memlock_env() -> dict[str, str]:
     if probe.returncode == 0:
         return {}
     assert "rlimit" in probe.stderr, probe.stderr
-    import resource
-
     hard = resource.getrlimit(resource.RLIMIT_MEMLOCK)[1]
     return {"AGENTVLN_MEMLOCK": str(hard)}

@@ -48,7 +48,6 @@ class Compose:
     env: dict[str, str]
     http_port: int
     router_port: int
-    healthy_after_s: float = 0.0
 
     def run(self, *args: str, timeout: float = 300, check: bool = True) -> subprocess.CompletedProcess[str]:
         tool = shutil.which("docker-compose")
@@ -72,6 +71,10 @@ class Compose:
             found[service] = state.get("Health", {}).get("Status", state["Status"])
         return found
 
+    def all_healthy(self) -> bool:
+        health = self.health()
+        return health.keys() >= SERVICES and set(health.values()) == {"healthy"}
+
     def logs(self) -> dict[str, str]:
         return {service: (done := docker("logs", cid, check=False)).stdout + done.stderr
                 for service, cid in self.containers().items()}
@@ -93,23 +96,17 @@ def compose(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFac
               f"from a {build.context_bytes / 1e6:.1f} MB context")
         # .dockerignore keeps a checkout's .venv, data and artefacts out of the build (2 GB without it)
         assert build.context_bytes < 20e6, f"build context of {build.context_bytes / 1e6:.0f} MB"
-        stack = Compose(project=f"agentvln-test-{uuid.uuid4().hex[:8]}", http_port=free_port(),
-                        router_port=free_port(), env={})
-        stack.env = {
-            "AGENTVLN_IMAGE": IMAGE,
-            "AGENTVLN_GATEWAY_TOKEN": TOKEN,
-            "AGENTVLN_GATEWAY_PUBLISH": f"127.0.0.1:{stack.http_port}",
-            "AGENTVLN_ROUTER_PUBLISH": f"127.0.0.1:{stack.router_port}",
-            **memlock_env(),
-        }
+        http_port, router_port = free_port(), free_port()
+        stack = Compose(project=f"agentvln-test-{uuid.uuid4().hex[:8]}", http_port=http_port, router_port=router_port,
+                        env={"AGENTVLN_IMAGE": IMAGE, "AGENTVLN_GATEWAY_TOKEN": TOKEN,
+                             "AGENTVLN_GATEWAY_PUBLISH": f"127.0.0.1:{http_port}",
+                             "AGENTVLN_ROUTER_PUBLISH": f"127.0.0.1:{router_port}", **memlock_env()})
         failed = True
         try:
             started = time.monotonic()
             stack.run("up", "-d", timeout=600)
-            wait_for(lambda: set(stack.health().values()) == {"healthy"} and stack.health().keys() >= SERVICES,
-                     240, "every container to be healthy", interval=1.0)
-            stack.healthy_after_s = time.monotonic() - started
-            print(f"docker-compose up -d to every healthcheck healthy: {stack.healthy_after_s:.0f} s")
+            wait_for(stack.all_healthy, 240, "every container to be healthy", interval=1.0)
+            print(f"docker-compose up -d to every healthcheck healthy: {time.monotonic() - started:.0f} s")
             yield stack
             failed = request.session.testsfailed > failures_before
         finally:
@@ -137,8 +134,7 @@ def skills(compose: Compose) -> Iterator[SkillClient]:
 
 
 def test_every_service_is_healthy_and_the_image_runs_unprivileged(compose: Compose) -> None:
-    health = compose.health()
-    assert health.keys() >= SERVICES and set(health.values()) == {"healthy"}, health
+    assert compose.all_healthy(), compose.health()
     for service, cid in compose.containers().items():
         user = docker("exec", cid, "id", "-u").stdout.strip()
         assert user != "0", f"{service} runs as root"
