@@ -57,6 +57,11 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
+def listening(port: int) -> bool:
+    with socket.socket() as sock:
+        return sock.connect_ex(("127.0.0.1", port)) == 0
+
+
 class Pair:
     """A router and an echo process with zenoh shared memory ``shm`` ("on" / "off")."""
 
@@ -66,7 +71,10 @@ class Pair:
         env = {**os.environ, "AGENTVLN_ZENOH_SHM": shm}
         self.router = subprocess.Popen([AGENTVLN, "router", "--listen", self.endpoint], env=env,
                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        time.sleep(1.0)
+        deadline = time.monotonic() + 30
+        while not listening(port):
+            assert time.monotonic() < deadline and self.router.poll() is None, "the router did not start"
+            time.sleep(0.05)
         self.echo = subprocess.Popen([sys.executable, "-c", ECHO, self.endpoint, shm], env=env, cwd=REPO,
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         assert self.echo.stdout is not None and self.echo.stdout.readline().strip() == "ready"
