@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import time
 import zlib
 from collections.abc import AsyncIterator
 
@@ -33,23 +34,40 @@ class BrainState:
         self.queue = TaskQueue(settings.max_queued, settings.keep_finished)
         self.events = EventPublisher(session, settings.keys, settings.keep_event_tasks)
         self.builder = PromptBuilder()  # one per service: its conjunction draws continue across tasks
-        self._vlm: Policy | None = None
+        self._vlm: asyncio.Task[Policy] | None = None
 
-    def policy_for(self, task: Task) -> Policy:
+    def load_vlm(self) -> asyncio.Task[Policy]:
+        """The model, loaded once on a worker thread and kept for every task.
+
+        Importing transformers and reading the weights take seconds (tens on a busy CPU); on the event
+        loop they would stall every skill call, ``get`` and ``cancel`` included, for that long. A load that
+        failed is retried by the next task that needs it.
+        """
+        if self._vlm is None or (self._vlm.done() and self._vlm.exception() is not None):
+            self._vlm = asyncio.create_task(asyncio.to_thread(self._build_vlm), name="brain-load-model")
+            self._vlm.add_done_callback(_log_load_failure)
+        return self._vlm
+
+    def _build_vlm(self) -> Policy:
+        from agentvln.services.brain.backends.transformers_vlm import TransformersPolicy
+
+        s = self.settings
+        if s.model_path is None:
+            raise ValueError("the transformers backend needs AGENTVLN_BRAIN_MODEL_PATH")
+        started = time.perf_counter()
+        policy = TransformersPolicy(s.model_path, s.device, history_max_pixels=s.history_max_pixels,
+                                    vision_cache_frames=s.vision_cache_frames)
+        log.info("model %s loaded on %s in %.1f s", s.model_path, policy.device, time.perf_counter() - started)
+        return policy
+
+    async def policy_for(self, task: Task) -> Policy:
         """A task with scripted outputs replays them, whatever the configured backend."""
         s = self.settings
         backend = task.options.backend or s.backend
         if task.options.replay is not None or backend == "replay":
             return ReplayPolicy(task.options.replay or [])
         if backend == "transformers":
-            if self._vlm is None:  # loaded once, kept for every task
-                from agentvln.services.brain.backends.transformers_vlm import TransformersPolicy
-
-                if s.model_path is None:
-                    raise ValueError("the transformers backend needs AGENTVLN_BRAIN_MODEL_PATH")
-                self._vlm = TransformersPolicy(s.model_path, s.device, history_max_pixels=s.history_max_pixels,
-                                               vision_cache_frames=s.vision_cache_frames)
-            return self._vlm
+            return await asyncio.shield(self.load_vlm())  # a cancelled task leaves the load running for the next
         if backend == "openai":
             key = s.openai_api_key.get_secret_value() if s.openai_api_key else None
             return OpenAIPolicy(s.openai_base_url, s.openai_model, key, s.openai_timeout_s, s.openai_retries)
@@ -77,7 +95,7 @@ class BrainState:
             self.queue.running = task_id
             try:
                 try:
-                    policy = self.policy_for(task)
+                    policy = await self.policy_for(task)
                 except Exception as exc:  # a model that cannot load fails the task, not the brain
                     log.exception("no policy for task %s", task_id)
                     task.state, task.reason = TaskState.FAILED, f"error: backend: {exc}"
@@ -90,9 +108,16 @@ class BrainState:
                 self.queue.running = None
 
 
+def _log_load_failure(load: asyncio.Task[Policy]) -> None:
+    if not load.cancelled() and load.exception() is not None:
+        log.error("the model did not load (tasks that need it fail until it does): %s", load.exception())
+
+
 @contextlib.asynccontextmanager
 async def brain_lifespan(settings: BrainSettings, session: zenoh.Session) -> AsyncIterator[BrainState]:
     state = BrainState(settings, session)
+    if settings.backend == "transformers":
+        state.load_vlm()  # the first task should not wait for the weights; a failure is logged when a task asks
     worker = asyncio.create_task(state.worker())
     try:
         yield state
