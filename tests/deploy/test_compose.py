@@ -171,14 +171,19 @@ def test_the_zenoh_cli_reaches_a_skill_through_the_published_router_port(compose
 
 async def test_a_gateway_restart_mid_task_loses_no_event(compose: Compose, http: httpx.Client,
                                                           skills: SkillClient) -> None:
-    task = submit(http, "keep turning", options={"backend": "replay", "replay": [TURNS] * 40, "max_steps": 170})
+    # a task that runs until it is cancelled: the restart falls inside it however slow the machine is
+    task = submit(http, "keep turning", options={"backend": "replay", "replay": [TURNS] * 1000, "max_steps": 100_000})
     wait_for(lambda: http.get(f"/v1/tasks/{task['task_id']}").json()["decisions"] >= 2, 120, "decisions")
     compose.run("restart", "gateway", timeout=120)
-    assert (await skills.call("brain/get", {"task_id": task["task_id"]}, timeout=10))["state"] == "running"
     wait_for(lambda: compose.health().get("gateway") == "healthy", 120, "the gateway to be healthy again",
              interval=1.0)
+    running = await skills.call("brain/get", {"task_id": task["task_id"]}, timeout=10)
+    assert running["state"] == "running"
+    wait_for(lambda: http.get(f"/v1/tasks/{task['task_id']}").json()["decisions"] > running["decisions"], 120,
+             "decisions after the restart")
+    assert http.delete(f"/v1/tasks/{task['task_id']}").status_code == 202  # the client carries the token
     done = wait_terminal(http, task["task_id"], timeout=240)
-    assert done["state"] == "succeeded"
+    assert done["state"] == "cancelled"
     brain = await skills.call("brain/events", {"task_id": task["task_id"]}, timeout=10)
     wait_for(lambda: http.get(f"/v1/tasks/{task['task_id']}").json()["last_seq"] == len(brain["events"]) - 1, 30,
              "the gateway to catch up")
