@@ -43,7 +43,7 @@ def _shape_from(value: object) -> tuple[int, ...]:
     return tuple(value)
 
 
-def _data_bytes(data: object) -> bytes | memoryview:
+def _data_bytes(data: object) -> bytes | bytearray | memoryview:
     if isinstance(data, (bytes, bytearray, memoryview)):
         return data
     if isinstance(data, str):  # JSON form
@@ -79,7 +79,7 @@ def array_to_wire(array: np.ndarray) -> dict[str, Any]:
         array = array.astype(dtype.newbyteorder("<"))
     shape = list(array.shape)
     flat = array.reshape(-1) if array.flags.c_contiguous else array.flatten()  # flat: 0-d arrays too
-    return {"dtype": array.dtype.name, "shape": shape, "data": memoryview(flat).cast("B")}
+    return {"dtype": array.dtype.name, "shape": shape, "data": flat.data.cast("B")}
 
 
 def array_to_json(array: np.ndarray) -> dict[str, Any]:

@@ -131,8 +131,7 @@ def parse_attachment(raw: bytes | None) -> PeerInfo:
 
 def _parse_fields(raw: bytes) -> PeerInfo:
     try:
-        fields = dict(part.split("=", 1) if "=" in part else (part, "")
-                      for part in raw[len(ATTACHMENT_PREFIX):].decode("ascii").split())
+        fields = dict(part.partition("=")[::2] for part in raw[len(ATTACHMENT_PREFIX):].decode("ascii").split())
     except (UnicodeDecodeError, ValueError):
         return NO_PEER
     inbox = fields.get("inbox")
@@ -315,7 +314,7 @@ class _Inbox(_Mapped):
         block = np.frombuffer(self.mm, np.uint8, count=length, offset=offset)
         block.flags.writeable = False
         weakref.finalize(block, self._release, index, generation).atexit = False
-        return memoryview(block)
+        return block.data
 
     def _release(self, index: int, generation: int) -> None:
         """From the GC, on any thread: free now if the lock is free, else leave it to the holder."""

@@ -212,7 +212,7 @@ class _Staging:
 _staging = _Staging()
 
 
-def outgoing(message: Packed | bytes) -> bytes | zenoh.ZBytes:
+def outgoing(message: Packed | bytes) -> bytes | bytearray | zenoh.ZBytes:
     """The payload to hand zenoh for an encoded message: small ones as bytes, large ones staged
     in shared memory when there is room (fewer copies on the same host)."""
     if isinstance(message, (bytes, bytearray)):

@@ -207,8 +207,11 @@ class SkillClient:
         progress_sub = None
         if on_progress is not None:
             key = self.keys.progress(ref.service, ref.name, call_id)
-            progress_sub = self.session.declare_subscriber(key, zenoh.handlers.Callback(
-                lambda sample: _deliver_progress(sample, on_progress), indirect=True))
+
+            def deliver(sample: zenoh.Sample) -> None:
+                _deliver_progress(sample, on_progress)
+
+            progress_sub = self.session.declare_subscriber(key, zenoh.handlers.Callback(deliver, indirect=True))
         try:
             replies = self._get_sync(ref, f"{PARAM_CALL_ID}={call_id}", payload, encoding, timeout, by_ref)
         except BaseException:  # Ctrl-C in the middle: the skill must not go on for a caller that has gone
@@ -333,6 +336,7 @@ class SkillClient:
         if reply.err is not None:
             raise _error_from(name, reply.err, timeout)
         sample = reply.ok
+        assert sample is not None  # a reply is either an error or a sample
         attachment = sample.attachment
         peer = parse_attachment(attachment.to_bytes() if attachment is not None else None)
         known = PeerInfo(peer.host, peer.inbox)

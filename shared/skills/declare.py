@@ -21,7 +21,7 @@ import threading
 import typing
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
-from typing import Any, Generic, TypeVar
+from typing import Any, Generic, TypeVar, cast
 
 from pydantic import BaseModel
 
@@ -181,6 +181,7 @@ def make_skill(handler: Handler, service: str, *, tau: Tau, name: str | None = N
         raise ValueError(f"skill {skill_name}: give it a description (a docstring): it is what the VLM reads")
     return Skill(
         name=skill_name, service=service, description=text.strip(), tau=tau,
-        input_model=input_model, output_model=output_model, handler=handler,
+        input_model=cast("type[BaseModel]", input_model), output_model=cast("type[BaseModel]", output_model),
+        handler=handler,
         blocking=not inspect.iscoroutinefunction(handler), takes_context=len(params) == 2,
     )

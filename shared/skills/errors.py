@@ -7,15 +7,17 @@ not there from one that is slow from one that said no.
 
 from __future__ import annotations
 
+from enum import Enum
 from typing import Any
 
 
 class SkillError(Exception):
     """Raised by a handler: becomes an error reply ``{"error": code, "detail": detail}``."""
 
-    def __init__(self, code: str, detail: str = "", data: dict[str, Any] | None = None) -> None:
+    def __init__(self, code: str | Enum, detail: str = "", data: dict[str, Any] | None = None) -> None:
+        code = code.value if isinstance(code, Enum) else code  # a contract's error enum: its wire string
         super().__init__(f"{code}: {detail}" if detail else code)
-        self.code = code
+        self.code: str = code
         self.detail = detail
         self.data = data
 
