@@ -122,7 +122,6 @@ services:
     environment:
       <<: *env
       # the camera's height above the floor: 1.25 m in the simulator, ~0.42 m on the Go2's head
-      AGENTVLN_PERCEPTION_CAMERA_HEIGHT: ${AGENTVLN_CAMERA_HEIGHT:-1.25}
     healthcheck:
       test: ["CMD", "python3", "-m", "agentvln.shared.probe", "perception/perceive"]
       interval: 10s

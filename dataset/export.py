@@ -130,7 +130,7 @@ def _draw_markers(jpeg: bytes, pixels: list[tuple[float, float]]) -> bytes:
     import cv2
     import numpy as np
 
-    from agentvln.services.perception.overlay import MarkerStyle, draw_candidates, encode_image
+    from agentvln.shared.visual_prompt import MarkerStyle, draw_candidates, encode_image
     from agentvln.shared.messages import CandidateWaypoint
 
     rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)

@@ -99,8 +99,8 @@ class Pose(BaseModel):
         r = np.asarray(rotation, dtype=float)
         if r.shape != (3, 3) or not np.allclose(r @ r.T, np.eye(3), atol=1e-6) or np.linalg.det(r) < 0:
             raise ValueError("rotation must be a proper 3x3 orthonormal matrix")
-        t = tuple(float(c) for c in np.asarray(translation, dtype=float).reshape(3))
-        return cls(position=t, orientation=_quaternion_from_rotation(r))
+        x, y, z = (float(c) for c in np.asarray(translation, dtype=float).reshape(3))
+        return cls(position=(x, y, z), orientation=_quaternion_from_rotation(r))
 
     @classmethod
     def from_planar(cls, x: float, y: float, yaw: float, z: float = 0.0) -> Pose:
@@ -192,6 +192,26 @@ class CandidateWaypoint(BaseModel):
     source: Literal["frontier", "path", "truth"] = "frontier"
 
 
+class BodyGeometry(BaseModel):
+    """What a body says about itself that the other services plan and perceive with.
+
+    The body is the one place these are configured (the simulator's settings, the robot's mount and
+    footprint); perception, the planner and the brain read them from its state instead of keeping
+    copies. The defaults are the simulator's (the official R2R-CE agent), for a body that says nothing.
+    """
+
+    model_config = ConfigDict(frozen=True)
+
+    camera_height: float = Field(default=1.25, gt=0.0, le=3.0, description="optical centre above the floor, metres")
+    radius: float = Field(default=0.18, gt=0.0, le=1.5, description="the disc the body fits in, metres")
+    forward_step: float = Field(default=0.25, gt=0.0, le=2.0, description="metres per forward primitive")
+    turn_step_deg: float = Field(default=15.0, gt=0.0, le=180.0, description="degrees per turn primitive")
+
+
+DEFAULT_GEOMETRY = BodyGeometry()
+"""Assumed until a body has said otherwise."""
+
+
 class BodyState(BaseModel):
     """What a body (simulated or real) publishes on ``<ns>/<robot>/body/state``."""
 
@@ -206,6 +226,7 @@ class BodyState(BaseModel):
     collided: bool = Field(default=False, description="the last motion was blocked")
     scene_id: str | None = None
     episode_id: str | None = None
+    geometry: BodyGeometry | None = Field(default=None, description="the body's camera height, radius and steps")
 
 
 class BodyCommand(BaseModel):

@@ -1,4 +1,8 @@
-"""Visual prompts drawn on the frame: numbered markers at the candidates' pixels (the paper's figures)."""
+"""Visual prompts drawn on the frame: numbered markers at the candidates' pixels (the paper's figures).
+
+Shared because two sides draw them: perception's `perceive` (its ``overlay``) and the brain (the
+image a tools-dialect VLM sees, and the event thumbnails); the dataset draws the same for training.
+"""
 
 from __future__ import annotations
 

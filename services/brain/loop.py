@@ -10,25 +10,30 @@ from __future__ import annotations
 
 import base64
 import contextlib
-import json
 import math
 import logging
 import time
-from typing import Any
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
 
-from agentvln.services.brain.backends.base import DecisionInput, Policy
+from pydantic import BaseModel
+
+from agentvln.services.brain.backends.base import DecisionInput, Outcome, Policy
 from agentvln.services.brain.dialects import agentvln
 from agentvln.services.brain.dialects import tools as tools_dialect
-from agentvln.services.perception.overlay import MarkerStyle, draw_candidates, encode_image
 from agentvln.services.brain.settings import BrainSettings
 from agentvln.services.brain.tasks import EventPublisher, Task
-from agentvln.shared.messages import CandidateWaypoint, RGBDFrame, SkillCall, TaskState
+from agentvln.shared.contracts.body import BodyError, Observation, ObserveRequest
+from agentvln.shared.contracts.perception import PerceiveRequest, PerceiveResult
+from agentvln.shared.contracts.planner import MoveRequest, MoveResult, NavigateRequest, NavigateResult
+from agentvln.shared.messages import DEFAULT_GEOMETRY, CandidateWaypoint, RGBDFrame, SkillCall, TaskState
 from agentvln.shared.skills import SkillCallError, SkillClient, SkillReplyError, SkillTimeout, SkillUnavailable
+from agentvln.shared.visual_prompt import MarkerStyle, draw_candidates, encode_image
 
 log = logging.getLogger(__name__)
+ResultT = TypeVar("ResultT", bound=BaseModel)
 STAGES = {"waypoint": "global", "unknown": "global", "target": "local", "actions": "correction",
           "fail": "correction", "stop": "stop"}
 
@@ -48,12 +53,13 @@ class Runner:
         self.task, self.policy, self.client, self.settings = task, policy, client, settings
         self.events, self.builder, self.is_cancelled = events, builder, is_cancelled
         self.history: list[Any] = []
-        self.results: list[str] = []
+        self.results: list[Outcome] = []
         self.max_steps = task.options.max_steps or settings.max_steps
         self.max_seconds = task.options.max_seconds or settings.max_seconds
         self.dialect = task.options.dialect or settings.dialect
         self.tools: list[dict[str, Any]] | None = None
         self.last_dispatch_s = self.skill_s = self.policy_s = 0.0
+        self.geometry = DEFAULT_GEOMETRY  # the body's, from each observation
 
     async def run(self) -> None:
         task = self.task
@@ -85,28 +91,30 @@ class Runner:
         if time.time() - (t.started or time.time()) > self.max_seconds:
             raise TaskEnded(TaskState.FAILED, "budget: time")
 
-    async def _call(self, skill: str, request: dict[str, Any], timeout: float | None = None) -> Any:
+    async def _call(self, skill: str, request: BaseModel | dict[str, Any], output: type[ResultT] | None = None,
+                    timeout: float | None = None) -> Any:
         try:
-            return await self.client.call(skill, request, timeout=timeout or self.settings.skill_timeout_s)
+            return await self.client.call(skill, request, output=output,
+                                          timeout=timeout or self.settings.skill_timeout_s)
         except (SkillUnavailable, SkillTimeout) as exc:
             raise TaskEnded(TaskState.FAILED, f"error: {skill} did not answer ({exc})") from None
 
     async def _decide_once(self) -> None:
+        """One decision on one frame: every call after `observe` names the frame it is about (``seq``)."""
         s = self.settings
         t0 = time.perf_counter()
-        observed = await self._call(f"{s.body}/observe", {})
+        observed: Observation = await self._call(f"{s.body}/observe", ObserveRequest(), Observation)
+        frame = observed.frame
+        self.geometry = observed.state.geometry or self.geometry
         ta = time.perf_counter()
-        frame = RGBDFrame.model_validate(observed["frame"])
-        tb = time.perf_counter()
-        request: dict[str, Any] = {"frame": frame}
-        if self.task.options.map_source:
-            request["source"] = self.task.options.map_source
-        perceived = await self._call(f"{s.perception}/perceive", request)
+        perceived: PerceiveResult = await self._call(
+            f"{s.perception}/perceive", PerceiveRequest(frame=frame, source=self.task.options.map_source or "depth"),
+            PerceiveResult)
         tc = time.perf_counter()
-        candidates = [CandidateWaypoint.model_validate(c) for c in perceived["candidates"]]
+        candidates = perceived.candidates
         shown = agentvln.sample_history(len(self.history), s.history_frames)
         history = [self.history[i] for i in shown]
-        self.skill_s = (ta - t0) + (tc - tb)
+        self.skill_s = tc - t0
         self.policy_s = 0.0
         if self.dialect == "agentvln":
             record = await self._agentvln_decision(frame, candidates, history)
@@ -116,13 +124,13 @@ class Runner:
         self.task.decisions += 1
         total = time.perf_counter() - t0
         skill_s = self.skill_s + self.last_dispatch_s
-        record["latency"] = {"observe_s": ta - t0, "perceive_s": tc - tb, "policy_s": self.policy_s,
+        record["latency"] = {"observe_s": ta - t0, "perceive_s": tc - ta, "policy_s": self.policy_s,
                              "skill_s": self.last_dispatch_s, "brain_s": total - skill_s - self.policy_s}
         policy_call = getattr(self.policy, "last_call", None)  # the VLM's images encoded, cache hits, phases
         if policy_call:
             record["policy_call"] = dict(policy_call)
         self.events.publish(self.task, "decision", record["stage"], decision=self.task.decisions,
-                            candidates=[list(c.pixel) for c in candidates], steps=self.task.steps,
+                            frame_seq=frame.seq, candidates=[list(c.pixel) for c in candidates], steps=self.task.steps,
                             pose=_planar_pose(frame), image_size=[frame.intrinsics.width, frame.intrinsics.height],
                             frame_jpeg=_thumbnail(frame.rgb, s.event_frame_width), **record)
         if record["stage"] == "stop":
@@ -139,14 +147,14 @@ class Runner:
                **extra: Any) -> DecisionInput:
         return DecisionInput(instruction=self.task.instruction, prompt=prompt, images=images, frame=frame,
                              candidates=candidates, decision=self.task.decisions, client=self.client,
-                             body=self.settings.body, results=list(self.results), **extra)
+                             body=self.settings.body, results=list(self.results), geometry=self.geometry, **extra)
 
     async def _agentvln_decision(self, frame: RGBDFrame, candidates: list[CandidateWaypoint],
                                  history: list[Any]) -> dict[str, Any]:
         prompt = self.builder.build(self.task.instruction, [c.pixel for c in candidates], len(history))
         raw = await self._ask(self._input(frame, candidates, prompt, [*history, frame.rgb]))
         parsed = agentvln.parse(raw)
-        call, result = await self._dispatch(parsed, candidates)
+        call, result = await self._dispatch(parsed, candidates, frame)
         return {"stage": STAGES[parsed.kind], "prompt": prompt[:300], "raw": raw,
                 "parsed": {"kind": parsed.kind, "pixel": parsed.pixel, "actions": list(parsed.actions)},
                 "call": call, "result": result}
@@ -173,22 +181,26 @@ class Runner:
                 break
             if not call.skill.startswith("perception/") or round_ == self.settings.qd_rounds:
                 break
-            answer = await self._perception_answer(call)
+            answer = await self._perception_answer(call, frame)
             answers.append(answer)
             queries.append({"call": call.model_dump(), "answer": answer})
-        stage, dispatched, result = await self._dispatch_tool(call)
+        stage, dispatched, result = await self._dispatch_tool(call, candidates, frame)
         return {"stage": stage, "prompt": prompt[:300], "raw": raw, "queries": queries,
                 "parsed": call.model_dump() if call else None, "call": dispatched, "result": result}
 
-    async def _perception_answer(self, call: SkillCall) -> str:
+    async def _perception_answer(self, call: SkillCall, frame: RGBDFrame) -> str:
+        """A QD-PCoT question answered in words; a pixel in it refers to this decision's frame."""
         started = time.perf_counter()
         try:
-            result = await self._call(call.skill, call.arguments)
+            request, output = tools_dialect.perception_request(call, frame.seq)
+            result = await self._call(call.skill, request, output)
+        except tools_dialect.ToolArgumentError as exc:
+            return f"error: bad arguments: {exc}"
         except SkillReplyError as exc:
             return f"error: {exc.code}: {exc.detail}"
         finally:
             self.skill_s += time.perf_counter() - started
-        return str(result.get("answer") or json.dumps(result)[:400])
+        return tools_dialect.answer_text(result)
 
     async def _tool_list(self) -> list[dict[str, Any]]:
         if self.tools is None:
@@ -199,54 +211,69 @@ class Runner:
             self.tools = tools_dialect.openai_tools(found)
         return self.tools
 
-    async def _dispatch_tool(self, call: SkillCall | None) -> tuple[str, dict | None, Any]:
+    async def _dispatch_tool(self, call: SkillCall | None, candidates: list[CandidateWaypoint],
+                             frame: RGBDFrame) -> tuple[str, dict[str, Any] | None, Any]:
         self.last_dispatch_s = 0.0
         if call is not None and call.skill == "done":
             return "stop", None, None
-        if call is None or call.skill.startswith("perception/"):
-            # unparseable, or still asking after the last round: the official fallback, one FORWARD
-            call = SkillCall(skill=f"{self.settings.planner}/move", arguments={"action": "forward", "count": 1})
-        arguments = dict(call.arguments)
-        if call.skill.endswith("/navigate"):
-            arguments.setdefault("max_steps", max(1, self.max_steps - self.task.steps))
-            stage = "global" if "candidate" in arguments else "local"
-        else:
-            stage = "correction"
-        result = await self._run_skill({"skill": call.skill, "arguments": arguments})
-        return stage, {"skill": call.skill, "arguments": arguments}, result
+        remaining = max(1, self.max_steps - self.task.steps)
+        request: NavigateRequest | MoveRequest
+        try:
+            if call is None or call.skill.startswith("perception/"):
+                raise tools_dialect.ToolArgumentError("no motion")
+            request = tools_dialect.motion_request(call, candidates, frame.seq, remaining)
+        except tools_dialect.ToolArgumentError as exc:
+            if call is not None and not call.skill.startswith("perception/"):
+                self.results.append(Outcome(skill=call.skill, error="bad_arguments"))
+                log.info("task %s: %s %s: %s; moving forward", self.task.task_id, call.skill, call.arguments, exc)
+            # unparseable, unusable, or still asking after the last round: the official fallback, one FORWARD
+            request = MoveRequest(action="forward", count=1)
+        skill = f"{self.settings.planner}/{'navigate' if isinstance(request, NavigateRequest) else 'move'}"
+        stage = "correction" if isinstance(request, MoveRequest) else "global" if request.waypoint else "local"
+        result = await self._run_skill(skill, request)
+        return stage, {"skill": skill, "arguments": request.model_dump(mode="json", exclude_none=True)}, result
 
-    async def _dispatch(self, parsed: agentvln.Parsed, candidates: list[CandidateWaypoint]) -> tuple[dict | None, Any]:
+    async def _dispatch(self, parsed: agentvln.Parsed, candidates: list[CandidateWaypoint],
+                        frame: RGBDFrame) -> tuple[dict[str, Any] | None, Any]:
         s, remaining = self.settings, max(1, self.max_steps - self.task.steps)
         self.last_dispatch_s = 0.0
         if parsed.kind == "stop":
             return None, None
+        request: NavigateRequest | MoveRequest
         if parsed.kind in ("waypoint", "unknown", "target"):
             assert parsed.pixel is not None
             index = agentvln.snap(parsed.pixel, [c.pixel for c in candidates]) if parsed.kind != "target" else None
-            goal = {"candidate": candidates[index].id} if index is not None else {"pixel": list(parsed.pixel)}
-            call = {"skill": f"{s.planner}/navigate", "arguments": {**goal, "max_steps": remaining}}
+            if index is not None:  # the waypoint as perceive offered it: the planner needs no copy of that reply
+                request = NavigateRequest(waypoint=candidates[index], max_steps=remaining)
+            else:  # a target pixel, resolved in the frame it was picked in
+                request = NavigateRequest(pixel=parsed.pixel, frame_seq=frame.seq, max_steps=remaining)
+            skill = f"{s.planner}/navigate"
         else:
             actions = list(parsed.actions) if parsed.kind == "actions" else ["forward"]  # the official fallback
-            call = {"skill": f"{s.planner}/move", "arguments": {"action": actions[0], "count": _run_length(actions)}}
-        return call, await self._run_skill(call)
+            request = MoveRequest(action=actions[0], count=_run_length(actions))
+            skill = f"{s.planner}/move"
+        call = {"skill": skill, "arguments": request.model_dump(mode="json", exclude_none=True)}
+        return call, await self._run_skill(skill, request)
 
-    async def _run_skill(self, call: dict[str, Any]) -> Any:
+    async def _run_skill(self, skill: str, request: NavigateRequest | MoveRequest) -> dict[str, Any]:
         """One motion skill call: steps counted, e-stop ends the task, refusals recorded and survived."""
         started = time.perf_counter()
+        output = NavigateResult if isinstance(request, NavigateRequest) else MoveResult
         try:
-            result = await self._call(call["skill"], call["arguments"])
+            result: NavigateResult | MoveResult = await self._call(skill, request, output)
         except SkillReplyError as exc:
             self.last_dispatch_s = time.perf_counter() - started
-            if exc.code == "estop":
+            if exc.code == BodyError.ESTOP:
                 raise TaskEnded(TaskState.CANCELLED, "estop") from None
-            self.results.append(f"{call['skill']} failed: {exc.code}")
+            self.results.append(Outcome(skill=skill, error=exc.code))
             return {"error": exc.code, "detail": exc.detail}
         self.last_dispatch_s = time.perf_counter() - started
-        self.task.steps += int(result.get("steps", result.get("executed", 0)))
-        if result.get("reason") == "estop":
+        steps = result.steps if isinstance(result, NavigateResult) else result.executed
+        self.task.steps += steps
+        if result.reason == "estop":
             raise TaskEnded(TaskState.CANCELLED, "estop")
-        self.results.append(f"{call['skill']}: {result.get('reason')}")
-        return result
+        self.results.append(Outcome(skill=skill, reason=result.reason, steps=steps))
+        return result.model_dump(mode="json", exclude_none=True)
 
 
 def _planar_pose(frame: RGBDFrame) -> dict[str, float]:

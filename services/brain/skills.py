@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-from pydantic import BaseModel, Field
-
 from agentvln.services.brain.state import BrainState
-from agentvln.services.brain.tasks import Task, TaskOptions
-from agentvln.shared.messages import TaskEvent, TaskState
+from agentvln.shared.contracts.brain import (BrainError, EventList, EventsRequest, ListRequest, SubmitRequest, TaskList,
+                                             TaskRef)
+from agentvln.shared.messages import Task, TaskState
 from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
 
 skills = SkillSet("brain")
@@ -16,26 +15,16 @@ def _state(ctx: SkillContext) -> BrainState:
     return ctx.state  # type: ignore[no-any-return]
 
 
-class SubmitRequest(BaseModel):
-    instruction: str = Field(min_length=1, max_length=4000)
-    episode_id: str | None = Field(default=None, max_length=128, description="recorded with the task (evaluation)")
-    options: TaskOptions = Field(default_factory=TaskOptions)
-
-
 @skills.skill(tau=Tau.PLANNING)
 async def submit(request: SubmitRequest, ctx: SkillContext) -> Task:
     """Queue a navigation instruction as a task; it runs when the body is free. Returns the task."""
     state = _state(ctx)
     if state.settings.backend == "replay" and request.options.replay is None:
-        raise SkillError("bad_options", "the replay backend needs options.replay (the scripted outputs)")
+        raise SkillError(BrainError.BAD_OPTIONS, "the replay backend needs options.replay (the scripted outputs)")
     try:
         return state.queue.new(request.instruction.strip(), request.options, request.episode_id)
     except OverflowError as exc:
-        raise SkillError("queue_full", str(exc)) from None
-
-
-class TaskRef(BaseModel):
-    task_id: str = Field(min_length=1, max_length=64)
+        raise SkillError(BrainError.QUEUE_FULL, str(exc)) from None
 
 
 @skills.skill(tau=Tau.PERCEPTION)
@@ -43,7 +32,7 @@ async def get(request: TaskRef, ctx: SkillContext) -> Task:
     """A task's state, reason, steps and decisions."""
     task = _state(ctx).queue.tasks.get(request.task_id)
     if task is None:
-        raise SkillError("unknown_task", f"no task {request.task_id!r}")
+        raise SkillError(BrainError.UNKNOWN_TASK, f"no task {request.task_id!r}")
     return task
 
 
@@ -53,22 +42,10 @@ async def cancel(request: TaskRef, ctx: SkillContext) -> Task:
     state = _state(ctx)
     task = state.queue.tasks.get(request.task_id)
     if task is None:
-        raise SkillError("unknown_task", f"no task {request.task_id!r}")
+        raise SkillError(BrainError.UNKNOWN_TASK, f"no task {request.task_id!r}")
     if not task.state.terminal:
         await state.cancel(task)
     return task
-
-
-class EventsRequest(BaseModel):
-    task_id: str = Field(min_length=1, max_length=64)
-    after: int = Field(default=-1, ge=-1, description="return events with seq greater than this")
-    limit: int = Field(default=1000, ge=1, le=10_000)
-
-
-class EventList(BaseModel):
-    task: Task
-    events: list[TaskEvent]
-    more: bool = Field(description="more events follow the last one returned")
 
 
 @skills.skill(tau=Tau.PERCEPTION)
@@ -80,16 +57,8 @@ async def events(request: EventsRequest, ctx: SkillContext) -> EventList:
     if task is not None and found is None and task.state is TaskState.QUEUED:
         found = []  # waiting behind another task: known, with nothing to tell yet
     if task is None or found is None:
-        raise SkillError("unknown_task", f"no events kept for task {request.task_id!r}")
+        raise SkillError(BrainError.UNKNOWN_TASK, f"no events kept for task {request.task_id!r}")
     return EventList(task=task, events=found[:request.limit], more=len(found) > request.limit)
-
-
-class ListRequest(BaseModel):
-    limit: int = Field(default=50, ge=1, le=1000)
-
-
-class TaskList(BaseModel):
-    tasks: list[Task]
 
 
 @skills.skill(tau=Tau.PERCEPTION, name="list")

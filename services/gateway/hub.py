@@ -18,6 +18,7 @@ from typing import Any
 import zenoh
 from pydantic import ValidationError
 
+from agentvln.shared.contracts.brain import BrainError, EventList, EventsRequest, ListRequest, TaskList, TaskRef
 from agentvln.services.gateway.metrics import Metrics
 from agentvln.services.gateway.settings import GatewaySettings
 from agentvln.services.gateway.store import TaskStore
@@ -142,7 +143,7 @@ class EventHub:
 
     async def _fetch_record(self, robot: str, task_id: str) -> None:
         with contextlib.suppress(SkillCallError):
-            task = await self.client(robot).call("brain/get", {"task_id": task_id}, output=Task,
+            task = await self.client(robot).call("brain/get", TaskRef(task_id=task_id), output=Task,
                                                  timeout=self.settings.skill_timeout_s)
             self.store.upsert_task(task, robot)
             self.notify(task_id)
@@ -157,18 +158,18 @@ class EventHub:
                 seqs = self.store.event_seqs(task_id)
                 after = _contiguous_end(seqs)
                 try:
-                    reply = await self.client(robot).call("brain/events",
-                                                          {"task_id": task_id, "after": after, "limit": 200},
-                                                          timeout=self.settings.skill_timeout_s)
+                    reply = await self.client(robot).call(
+                        "brain/events", EventsRequest(task_id=task_id, after=after, limit=200), output=EventList,
+                        timeout=self.settings.skill_timeout_s)
                 except SkillReplyError as exc:
-                    if exc.code == "unknown_task":
+                    if exc.code == BrainError.UNKNOWN_TASK:
                         self._orphan(robot, task_id, "error: the brain no longer knows this task (it restarted)")
                     return
-                for raw in reply["events"]:
-                    self.ingest(TaskEvent.model_validate(raw), robot)
-                self.store.upsert_task(Task.model_validate(reply["task"]), robot)
+                for event in reply.events:
+                    self.ingest(event, robot)
+                self.store.upsert_task(reply.task, robot)
                 self.notify(task_id)
-                if not reply.get("more"):
+                if not reply.more:
                     return
         except SkillCallError as exc:
             log.info("cannot catch up task %s yet: %s", task_id, exc)
@@ -202,11 +203,11 @@ class EventHub:
     async def _discover(self, robot: str) -> None:
         """Tasks the brain has that the store does not (submitted while the gateway was away)."""
         try:
-            reply = await self.client(robot).call("brain/list", {"limit": 100}, timeout=self.settings.skill_timeout_s)
+            reply = await self.client(robot).call("brain/list", ListRequest(limit=100), output=TaskList,
+                                                  timeout=self.settings.skill_timeout_s)
         except SkillCallError:
             return
-        for raw in reply.get("tasks", []):
-            task = Task.model_validate(raw)
+        for task in reply.tasks:
             row = self.store.get(task.task_id)
             if row is None or (not row.task.state.terminal and task.state.terminal) or not row.task.instruction:
                 self.store.upsert_task(task, robot)

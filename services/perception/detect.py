@@ -20,23 +20,11 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from agentvln.services.sim.furniture import CATEGORIES
+from agentvln.shared.contracts.vocabulary import (COLOUR_NAMES, COLOUR_WORDS, STRUCTURE, colour_score,  # noqa: F401 - re-exported
+                                                   known_labels, label_matches)
 from agentvln.shared.geometry import backproject_to_world, floor_distance_and_bearing
 from agentvln.shared.messages import RGBDFrame
 
-STRUCTURE = {"wall", "floor", "ceiling"}
-
-# Basic colour terms a pixel can be named with (Berlin & Kay's eleven, plus beige).
-COLOUR_NAMES = ("black", "grey", "white", "red", "orange", "yellow", "green", "blue", "purple", "pink", "brown",
-                "beige")
-# Words people use for colours -> the names above that count as that colour. Silver cannot be told from
-# grey or white without specular cues, so it accepts either.
-COLOUR_WORDS: dict[str, tuple[str, ...]] = {
-    **{name: (name,) for name in COLOUR_NAMES},
-    "gray": ("grey",), "silver": ("grey", "white"), "cream": ("beige", "white"), "ivory": ("white", "beige"),
-    "tan": ("beige", "brown"), "violet": ("purple",), "navy": ("blue",), "golden": ("yellow",), "gold": ("yellow",),
-    "wooden": ("brown",),
-}
 MIN_COLOUR_FRACTION = 0.05  # names covering less of the mask are left out of ``colours``
 
 
@@ -198,30 +186,6 @@ def colour_fractions(rgb: np.ndarray) -> dict[str, float]:
     counts = np.bincount(name_colours(rgb), minlength=len(COLOUR_NAMES)) / len(rgb)
     order = np.argsort(-counts, kind="stable")
     return {COLOUR_NAMES[i]: round(float(counts[i]), 3) for i in order if counts[i] >= MIN_COLOUR_FRACTION}
-
-
-def colour_score(colours: dict[str, float], word: str) -> float:
-    """How much of an object is the colour a person named (``COLOUR_WORDS`` synonyms); 0 for unknown words."""
-    return sum(colours.get(name, 0.0) for name in COLOUR_WORDS.get(word.lower(), ()))
-
-
-def label_matches(label: str, query: str) -> bool:
-    """'couch' matches sofa, 'refrigerator' matches fridge: the categories' synonyms."""
-    q = query.strip().lower().replace("_", " ")
-    if q in (label, label.replace("_", " ")):
-        return True
-    words = CATEGORIES[label].words if label in CATEGORIES else ()
-    return q in words or (q.endswith("s") and q[:-1] in words)
-
-
-def known_labels() -> dict[str, str]:
-    """Every word a person may use for an object -> the category it names."""
-    out = {}
-    for name, cat in CATEGORIES.items():
-        out[name.replace("_", " ")] = name
-        for w in cat.words:
-            out[w] = name
-    return out
 
 
 def bearing_words(bearing: float) -> str:

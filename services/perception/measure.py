@@ -12,7 +12,6 @@ import math
 import re
 from dataclasses import dataclass
 
-from pydantic import BaseModel, Field
 from typing import Literal
 
 import numpy as np
@@ -20,7 +19,8 @@ import numpy as np
 from agentvln.services.perception.detect import Detection, bearing_words, known_labels, label_matches
 from agentvln.services.perception.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 from agentvln.services.perception.pixel import PixelOutOfImage, pixel_to_world
-from agentvln.shared.messages import RGBDFrame
+from agentvln.shared.contracts.perception import Answer
+from agentvln.shared.messages import DEFAULT_GEOMETRY, RGBDFrame
 
 Direction = Literal["ahead", "left", "right"]
 _PIXEL = re.compile(r"[<(\[]\s*(-?\d+(?:\.\d+)?)\s*,\s*(-?\d+(?:\.\d+)?)\s*[>)\]]")
@@ -35,22 +35,6 @@ class Question:
     pixel: tuple[float, float] | None = None
     label: str | None = None
     direction: Direction | None = None
-
-
-class Answer(BaseModel):
-    """A measured answer: the `measure` skill's reply."""
-
-    answered: bool = Field(description="false: the question could not be answered (the text says why)")
-    answer: str
-    kind: str | None = None
-    distance: float | None = None
-    bearing: float | None = None
-    pixel: tuple[float, float] | None = None
-    world: tuple[float, float, float] | None = None
-    label: str | None = None
-    bounded_by: Literal["obstacle", "unknown", "range"] | None = Field(
-        default=None, description="free space: what ends it - an obstacle, unmapped space (the distance is a "
-                                  "lower bound), or the 8 m range")
 
 
 def parse_question(text: str) -> tuple[Question | None, str | None]:
@@ -77,7 +61,7 @@ def parse_question(text: str) -> tuple[Question | None, str | None]:
 
 
 def answer_pixel(frame: RGBDFrame, pixel: tuple[float, float], label: str | None = None,
-                 camera_height: float = 1.25) -> Answer:
+                 camera_height: float = DEFAULT_GEOMETRY.camera_height) -> Answer:
     try:
         point = pixel_to_world(frame, *pixel, camera_height=camera_height)
     except PixelOutOfImage as exc:

@@ -16,17 +16,18 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from agentvln.shared.contracts.vocabulary import Occupancy
 from agentvln.shared.geometry import depth_to_world_points
-from agentvln.shared.messages import RGBDFrame
+from agentvln.shared.messages import DEFAULT_GEOMETRY, RGBDFrame
 
-UNKNOWN, FREE, OCCUPIED = 0, 1, 2
+UNKNOWN, FREE, OCCUPIED = int(Occupancy.UNKNOWN), int(Occupancy.FREE), int(Occupancy.OCCUPIED)
 HIT_CHANNELS = 5  # OccupancyMap.hits: sum dx, sum dy, sum dx^2, sum dy^2, count
 
 
 @dataclass(frozen=True)
 class MapConfig:
     resolution: float = 0.05
-    camera_height: float = 1.25  # floor = camera z - camera_height
+    camera_height: float = DEFAULT_GEOMETRY.camera_height  # floor = camera z - camera_height; the body's
     floor_band: float = 0.08  # |z - floor| below this: floor
     obstacle_band: tuple[float, float] = (0.10, 1.80)  # heights (above the floor) that block the robot
     max_range: float = 6.0  # metres; depth beyond is not trusted

@@ -9,7 +9,7 @@ from typing import Literal
 import numpy as np
 
 from agentvln.shared.geometry import backproject_to_camera, camera_to_world, floor_distance_and_bearing, pixel_rays
-from agentvln.shared.messages import RGBDFrame
+from agentvln.shared.messages import DEFAULT_GEOMETRY, RGBDFrame
 
 
 class PixelOutOfImage(ValueError):
@@ -37,7 +37,7 @@ def robust_depth(depth: np.ndarray, u: float, v: float, radius: int = 3) -> floa
 
 
 def pixel_to_world(frame: RGBDFrame, u: float, v: float, *, radius: int = 3, floor_z: float | None = None,
-                   camera_height: float = 1.25) -> PixelPoint:
+                   camera_height: float = DEFAULT_GEOMETRY.camera_height) -> PixelPoint:
     """Back-project (u, v) with the patch depth; with no depth there, intersect the ray with the floor."""
     k = frame.intrinsics
     if not (math.isfinite(u) and math.isfinite(v)) or not (-0.5 <= u < k.width - 0.5 and -0.5 <= v < k.height - 0.5):

@@ -15,7 +15,10 @@ class PerceptionSettings(ServiceSettings):
 
     body: str = Field(default="sim", description="service whose `observe` skill gives frames")
     frame_max_age_s: float = Field(default=0.5, gt=0, description="older topic frames are refreshed via observe")
-    camera_height: float = Field(default=1.25, gt=0.1, lt=3.0, description="camera above the floor, metres")
+    perceived_frames: int = Field(default=8, ge=1, le=256,
+                                  description="perceived frames held for pixels that name their frame_seq")
+    camera_height: float | None = Field(default=None, gt=0.1, lt=3.0,
+                                        description="camera above the floor, metres; default: what the body's state says")
     resolution: float = Field(default=0.05, ge=0.01, le=0.2, description="map cell size, metres")
     max_range: float = Field(default=6.0, gt=0.5, le=20, description="depth trusted up to this, metres")
     max_extent: float = Field(default=80.0, ge=10, le=400, description="map side length at most, metres")
@@ -24,7 +27,8 @@ class PerceptionSettings(ServiceSettings):
     safety_distance: float = Field(default=0.25, ge=0.0, le=1.0, description="candidates keep this from obstacles")
     min_spacing: float = Field(default=0.5, ge=0.0, le=5.0)
     occlusion_tolerance: float = Field(default=0.2, ge=0.0, le=2.0)
-    robot_radius: float = Field(default=0.18, gt=0.0, le=1.0, description="for the costmap and navigable area")
+    robot_radius: float | None = Field(default=None, gt=0.0, le=1.5,
+                                       description="for the costmap; default: the radius the body's state says")
     costmap_margin: float = Field(default=0.1, ge=0.0, le=1.0, description="inflation beyond the radius")
     detector: str = Field(
         default="sim-instances",

@@ -4,21 +4,22 @@ from __future__ import annotations
 
 import asyncio
 import math
-from typing import Literal
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, Field, field_validator
 
 from agentvln.services.perception.candidates import candidates_from_map
 from agentvln.services.perception.detect import Detection, label_matches
-from agentvln.services.perception.measure import HELP, Answer, answer_free_space, answer_object, answer_pixel, parse_question
+from agentvln.services.perception.measure import HELP, answer_free_space, answer_object, answer_pixel, parse_question
 from agentvln.services.perception.occupancy import FREE, OCCUPIED, UNKNOWN
-from agentvln.services.perception.overlay import MarkerStyle, draw_candidates, encode_image
+from agentvln.shared.visual_prompt import MarkerStyle, draw_candidates, encode_image
 from agentvln.services.perception.pixel import PixelOutOfImage, pixel_to_world as _pixel_to_world
 from agentvln.services.perception.state import PerceptionState
-from agentvln.shared.arrays import Blob, NDArray
-from agentvln.shared.messages import CandidateWaypoint, RGBDFrame
+from agentvln.shared.contracts.perception import (Answer, DetectedObject, DetectRequest, DetectResult, MapRequest,
+                                                  MapResult, MeasureRequest, PerceiveRequest, PerceiveResult,
+                                                  PerceptionError, PixelRequest, PixelResult)
+from agentvln.shared.contracts.vocabulary import Cost
+from agentvln.shared.messages import RGBDFrame
 from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
 
 skills = SkillSet("perception")
@@ -35,29 +36,6 @@ def _heading(frame: RGBDFrame) -> float:
 
 # -- perceive ------------------------------------------------------------------------------------
 
-class PerceiveRequest(BaseModel):
-    frame: RGBDFrame | None = Field(default=None, description="a frame to use; default: the body's latest")
-    source: Literal["depth", "truth"] = Field(
-        default="depth", description="depth: the map built from depth and pose; truth: the simulator's privileged map")
-    overlay: bool = Field(default=False, description="also return the frame with numbered markers drawn")
-    overlay_format: Literal["jpeg", "png"] = "jpeg"
-    marker_radius: int = Field(default=11, ge=2, le=60)
-    marker_colour: tuple[int, int, int] = Field(default=(40, 200, 60), description="RGB")
-    numbers: bool = True
-    reset_map: bool = Field(default=False, description="start a new map first")
-
-
-class PerceiveResult(BaseModel):
-    candidates: list[CandidateWaypoint]
-    source: Literal["depth", "truth"]
-    frame_seq: int
-    pose: tuple[float, float, float] = Field(description="camera x, y and heading (radians) of this decision")
-    image_size: tuple[int, int] = Field(description="(width, height) the pixels refer to")
-    coordinates: str = Field(description="the candidates as the official prompt writes them: [(u, v), ...]")
-    overlay: Blob | None = Field(default=None, description="JPEG/PNG of the frame with the visual prompts")
-    explored_m2: float
-
-
 @skills.skill(tau=Tau.PERCEPTION)
 async def perceive(request: PerceiveRequest, ctx: SkillContext) -> PerceiveResult:
     """Integrate the latest RGB-D frame into the map and return the candidate waypoints in view (visual prompts)."""
@@ -68,12 +46,12 @@ async def perceive(request: PerceiveRequest, ctx: SkillContext) -> PerceiveResul
             state.reset()
         state.integrate_pending()
         state.integrate(frame)
-        state.decision = frame  # what pixel_to_world and measure's pixels refer to from now on
+        state.remember(frame)  # what pixels picked in this image refer to (pixel_to_world, measure)
         if request.source == "truth":
-            truth = state.truth_map()
+            truth = await state.truth_map()
             half_fov = math.atan((frame.intrinsics.width / 2) / frame.intrinsics.fx)
             truth.reveal(frame.pose.position[0], frame.pose.position[1], _heading(frame), half_fov)
-            floor = frame.pose.position[2] - state.settings.camera_height
+            floor = frame.pose.position[2] - state.camera_height
             candidates = candidates_from_map(truth.map, frame, state.candidate_config, classes=truth.classes(),
                                              source="truth", floor_z=floor)
         else:
@@ -95,37 +73,12 @@ async def perceive(request: PerceiveRequest, ctx: SkillContext) -> PerceiveResul
 
 # -- pixel_to_world ----------------------------------------------------------------------------
 
-class PixelRequest(BaseModel):
-    u: float
-    v: float
-    patch_radius: int = Field(default=3, ge=0, le=20, description="median depth over a (2r+1)^2 patch")
-    frame: RGBDFrame | None = Field(default=None, description="default: the frame of the last perceive, else the latest")
-
-    @field_validator("u", "v")
-    @classmethod
-    def _finite(cls, value: float) -> float:
-        if not math.isfinite(value):
-            raise ValueError("must be a finite number")
-        return value
-
-
-class PixelResult(BaseModel):
-    world: tuple[float, float, float]
-    camera: tuple[float, float, float] = Field(description="in the frame's camera frame (x right, y down, z forward)")
-    depth: float
-    method: Literal["depth", "floor_ray"] = Field(description="floor_ray: no depth there, the ray met the floor")
-    distance: float
-    bearing: float
-    frame_seq: int
-
-
-async def _frame_for(state: PerceptionState, given: RGBDFrame | None) -> RGBDFrame:
-    """The frame a pixel refers to: the given one, else the last `perceive`'s (the image the brain saw),
-    else the body's latest."""
+async def _frame_for(state: PerceptionState, seq: int | None, given: RGBDFrame | None = None) -> RGBDFrame:
+    """The frame a pixel refers to: the given one, else the perceived frame ``seq``, else the body's latest."""
     if given is not None:
         return given
-    if state.decision is not None:
-        return state.decision
+    if seq is not None:
+        return state.perceived_frame(seq)
     return (await state.fresh_frame())[0]
 
 
@@ -133,44 +86,17 @@ async def _frame_for(state: PerceptionState, given: RGBDFrame | None) -> RGBDFra
 async def pixel_to_world(request: PixelRequest, ctx: SkillContext) -> PixelResult:
     """Back-project an image pixel to a 3D world point with robust depth (equations 6-7)."""
     state = _state(ctx)
-    frame = await _frame_for(state, request.frame)
+    frame = await _frame_for(state, request.frame_seq, request.frame)
     try:
         p = _pixel_to_world(frame, request.u, request.v, radius=request.patch_radius,
-                            camera_height=state.settings.camera_height)
+                            camera_height=state.camera_height)
     except PixelOutOfImage as exc:
-        raise SkillError("pixel_out_of_image", str(exc)) from None
+        raise SkillError(PerceptionError.PIXEL_OUT_OF_IMAGE, str(exc)) from None
     return PixelResult(world=p.world, camera=p.camera, depth=p.depth, method=p.method, distance=p.distance,
                        bearing=p.bearing, frame_seq=frame.seq)
 
 
 # -- detect --------------------------------------------------------------------------------------
-
-class DetectRequest(BaseModel):
-    labels: list[str] | None = Field(default=None, description="only these (synonyms understood); default all")
-    min_pixels: int = Field(default=60, ge=1)
-
-
-class DetectedObject(BaseModel):
-    label: str
-    instance: int | None
-    box: tuple[int, int, int, int] = Field(description="u0, v0, u1, v1 in the full-resolution image")
-    pixel: tuple[float, float] = Field(description="mask centroid")
-    pixels: int
-    depth: float = Field(description="median depth of the mask, metres")
-    world: tuple[float, float, float]
-    distance: float
-    bearing: float
-    colour: str | None = Field(default=None, description="the most frequent colour name of the mask's RGB pixels")
-    colours: dict[str, float] = Field(default_factory=dict, description="colour name -> fraction of the mask (>= 0.05), "
-                                                                         "largest first; names: detect.COLOUR_NAMES")
-
-
-class DetectResult(BaseModel):
-    objects: list[DetectedObject]
-    detector: str = Field(description="the detector's name; sim-instances: the simulator stand-in (exact masks "
-                                      "from the renderer)")
-    frame_seq: int
-
 
 async def _detections(state: PerceptionState, min_pixels: int,
                       labels: list[str] | None = None) -> tuple[list[Detection], RGBDFrame]:
@@ -181,7 +107,7 @@ async def _detections(state: PerceptionState, min_pixels: int,
     """
     detector = state.detector
     if detector is None:
-        raise SkillError("no_detector", "no object detector is configured (perception setting detector = none); "
+        raise SkillError(PerceptionError.NO_DETECTOR, "no object detector is configured (perception setting detector = none); "
                                         "set it to sim-instances in the simulator or to module:Class for a real one")
     try:
         if detector.needs_instances:
@@ -189,16 +115,17 @@ async def _detections(state: PerceptionState, min_pixels: int,
         else:
             frame, categories = (await state.fresh_frame())[0], None
     except SkillError as exc:
-        if exc.code != "no_instances":
+        if exc.code != PerceptionError.NO_INSTANCES:
             raise
-        raise SkillError("no_detector", f"the {detector.name} detector needs a simulator body ({exc.detail}); "
+        raise SkillError(PerceptionError.NO_DETECTOR, f"the {detector.name} detector needs a simulator body ({exc.detail}); "
                                         "configure a real detector (module:Class) or none") from None
     try:
         found = await asyncio.to_thread(detector.detect, frame, categories, labels)
     except ValueError as exc:
-        raise SkillError("no_detector", f"the {detector.name} detector cannot run on this frame: {exc}") from None
+        raise SkillError(PerceptionError.NO_DETECTOR, f"the {detector.name} detector cannot run on this frame: {exc}") from None
     except Exception as exc:  # a plug-in's failure is reported, not raised through the skill framework
-        raise SkillError("detector_failed", f"the {detector.name} detector failed: {type(exc).__name__}: {exc}") from None
+        raise SkillError(PerceptionError.DETECTOR_FAILED,
+                         f"the {detector.name} detector failed: {type(exc).__name__}: {exc}") from None
     found = [d for d in found if d.pixels >= min_pixels]
     if labels:
         found = [d for d in found if any(label_matches(d.label, q) for q in labels)]
@@ -216,16 +143,6 @@ async def detect(request: DetectRequest, ctx: SkillContext) -> DetectResult:
 
 
 # -- measure -------------------------------------------------------------------------------------
-
-class MeasureRequest(BaseModel):
-    """A question in words, or one structured form: pixel, label, or direction."""
-
-    question: str | None = Field(default=None, max_length=500,
-                                 description='e.g. "How far is the sofa <355, 380> in front of me?"')
-    pixel: tuple[float, float] | None = None
-    label: str | None = Field(default=None, max_length=64, description="an object category or synonym")
-    direction: Literal["ahead", "left", "right"] | None = Field(default=None, description="free space that way")
-
 
 @skills.skill(tau=Tau.PERCEPTION)
 async def measure(request: MeasureRequest, ctx: SkillContext) -> Answer:
@@ -249,12 +166,12 @@ async def measure(request: MeasureRequest, ctx: SkillContext) -> Answer:
             cam = frame.pose.position
             return answer_free_space(state.map, cam[0], cam[1], _heading(frame), direction)
     if pixel is not None:
-        return answer_pixel(await _frame_for(state, None), pixel, label, state.settings.camera_height)
+        return answer_pixel(await _frame_for(state, request.frame_seq), pixel, label, state.camera_height)
     assert label is not None
     try:
         found, _ = await _detections(state, 60, [label])
     except SkillError as exc:
-        if exc.code not in ("no_detector", "detector_failed"):
+        if exc.code not in (PerceptionError.NO_DETECTOR, PerceptionError.DETECTOR_FAILED):
             raise
         return Answer(answered=False, answer=f"I cannot answer: {exc.detail.rstrip('.')}.", kind="object", label=label)
     return answer_object(found, label)
@@ -262,34 +179,15 @@ async def measure(request: MeasureRequest, ctx: SkillContext) -> Answer:
 
 # -- map -----------------------------------------------------------------------------------------
 
-class MapRequest(BaseModel):
-    png: bool = Field(default=True, description="include a PNG picture (north up)")
-    raw: bool = Field(default=False, description="include the raw grid and costmap arrays")
-    trajectory: bool = Field(default=True, description="draw the camera trajectory on the PNG")
-    pixels_per_cell: int = Field(default=2, ge=1, le=10)
-
-
-class MapResult(BaseModel):
-    resolution: float = Field(description="metres per cell")
-    origin: tuple[float, float] = Field(description="world (x, y) of cell (0, 0)'s corner; row = y, col = x")
-    shape: tuple[int, int]
-    grid: NDArray | None = Field(default=None, description="uint8: 0 unknown, 1 free, 2 occupied")
-    costmap: NDArray | None = Field(default=None, description="uint8: 0 free .. 253 inflated, 254 lethal, 255 unknown")
-    png: Blob | None = None
-    explored_m2: float
-    frames: int
-    updated_at: float = Field(description="wall-clock time of the last frame mapped (0: none)")
-
-
 def costmap(classes: np.ndarray, clearance: np.ndarray, radius: float, margin: float) -> np.ndarray:
     """Nav2-style costs: lethal on obstacles, inscribed within the radius, decaying through the margin."""
     cost = np.zeros(classes.shape, np.uint8)
     inflated = clearance <= radius + margin
     ramp = np.clip(1.0 - (clearance - radius) / max(margin, 1e-6), 0.0, 1.0)
-    cost[inflated] = (ramp[inflated] * 252).astype(np.uint8) + 1
-    cost[clearance <= radius] = 253
-    cost[classes == OCCUPIED] = 254
-    cost[classes == UNKNOWN] = 255
+    cost[inflated] = (ramp[inflated] * (Cost.MAX_INFLATED - 1)).astype(np.uint8) + 1
+    cost[clearance <= radius] = Cost.INSCRIBED
+    cost[classes == OCCUPIED] = Cost.LETHAL
+    cost[classes == UNKNOWN] = Cost.UNKNOWN
     return cost
 
 
@@ -307,7 +205,7 @@ async def map(request: MapRequest, ctx: SkillContext) -> MapResult:  # noqa: A00
     raw = request.raw and classes.size > 0
     return MapResult(resolution=m.config.resolution, origin=m.origin, shape=classes.shape,  # type: ignore[arg-type]
                      grid=classes if raw else None,
-                     costmap=(costmap(classes, clearance, state.settings.robot_radius, state.settings.costmap_margin)
+                     costmap=(costmap(classes, clearance, state.robot_radius, state.settings.costmap_margin)
                               if raw else None),
                      png=png, explored_m2=float((classes != UNKNOWN).sum()) * m.config.resolution ** 2, frames=m.frames,
                      updated_at=m.updated_at)

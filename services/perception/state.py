@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import contextlib
 import importlib
 import logging
 import math
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import AsyncIterator
 from typing import Any
 
@@ -21,7 +22,10 @@ from agentvln.services.perception.occupancy import MapConfig, OccupancyMap
 from agentvln.services.perception.settings import PerceptionSettings
 from agentvln.services.perception.truthmap import TruthMap
 from agentvln.shared.codec import CodecError, Encoding, decode
-from agentvln.shared.messages import BodyState, RGBDFrame
+from agentvln.shared.contracts.body import BodyError, Observation, ObserveRequest
+from agentvln.shared.contracts.perception import PerceptionError
+from agentvln.shared.contracts.sim import Truth, TruthRequest
+from agentvln.shared.messages import DEFAULT_GEOMETRY, BodyGeometry, BodyState, RGBDFrame
 from agentvln.shared.skills import SkillCallError, SkillClient, SkillError, SkillReplyError
 
 log = logging.getLogger(__name__)
@@ -32,7 +36,8 @@ class PerceptionState:
         self.settings = settings
         self.session = session
         self.client = SkillClient(session, settings.keys) if session is not None else None
-        self.map_config = MapConfig(resolution=settings.resolution, camera_height=settings.camera_height,
+        self.geometry = DEFAULT_GEOMETRY  # the body's, once its state has said (``follow_body``)
+        self.map_config = MapConfig(resolution=settings.resolution, camera_height=self.camera_height,
                                     max_range=settings.max_range, stride=settings.stride,
                                     max_extent=settings.max_extent)
         self.candidate_config = CandidateConfig(
@@ -44,7 +49,7 @@ class PerceptionState:
         self.latest: RGBDFrame | None = None
         self.latest_at = 0.0
         self.current: RGBDFrame | None = None  # the last frame mapped (the background mapping's too)
-        self.decision: RGBDFrame | None = None  # the frame of the last perceive: what the brain's pixels refer to
+        self.perceived: OrderedDict[int, RGBDFrame] = OrderedDict()  # frame_seq -> frame, the last perceives'
         self.detector = load_detector(settings.detector)
         self.integrated: set[tuple[int, float]] = set()
         self.trajectory: list[tuple[float, float]] = []
@@ -95,10 +100,25 @@ class PerceptionState:
         except ValidationError:
             return
         if self.loop is not None:
-            self.loop.call_soon_threadsafe(self.follow_body, (state.scene_id, state.episode_id))
+            self.loop.call_soon_threadsafe(self.follow_body, (state.scene_id, state.episode_id), state.geometry)
 
-    def follow_body(self, context: tuple[str | None, str | None]) -> None:
-        """A new scene or episode starts a new map."""
+    @property
+    def camera_height(self) -> float:
+        """Where the floor is below the camera: the setting if given, else the body's."""
+        return self.settings.camera_height or self.geometry.camera_height
+
+    @property
+    def robot_radius(self) -> float:
+        return self.settings.robot_radius or self.geometry.radius
+
+    def follow_body(self, context: tuple[str | None, str | None], geometry: BodyGeometry | None = None) -> None:
+        """A new scene or episode starts a new map; so does a camera height other than the map assumed."""
+        if geometry is not None and geometry != self.geometry:
+            self.geometry = geometry
+            if self.camera_height != self.map_config.camera_height:
+                log.info("the body's camera is %.2f m above the floor: new map", self.camera_height)
+                self.map_config = dataclasses.replace(self.map_config, camera_height=self.camera_height)
+                self.reset()
         if context != self.context:
             if self.context != (None, None):
                 log.info("body moved to scene %s episode %s: new map", *context)
@@ -112,7 +132,7 @@ class PerceptionState:
         self.pending.clear()
         self.trajectory.clear()
         self.current = None
-        self.decision = None
+        self.perceived.clear()
 
     async def fresh_frame(self, instances: bool = False) -> tuple[RGBDFrame, dict[int, str] | None]:
         """The latest frame from the topic if recent, else one from the body's `observe`."""
@@ -121,20 +141,19 @@ class PerceptionState:
             assert self.latest is not None
             return self.latest, None
         if self.client is None:
-            raise SkillError("no_frame", "no frame has arrived and there is no body to ask")
+            raise SkillError(PerceptionError.NO_FRAME, "no frame has arrived and there is no body to ask")
         try:
-            reply = await self.client.call(f"{self.settings.body}/observe", {"instances": instances}, timeout=10)
+            reply = await self.client.call(f"{self.settings.body}/observe", ObserveRequest(instances=instances),
+                                           output=Observation, timeout=10)
         except SkillReplyError as exc:
-            if exc.code == "no_instances":  # a real body: instance ids are a simulator stand-in
-                raise SkillError("no_instances", f"{self.settings.body} has no instance ids: {exc.detail}") from None
-            raise SkillError("no_frame", f"could not get a frame from {self.settings.body}: {exc}") from None
+            if exc.code == BodyError.NO_INSTANCES:  # a real body: instance ids are a simulator stand-in
+                raise SkillError(PerceptionError.NO_INSTANCES,
+                                 f"{self.settings.body} has no instance ids: {exc.detail}") from None
+            raise SkillError(PerceptionError.NO_FRAME, f"could not get a frame from {self.settings.body}: {exc}") from None
         except SkillCallError as exc:
-            raise SkillError("no_frame", f"could not get a frame from {self.settings.body}: {exc}") from None
-        frame = RGBDFrame.model_validate(reply["frame"])
-        state = BodyState.model_validate(reply["state"])
-        self.follow_body((state.scene_id, state.episode_id))
-        categories = {int(k): v for k, v in reply["categories"].items()} if reply.get("categories") else None
-        return frame, categories
+            raise SkillError(PerceptionError.NO_FRAME, f"could not get a frame from {self.settings.body}: {exc}") from None
+        self.follow_body((reply.state.scene_id, reply.state.episode_id), reply.state.geometry)
+        return reply.frame, reply.categories
 
     # -- the map ------------------------------------------------------------------------------
 
@@ -150,19 +169,37 @@ class PerceptionState:
         self.trajectory.append((frame.pose.position[0], frame.pose.position[1]))
         self.current = frame
 
+    def remember(self, frame: RGBDFrame) -> None:
+        """Keep a perceived frame, so pixels picked in it resolve in it (``frame_seq``), whatever came after."""
+        self.perceived[frame.seq] = frame
+        self.perceived.move_to_end(frame.seq)
+        while len(self.perceived) > self.settings.perceived_frames:
+            self.perceived.popitem(last=False)
+
+    def perceived_frame(self, seq: int) -> RGBDFrame:
+        frame = self.perceived.get(seq)
+        if frame is None:
+            held = f"{min(self.perceived)}..{max(self.perceived)}" if self.perceived else "none"
+            raise SkillError(PerceptionError.STALE_FRAME, f"frame {seq} is not among the last "
+                             f"{self.settings.perceived_frames} perceived frames (held: {held}); perceive again")
+        return frame
+
     def publish_candidates(self, payload: str) -> None:
         if self.session is not None:
             self.session.put(self.settings.keys.candidates, payload, encoding="application/json")
 
-    def truth_map(self) -> TruthMap:
+    async def truth_map(self) -> TruthMap:
+        """The simulator's navigability grid for the body's scene, asked for once per scene."""
         scene = self.context[0]
-        if scene is None:
-            raise SkillError("no_truth", "the truth source needs a simulator body (no scene id known)")
+        if scene is None or self.client is None:
+            raise SkillError(PerceptionError.NO_TRUTH, "the truth source needs a simulator body (no scene id known)")
         if self.truth is None or self.truth.scene_id != scene:
             try:
-                self.truth = TruthMap(scene, radius=self.settings.robot_radius)
-            except ValueError as exc:
-                raise SkillError("no_truth", str(exc)) from None
+                truth = await self.client.call(f"{self.settings.body}/truth", TruthRequest(navigable=True),
+                                               output=Truth, timeout=20)
+                self.truth = TruthMap(truth)
+            except (SkillCallError, ValueError) as exc:
+                raise SkillError(PerceptionError.NO_TRUTH, f"no privileged map from {self.settings.body}: {exc}") from None
         return self.truth
 
 
@@ -171,12 +208,12 @@ def check_frame(frame: RGBDFrame) -> None:
     depth = frame.depth
     finite = depth[depth == depth]  # drop NaN
     if finite.size and float(finite.min()) < 0:
-        raise SkillError("bad_frame", "depth has negative values")
+        raise SkillError(PerceptionError.BAD_FRAME, "depth has negative values")
     if not all(math.isfinite(v) for v in frame.pose.position):
-        raise SkillError("bad_frame", "camera pose is not finite")
+        raise SkillError(PerceptionError.BAD_FRAME, "camera pose is not finite")
     k = frame.intrinsics  # the model refuses these too; a frame built without validation must not get through
     if not all(math.isfinite(v) for v in (k.fx, k.fy, k.cx, k.cy)) or k.fx <= 0 or k.fy <= 0:
-        raise SkillError("bad_frame", f"camera intrinsics must be finite with fx, fy > 0, got fx={k.fx} fy={k.fy} "
+        raise SkillError(PerceptionError.BAD_FRAME, f"camera intrinsics must be finite with fx, fy > 0, got fx={k.fx} fy={k.fy} "
                                       f"cx={k.cx} cy={k.cy}")
 
 

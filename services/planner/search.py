@@ -18,7 +18,9 @@ import cv2
 import numpy as np
 import pyastar2d
 
-INSCRIBED, LETHAL, UNKNOWN = 253, 254, 255
+from agentvln.shared.contracts.vocabulary import Cost
+
+INSCRIBED, LETHAL, UNKNOWN = int(Cost.INSCRIBED), int(Cost.LETHAL), int(Cost.UNKNOWN)
 
 
 @dataclass(frozen=True)

@@ -33,8 +33,9 @@ class PlannerSettings(ServiceSettings):
     blocked_steps: int = Field(default=12, ge=2, le=200, description="discrete: no progress for this many steps: blocked")
     blocked_seconds: float = Field(default=6.0, gt=0, le=120, description="velocity: no progress this long: blocked")
     progress_epsilon: float = Field(default=0.1, gt=0, le=2.0, description="metres that count as progress")
-    forward_step: float = Field(default=0.25, gt=0, le=1.0)
-    turn_step_deg: float = Field(default=15.0, gt=0, le=90)
+    forward_step: float | None = Field(default=None, gt=0, le=2.0,
+                                       description="metres per primitive the follower plans with; default: the body's")
+    turn_step_deg: float | None = Field(default=None, gt=0, le=180, description="default: the body's")
     dock_radius: float = Field(default=1.0, ge=0, le=3.0,
                                description="a pixel goal on an obstacle docks at the nearest free cell this near")
     goal_snap: float = Field(default=0.3, ge=0, le=2.0, description="a goal in inflated space moves this far at most")
@@ -46,8 +47,8 @@ class PlannerSettings(ServiceSettings):
     map_max_age_s: float = Field(default=30.0, gt=0, description="a map older than this is stale")
     keepout: Annotated[list[list[tuple[float, float]]], NoDecode] = Field(
         default_factory=list, description="keep-out polygons, world metres, JSON: [[[x, y], ...], ...]")
-    robot_radius: float = Field(default=0.18, gt=0, le=1.0,
-                                description="the body's disc, metres: keep-out zones are grown by it")
+    robot_radius: float | None = Field(default=None, gt=0, le=1.5,
+                                       description="the disc keep-out zones are grown by, metres; default: the body's")
     keepout_margin: float = Field(default=0.1, ge=0, le=1.0,
                                   description="plans keep the disc this much further from keep-out zones")
 

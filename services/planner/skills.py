@@ -10,7 +10,6 @@ import time
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, Field, model_validator
 
 from agentvln.services.planner.follower import PurePursuit, VertexFollower
 from agentvln.services.planner.search import (
@@ -23,59 +22,20 @@ from agentvln.services.planner.search import (
     weights,
 )
 from agentvln.services.planner.state import PlannerState
-from agentvln.shared.arrays import array_from_wire
+from agentvln.shared.contracts.body import ActRequest, ActResult, DriveRequest, DriveResult
+from agentvln.shared.contracts.perception import MapRequest, MapResult, PixelRequest, PixelResult
+from agentvln.shared.contracts.planner import (MoveRequest, MoveResult, NavigateRequest, NavigateResult, PlannerError,
+                                               Reason, StopRequest, StopResult)
+from agentvln.shared.contracts.vocabulary import Cost
 from agentvln.shared.messages import BodyState, estop_payload
 from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
 
 skills = SkillSet("planner")
 log = logging.getLogger(__name__)
-_clock = time.monotonic  # the navigate loop's clock and control-period sleep (tests run it on a virtual clock)
-_sleep = asyncio.sleep
-Reason = Literal["reached", "blocked", "no_path", "map_unavailable", "steps_exhausted", "timeout", "cancelled",
-                 "estop"]
 
 
 def _state(ctx: SkillContext) -> PlannerState:
     return ctx.state  # type: ignore[no-any-return]
-
-
-def _finite(*values: float) -> None:
-    if not all(math.isfinite(v) for v in values):
-        raise ValueError("coordinates must be finite numbers")
-
-
-class NavigateRequest(BaseModel):
-    """Exactly one goal: a candidate id of the latest `perceive`, a world point, or an image pixel."""
-
-    candidate: int | None = Field(default=None, ge=0, description="id from the latest perceive")
-    point: tuple[float, float] | None = Field(default=None, description="world (x, y), metres")
-    pixel: tuple[float, float] | None = Field(default=None, description="(u, v) in the last perceived frame")
-    max_steps: int | None = Field(default=None, ge=1, le=10_000)
-    goal_radius: float | None = Field(default=None, gt=0.05, le=3.0)
-
-    @model_validator(mode="after")
-    def _one_goal(self) -> NavigateRequest:
-        given = [g is not None for g in (self.candidate, self.point, self.pixel)]
-        if sum(given) != 1:
-            raise ValueError("give exactly one of candidate, point, pixel")
-        for g in (self.point, self.pixel):
-            if g is not None:
-                _finite(*g)
-        return self
-
-
-class NavigateResult(BaseModel):
-    reason: Reason = Field(description="the termination condition beta that fired")
-    detail: str | None = Field(default=None, description="why, in words (budgets, failed replans, keep-out)")
-    steps: int = Field(description="primitives (velocity mode: control ticks)")
-    path_length: float = Field(description="metres travelled")
-    final_distance: float = Field(description="metres from the goal at the end")
-    collisions: int
-    replans: int = Field(description="replans that gave a new plan")
-    replan_failures: int = Field(default=0, description="replans that failed (the last plan was kept)")
-    goal: tuple[float, float]
-    planned_length: float | None = Field(default=None, description="length of the first plan, metres")
-    plan: list[tuple[float, float]] | None = Field(default=None, description="the plan followed at the end")
 
 
 Plan = list[tuple[float, float]]
@@ -86,27 +46,22 @@ async def _resolve_goal(state: PlannerState, request: NavigateRequest) -> tuple[
     if request.point is not None:
         return request.point, False
     if request.pixel is not None:
-        reply = await state.perception("pixel_to_world", {"u": request.pixel[0], "v": request.pixel[1]})
-        return (reply["world"][0], reply["world"][1]), False
-    latest = state.candidates
-    if latest is None:
-        raise SkillError("unknown_candidate", "no perceive has offered candidates yet")
-    for c in latest["candidates"]:
-        if c["id"] == request.candidate:
-            return (c["world"][0], c["world"][1]), c["source"] != "path"
-    raise SkillError("unknown_candidate", f"candidate {request.candidate} is not among the latest "
-                                          f"{len(latest['candidates'])} (frame {latest.get('frame_seq')})")
+        assert request.frame_seq is not None  # the request model insists
+        reply = await state.perception("pixel_to_world", PixelRequest(u=request.pixel[0], v=request.pixel[1],
+                                                                      frame_seq=request.frame_seq), PixelResult)
+        return (reply.world[0], reply.world[1]), False
+    assert request.waypoint is not None
+    return (request.waypoint.world[0], request.waypoint.world[1]), request.waypoint.source != "path"
 
 
 async def _grid(state: PlannerState) -> Grid:
-    reply = await state.perception("map", {"png": False, "raw": True})
-    if not reply.get("frames") or reply.get("costmap") is None:
-        raise SkillError("no_map", "perception has no map yet: call perceive first")
-    age = time.time() - float(reply.get("updated_at", 0.0))
+    reply = await state.perception("map", MapRequest(png=False, raw=True), MapResult)
+    if not reply.frames or reply.costmap is None:
+        raise SkillError(PlannerError.NO_MAP, "perception has no map yet: call perceive first")
+    age = time.time() - reply.updated_at
     if age > state.settings.map_max_age_s:
-        raise SkillError("stale_map", f"the map was last updated {age:.0f} s ago; call perceive first")
-    cost = array_from_wire(reply["costmap"])
-    return Grid(cost=np.array(cost), resolution=float(reply["resolution"]), origin=tuple(reply["origin"]))  # type: ignore[arg-type]
+        raise SkillError(PlannerError.STALE_MAP, f"the map was last updated {age:.0f} s ago; call perceive first")
+    return Grid(cost=np.asarray(reply.costmap), resolution=reply.resolution, origin=reply.origin)
 
 
 def _plan(state: PlannerState, grid: Grid, start: tuple[float, float], goal: tuple[float, float],
@@ -122,13 +77,13 @@ def _plan(state: PlannerState, grid: Grid, start: tuple[float, float], goal: tup
     s = grid.cell(*start)
     g = grid.cell(*goal)
     if not grid.inside(*s):
-        raise SkillError("off_map", "the robot is outside the mapped area")
+        raise SkillError(PlannerError.OFF_MAP, "the robot is outside the mapped area")
     if not grid.inside(*g):
-        raise SkillError("goal_outside_map", f"goal ({goal[0]:.2f}, {goal[1]:.2f}) is outside the map")
+        raise SkillError(PlannerError.GOAL_OUTSIDE_MAP, f"goal ({goal[0]:.2f}, {goal[1]:.2f}) is outside the map")
     snapped = nearest_passable(w, g, int(state.settings.goal_snap / grid.resolution))
     if snapped is None:
         return (f"no passable cell within goal_snap {state.settings.goal_snap} m of the goal "
-                f"({'unknown' if grid.cost[g] == 255 else 'obstacle or keep-out'} space)")
+                f"({'unknown' if grid.cost[g] == Cost.UNKNOWN else 'obstacle or keep-out'} space)")
     cells = astar(w, s, snapped)
     if cells is None:
         return "A* found no path from here to the goal on the costmap"
@@ -160,7 +115,7 @@ def _dock(state: PlannerState, grid: Grid, target: tuple[float, float],
     left as is (and refused as ``goal_in_obstacle``, or ends ``no_path``).
     """
     r, c = grid.cell(*target)
-    if not grid.inside(r, c) or grid.cost[r, c] < 253:
+    if not grid.inside(r, c) or grid.cost[r, c] < Cost.INSCRIBED:
         return target
     w = weights(grid, allow_unknown=False, keepout=state.keepout)
     reach = reachable_from(w, grid.cell(*start))
@@ -175,12 +130,12 @@ def _check_goal(state: PlannerState, grid: Grid, goal: tuple[float, float]) -> N
     if zones and (inside := zones.distance(goal)) < zones.radius:
         where = "inside a keep-out zone" if inside <= 0 else (
             f"{inside:.2f} m from a keep-out zone: the robot (radius {zones.radius} m) would overlap it")
-        raise SkillError("goal_in_keepout", f"goal ({goal[0]:.2f}, {goal[1]:.2f}) is {where}")
+        raise SkillError(PlannerError.GOAL_IN_KEEPOUT, f"goal ({goal[0]:.2f}, {goal[1]:.2f}) is {where}")
     r, c = grid.cell(*goal)
     if not grid.inside(r, c):
-        raise SkillError("goal_outside_map", f"goal ({goal[0]:.2f}, {goal[1]:.2f}) is outside the map")
-    if grid.cost[r, c] == 254:
-        raise SkillError("goal_in_obstacle", f"goal ({goal[0]:.2f}, {goal[1]:.2f}) is on an obstacle")
+        raise SkillError(PlannerError.GOAL_OUTSIDE_MAP, f"goal ({goal[0]:.2f}, {goal[1]:.2f}) is outside the map")
+    if grid.cost[r, c] == Cost.LETHAL:
+        raise SkillError(PlannerError.GOAL_IN_OBSTACLE, f"goal ({goal[0]:.2f}, {goal[1]:.2f}) is on an obstacle")
 
 
 @skills.skill(tau=Tau.PLANNING)
@@ -196,7 +151,7 @@ async def navigate(request: NavigateRequest, ctx: SkillContext) -> NavigateResul
         goal = _dock(state, grid, goal, (pose.x, pose.y))
     _check_goal(state, grid, goal)
     max_steps = request.max_steps or settings.max_steps
-    distance = (max_steps * settings.forward_step if request.max_steps or settings.max_distance is None
+    distance = (max_steps * state.geometry.forward_step if request.max_steps or settings.max_distance is None
                 else settings.max_distance)
     async with state.exclusive(ctx):
         runner = _Runner(state, ctx, goal, toward_unknown, request.goal_radius or settings.goal_radius,
@@ -249,7 +204,8 @@ class _Runner:
     def _use(self, path: Plan) -> None:
         s = self.state.settings
         self.path, self.new_plan = path, True
-        self.follower = VertexFollower(path, s.forward_step, math.radians(s.turn_step_deg))
+        g = self.state.geometry
+        self.follower = VertexFollower(path, g.forward_step, math.radians(g.turn_step_deg))
         previous = self.control
         self.control = PurePursuit(path, max_v=s.max_v, max_omega=s.max_omega, max_accel=s.max_accel,
                                    max_alpha=s.max_alpha)
@@ -268,7 +224,7 @@ class _Runner:
         except (Exception, asyncio.CancelledError):
             if self.velocity:  # a body or perception error: zero the command now, not at the deadman
                 with contextlib.suppress(Exception, asyncio.CancelledError):
-                    await self.state.body("drive", {"v": 0.0, "omega": 0.0}, timeout=2.0)
+                    await self.state.body("drive", DriveRequest(v=0.0, omega=0.0), DriveResult, timeout=2.0)
             raise
         finally:
             if self.pending is not None:
@@ -279,8 +235,8 @@ class _Runner:
     async def _loop(self, pose: BodyState) -> tuple[Reason, str | None, BodyState]:
         """Follow and replan until a termination condition fires: (reason, detail, pose)."""
         s = self.state.settings
-        started = _clock()
-        best, best_step, best_at = math.dist((pose.x, pose.y), self.goal), 0, _clock()
+        started = self.state.clock()
+        best, best_step, best_at = math.dist((pose.x, pose.y), self.goal), 0, self.state.clock()
         guarded = False  # a replan was just made because the next step would enter a keep-out zone
         while True:
             if (reason := self._interrupted()) is not None:
@@ -293,13 +249,13 @@ class _Runner:
             if self.velocity and self.travelled >= self.max_distance:
                 return "steps_exhausted", (f"travelled {self.travelled:.2f} m of the {self.max_distance:.2f} m "
                                            "budget (max_steps x forward_step, or max_distance)"), pose
-            if _clock() - started > s.max_seconds:
+            if self.state.clock() - started > s.max_seconds:
                 return "timeout", f"the {s.max_seconds:g} s budget is spent", pose
             if distance < best - s.progress_epsilon:
-                best, best_step, best_at = distance, self.steps, _clock()
+                best, best_step, best_at = distance, self.steps, self.state.clock()
             elif not self.velocity and self.steps - best_step >= s.blocked_steps:
                 return "blocked", f"no progress of {s.progress_epsilon} m in {s.blocked_steps} primitives", pose
-            elif self.velocity and _clock() - best_at >= s.blocked_seconds:
+            elif self.velocity and self.state.clock() - best_at >= s.blocked_seconds:
                 return "blocked", f"no progress of {s.progress_epsilon} m in {s.blocked_seconds:g} s", pose
             if (ended := await self._maybe_replan(pose)) is not None:
                 return (*ended, pose)
@@ -315,7 +271,7 @@ class _Runner:
                     return (*ended, pose)
                 continue
             except SkillError as exc:
-                if exc.code != "estop":  # the body latched its e-stop before this loop saw it
+                if exc.code != PlannerError.ESTOP:  # the body latched its e-stop before this loop saw it
                     raise
                 return "estop", "the body refused: e-stop engaged", pose
             event: dict[str, Any] = {"step": self.steps, "distance": math.dist((pose.x, pose.y), self.goal),
@@ -378,12 +334,12 @@ class _Runner:
         if kind == "forward" and self.state.keepout.enters(
                 (pose.x, pose.y), (pose.x + amount * math.cos(pose.yaw), pose.y + amount * math.sin(pose.yaw))):
             raise _KeepoutAhead
-        request = {"forward": amount} if kind == "forward" else {"turn": math.degrees(amount)}
-        reply = await self.state.body("act", request)
+        request = ActRequest(forward=amount) if kind == "forward" else ActRequest(turn=math.degrees(amount))
+        reply = await self.state.body("act", request, ActResult)
         self.steps += 1
-        self.travelled += float(reply["moved"])
-        self.collisions += int(reply["collided"])
-        new = BodyState.model_validate(reply["state"])
+        self.travelled += reply.moved
+        self.collisions += int(reply.collided)
+        new = reply.state
         self.state.body_state = new
         return new
 
@@ -405,8 +361,8 @@ class _Runner:
                 if zones.enters((pose.x, pose.y), ahead(v)):
                     v = 0.0  # ... or at once: the zone is a hard limit, like an e-stop
                 control.v = v
-        await self.state.body("drive", {"v": v, "omega": omega})
-        await _sleep(dt)
+        await self.state.body("drive", DriveRequest(v=v, omega=omega), DriveResult)
+        await self.state.sleep(dt)
         self.steps += 1
         new = await self.state.pose()
         self.travelled += math.dist((pose.x, pose.y), (new.x, new.y))
@@ -427,35 +383,20 @@ class _Runner:
                 v, omega = _toward_zero(v, s.max_accel * dt), _toward_zero(omega, s.max_alpha * dt)
                 control.v, control.omega = v, omega
                 try:
-                    await self.state.body("drive", {"v": v, "omega": omega})
+                    await self.state.body("drive", DriveRequest(v=v, omega=omega), DriveResult)
                 except SkillError:
                     break
-                await _sleep(dt)
+                await self.state.sleep(dt)
                 new = await self.state.pose()
                 self.travelled += math.dist((pose.x, pose.y), (new.x, new.y))
                 pose = new
         try:
-            await self.state.body("drive", {"v": 0.0, "omega": 0.0})
+            await self.state.body("drive", DriveRequest(v=0.0, omega=0.0), DriveResult)
         except SkillError:
             pass  # the body's deadman stops it anyway
         if control is not None:
             control.v = control.omega = 0.0
         return pose
-
-
-class MoveRequest(BaseModel):
-    action: Literal["forward", "left", "right"]
-    count: int = Field(default=1, ge=1, le=20)
-
-
-class MoveResult(BaseModel):
-    executed: int
-    collisions: int
-    moved: float
-    turned: float = Field(description="degrees, left positive")
-    reason: Literal["done", "cancelled", "estop", "keepout"]
-    detail: str | None = None
-    state: BodyState | None = None
 
 
 @skills.skill(tau=Tau.PLANNING)
@@ -466,10 +407,10 @@ async def move(request: MoveRequest, ctx: SkillContext) -> MoveResult:
     async with state.exclusive(ctx):
         executed = collisions = 0
         moved = turned = 0.0
-        reply: dict[str, Any] | None = None
+        reply: ActResult | None = None
         reason: Literal["done", "cancelled", "estop", "keepout"] = "done"
         detail: str | None = None
-        step = state.settings.forward_step
+        step = state.geometry.forward_step
         for _ in range(request.count):
             if state.estop:
                 reason = "estop"
@@ -486,30 +427,20 @@ async def move(request: MoveRequest, ctx: SkillContext) -> MoveResult:
                               f"its radius ({state.keepout.radius} m) of a keep-out zone")
                     break
             try:
-                reply = await state.body("act", {"action": request.action})
+                reply = await state.body("act", ActRequest(action=request.action), ActResult)
             except SkillError as exc:
-                if exc.code != "estop":
+                if exc.code != PlannerError.ESTOP:
                     raise
                 reason = "estop"
                 break
             executed += 1
-            collisions += int(reply["collided"])
-            moved += float(reply["moved"])
-            turned += float(reply["turned"])
-            state.body_state = BodyState.model_validate(reply["state"])
-        body = BodyState.model_validate(reply["state"]) if reply else None
+            collisions += int(reply.collided)
+            moved += reply.moved
+            turned += reply.turned
+            state.body_state = reply.state
+        body = reply.state if reply else None
         return MoveResult(executed=executed, collisions=collisions, moved=moved, turned=turned, reason=reason,
                           detail=detail, state=body)
-
-
-class StopRequest(BaseModel):
-    estop: Literal["engage", "release"] | None = Field(
-        default=None, description="also latch (engage) or release the e-stop for every body and motion skill")
-
-
-class StopResult(BaseModel):
-    stopped: bool = Field(description="a motion skill was running and was told to stop")
-    estop: bool
 
 
 @skills.skill(tau=Tau.PLANNING)
@@ -525,7 +456,7 @@ async def stop(request: StopRequest, ctx: SkillContext) -> StopResult:
         state.session.put(state.settings.keys.estop, estop_payload(engaged), encoding="application/json")
     if state.settings.body_mode == "velocity":
         try:
-            await state.body("drive", {"v": 0.0, "omega": 0.0}, timeout=2.0)
+            await state.body("drive", DriveRequest(v=0.0, omega=0.0), DriveResult, timeout=2.0)
         except SkillError:
             pass
     return StopResult(stopped=active is not None, estop=state.estop)

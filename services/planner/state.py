@@ -4,20 +4,23 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
-from collections.abc import AsyncIterator
-from typing import Any
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable
+from typing import TypeVar
 
 import zenoh
 from agentvln.services.planner.search import KeepOut
 from agentvln.services.planner.settings import PlannerSettings
-from agentvln.shared.messages import BodyState
-from agentvln.shared.skills import SkillCallError, SkillClient, SkillContext, SkillError
+from agentvln.shared.contracts.body import BodyError, Observation, ObserveRequest
+from agentvln.shared.contracts.planner import PlannerError
+from agentvln.shared.messages import DEFAULT_GEOMETRY, BodyGeometry, BodyState
+from agentvln.shared.skills import SkillCallError, SkillClient, SkillContext, SkillError, SkillReplyError
 from agentvln.shared.zenoh_session import subscribe_estop
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 log = logging.getLogger(__name__)
+ResultT = TypeVar("ResultT", bound=BaseModel)
 
 
 class PlannerState:
@@ -29,8 +32,31 @@ class PlannerState:
         self.motion = asyncio.Lock()
         self.active: SkillContext | None = None
         self.body_state: BodyState | None = None
-        self.candidates: dict[str, Any] | None = None
-        self.keepout = KeepOut(settings.keepout, settings.robot_radius, settings.keepout_margin)
+        self._keepout = KeepOut(settings.keepout, self.geometry.radius, settings.keepout_margin)
+        # the navigate loop's clock and control-period sleep: a test runs them on virtual time
+        self.clock: Callable[[], float] = time.monotonic
+        self.sleep: Callable[[float], Awaitable[None]] = asyncio.sleep
+
+    # -- the body's geometry -----------------------------------------------------------------
+
+    @property
+    def geometry(self) -> BodyGeometry:
+        """The body's radius and steps (from its state), each overridden by a setting that is given."""
+        said = self.body_state.geometry if self.body_state is not None else None
+        g = said or DEFAULT_GEOMETRY
+        s = self.settings
+        if s.robot_radius is None and s.forward_step is None and s.turn_step_deg is None:
+            return g
+        return BodyGeometry(camera_height=g.camera_height, radius=s.robot_radius or g.radius,
+                            forward_step=s.forward_step or g.forward_step, turn_step_deg=s.turn_step_deg or g.turn_step_deg)
+
+    @property
+    def keepout(self) -> KeepOut:
+        """The zones with the disc of the body's radius (rebuilt when a body says another)."""
+        radius = self.geometry.radius
+        if self._keepout.radius != radius:
+            self._keepout = KeepOut(self.settings.keepout, radius, self.settings.keepout_margin)
+        return self._keepout
 
     # -- inputs -------------------------------------------------------------------------------
 
@@ -43,22 +69,18 @@ class PlannerState:
         with contextlib.suppress(ValidationError):
             self.body_state = BodyState.model_validate_json(sample.payload.to_bytes())
 
-    def on_candidates(self, sample: zenoh.Sample) -> None:
-        with contextlib.suppress(ValueError):
-            self.candidates = json.loads(sample.payload.to_bytes())
-
     # -- motion -------------------------------------------------------------------------------
 
     def refuse_if_estopped(self) -> None:
         if self.estop:
-            raise SkillError("estop", "the e-stop is engaged; release it before moving")
+            raise SkillError(PlannerError.ESTOP, "the e-stop is engaged; release it before moving")
 
     @contextlib.asynccontextmanager
     async def exclusive(self, ctx: SkillContext) -> AsyncIterator[None]:
         """Only one motion skill moves the body at a time; a second one is refused, not queued."""
         self.refuse_if_estopped()
         if self.motion.locked():
-            raise SkillError("busy", "another motion skill is running; cancel it or call stop first")
+            raise SkillError(PlannerError.BUSY, "another motion skill is running; cancel it or call stop first")
         async with self.motion:
             self.active = ctx
             try:
@@ -66,24 +88,39 @@ class PlannerState:
             finally:
                 self.active = None
 
-    async def body(self, skill: str, request: dict[str, Any], timeout: float = 10.0) -> Any:
-        try:
-            return await self.client.call(f"{self.settings.body}/{skill}", request, timeout=timeout)
-        except SkillCallError as exc:  # the body's own e-stop refusal keeps its code; anything else is body_error
-            raise SkillError("estop" if getattr(exc, "code", None) == "estop" else "body_error", str(exc)) from None
+    async def body(self, skill: str, request: BaseModel, output: type[ResultT], timeout: float = 10.0) -> ResultT:
+        """A body skill's typed result; its e-stop refusal stays ``estop``, any other failure is
+        ``body_error`` with the body's own code as ``data.cause``."""
+        return await self._call(self.settings.body, skill, request, output, timeout, PlannerError.BODY_ERROR)
 
     async def pose(self) -> BodyState:
         """The body's latest state (from its topic; asked for when none has arrived)."""
         if self.body_state is None:
-            reply = await self.body("observe", {})
-            self.body_state = BodyState.model_validate(reply["state"])
+            self.body_state = (await self.body("observe", ObserveRequest(), Observation)).state
         return self.body_state
 
-    async def perception(self, skill: str, request: dict[str, Any], timeout: float = 10.0) -> Any:
+    async def perception(self, skill: str, request: BaseModel, output: type[ResultT],
+                         timeout: float = 10.0) -> ResultT:
+        """A perception skill's typed result; a failure is ``perception_error`` (``data.cause``: its code),
+        except a pixel goal's frame that perception no longer holds (``stale_frame``) or a pixel outside it."""
+        return await self._call(self.settings.perception, skill, request, output, timeout,
+                                PlannerError.PERCEPTION_ERROR)
+
+    async def _call(self, service: str, skill: str, request: BaseModel, output: type[ResultT], timeout: float,
+                    failure: PlannerError) -> ResultT:
         try:
-            return await self.client.call(f"{self.settings.perception}/{skill}", request, timeout=timeout)
-        except SkillCallError as exc:
-            raise SkillError("perception_error", str(exc)) from None
+            return await self.client.call(f"{service}/{skill}", request, output=output, timeout=timeout)
+        except SkillReplyError as exc:
+            if exc.code in _KEPT_CODES:
+                raise SkillError(exc.code, exc.detail) from None
+            raise SkillError(failure, str(exc), data={"cause": exc.code}) from None
+        except SkillCallError as exc:  # no reply, a timeout, an undecodable reply
+            raise SkillError(failure, str(exc), data={"cause": type(exc).__name__}) from None
+
+
+_KEPT_CODES = frozenset({BodyError.ESTOP.value, PlannerError.STALE_FRAME.value, PlannerError.PIXEL_OUT_OF_IMAGE.value})
+"""Callee codes the planner replies with as they are: the caller acts on them (an e-stop ends a task,
+a stale frame asks for a new decision)."""
 
 
 @contextlib.asynccontextmanager
@@ -91,8 +128,7 @@ async def planner_lifespan(settings: PlannerSettings, session: zenoh.Session) ->
     state = PlannerState(settings, session)
     keys = settings.keys
     subs = [subscribe_estop(session, keys.estop, state.on_estop),
-            session.declare_subscriber(keys.body_state, zenoh.handlers.Callback(state.on_body_state, indirect=False)),
-            session.declare_subscriber(keys.candidates, zenoh.handlers.Callback(state.on_candidates, indirect=False))]
+            session.declare_subscriber(keys.body_state, zenoh.handlers.Callback(state.on_body_state, indirect=False))]
     try:
         yield state
     finally:

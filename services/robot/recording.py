@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from agentvln.shared.contracts.body import Observation, ObserveRequest
 from agentvln.services.robot import ros2
 from agentvln.services.robot.mcap_log import McapRecorder
 from agentvln.shared.codec import Encoding, decode
@@ -168,12 +169,13 @@ class BodyRecorder:
             await self._categories_needed.wait()
             self._categories_needed.clear()
             try:
-                reply = await client.call(f"{self.body}/observe", {"instances": True}, timeout=10)
+                reply = await client.call(f"{self.body}/observe", ObserveRequest(instances=True), output=Observation,
+                                          timeout=10)
             except Exception as exc:  # noqa: BLE001 - a real body has none; that is fine
                 log.info("no instance categories from %s: %s", self.body, exc)
                 continue
-            if reply.get("categories"):
-                self._put("categories", {str(k): v for k, v in reply["categories"].items()})
+            if reply.categories:
+                self._put("categories", {str(k): v for k, v in reply.categories.items()})
 
     async def run(self, stop: asyncio.Event, duration: float | None = None) -> dict[str, int] | None:
         """Record until ``stop`` is set or ``duration`` seconds have passed; returns the counts.

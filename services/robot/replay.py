@@ -32,7 +32,8 @@ from pydantic_settings import SettingsConfigDict
 from agentvln.services.robot import ros2
 from agentvln.services.robot.mcap_log import McapFileError, read_mcap
 from agentvln.services.robot.recording import Topics, pose_from_meta
-from agentvln.shared.body import ActRequest, ActResult, DriveRequest, DriveResult, Observation, ObserveRequest
+from agentvln.shared.contracts.body import (ActRequest, ActResult, BodyError, DriveRequest, DriveResult, Observation,
+                                            ObserveRequest)
 from agentvln.shared.codec import Encoding, encode
 from agentvln.shared.config import ServiceSettings
 from agentvln.shared.messages import BodyCommand, BodyState, RGBDFrame
@@ -167,7 +168,7 @@ class ReplayState:
         while self.next_command < len(commands) and commands[self.next_command].stamp <= current:
             self.next_command += 1  # executed before the frame we show: already part of it
         if self.next_command >= len(commands):
-            raise SkillError("end_of_recording", f"all {len(commands)} recorded commands have been replayed")
+            raise SkillError(BodyError.END_OF_RECORDING, f"all {len(commands)} recorded commands have been replayed")
         recorded = commands[self.next_command]
         self.next_command += 1
         if recorded.kind != kind or recorded.request != request:
@@ -212,7 +213,7 @@ async def observe(request: ObserveRequest, ctx: SkillContext) -> Observation:
     categories = None
     if request.instances:
         if frame.instance is None:
-            raise SkillError("no_instances", "this recording has no instance ids (only simulator recordings do)")
+            raise SkillError(BodyError.NO_INSTANCES, "this recording has no instance ids (only simulator recordings do)")
         categories = state.recording.categories_at(state.recording.frames[state.index].log_ns)
     elif frame.instance is not None:
         frame = frame.model_copy(update={"instance": None})
@@ -280,7 +281,7 @@ async def seek(request: SeekRequest, ctx: SkillContext) -> ReplayStatus:
     """Continue from frame N (0 restarts the recording); step mode resumes with the commands after it."""
     state = _state(ctx)
     if request.frame >= len(state.recording.frames):
-        raise SkillError("bad_frame", f"the recording has {len(state.recording.frames)} frames")
+        raise SkillError(BodyError.BAD_FRAME, f"the recording has {len(state.recording.frames)} frames")
     async with state._lock:
         state.index = request.frame
         stamp = state.recording.frames[request.frame].stamp

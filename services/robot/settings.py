@@ -14,6 +14,7 @@ import numpy as np
 from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
+from agentvln.shared.messages import BodyGeometry
 from agentvln.shared.config import ServiceSettings
 
 PoseMsgType = Literal["nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseWithCovarianceStamped",
@@ -84,6 +85,9 @@ class RobotSettings(ServiceSettings):
     turn_step_deg: float = Field(default=15.0, gt=0, le=90, description="degrees per turn primitive")
     primitive_v: float = Field(default=0.25, gt=0, le=1.0, description="speed of a forward primitive, m/s")
     primitive_omega: float = Field(default=0.6, gt=0, le=3.0, description="turn rate of a turn primitive, rad/s")
+    radius: float = Field(default=0.18, gt=0, le=1.5,
+                          description="the disc the robot fits in, metres: what perception inflates the costmap by and "
+                                      "the planner keeps from keep-out zones (set it for your robot: a Go2 needs ~0.35)")
 
     # -- publishing ------------------------------------------------------------------------------
     publish_hz: float = Field(default=5.0, gt=0, le=60, description="frames on sensor/rgbd per second")
@@ -95,6 +99,11 @@ class RobotSettings(ServiceSettings):
         if not all(math.isfinite(c) for c in value):
             raise ValueError("must be three finite numbers")
         return value
+
+    def geometry(self) -> BodyGeometry:
+        """What the body advertises in its state: the camera's height is the mount's, the rest settings."""
+        return BodyGeometry(camera_height=max(0.01, self.pose_frame_height + self.camera_xyz[2]), radius=self.radius,
+                            forward_step=self.forward_step, turn_step_deg=self.turn_step_deg)
 
     def base_to_camera(self) -> np.ndarray:
         """4x4 transform from the optical frame to the pose's child frame (what perception needs)."""

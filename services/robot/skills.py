@@ -12,7 +12,8 @@ import math
 
 from agentvln.services.robot.motion import run_primitive
 from agentvln.services.robot.state import RobotState
-from agentvln.shared.body import ActRequest, ActResult, DriveRequest, DriveResult, Observation, ObserveRequest
+from agentvln.shared.contracts.body import (ActRequest, ActResult, BodyError, DriveRequest, DriveResult, Observation,
+                                            ObserveRequest)
 from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
 
 skills = SkillSet("robot")
@@ -27,7 +28,7 @@ async def observe(request: ObserveRequest, ctx: SkillContext) -> Observation:
     """The newest RGB-D frame (colour, aligned metric depth, real intrinsics, camera pose at capture) and the body state."""
     state = _state(ctx)
     if request.instances:
-        raise SkillError("no_instances", "a real camera has no instance ids (they are a simulator stand-in)")
+        raise SkillError(BodyError.NO_INSTANCES, "a real camera has no instance ids (they are a simulator stand-in)")
     return Observation(frame=state.latest_frame(), state=state.body_state())
 
 
@@ -46,15 +47,15 @@ async def act(request: ActRequest, ctx: SkillContext) -> ActResult:
     if forward == 0.0 and turn == 0.0:
         return ActResult(moved=0.0, turned=0.0, collided=False, state=state.body_state())
     if state.motion.locked():
-        raise SkillError("busy", "another motion is running on this body")
+        raise SkillError(BodyError.BUSY, "another motion is running on this body")
     async with state.motion:
         try:
             result = await run_primitive(state.gate, state.planar_pose, forward=forward, turn=turn,
                                          speed=min(s.primitive_v, s.max_v), turn_rate=min(s.primitive_omega, s.max_omega))
         except LookupError as exc:
-            raise SkillError("no_pose", str(exc)) from None
+            raise SkillError(BodyError.NO_POSE, str(exc)) from None
         except PermissionError:
-            raise SkillError("estop", "the e-stop was engaged during the motion") from None
+            raise SkillError(BodyError.ESTOP, "the e-stop was engaged during the motion") from None
     state.collided = result.collided
     reply = ActResult(moved=result.moved, turned=math.degrees(result.turned), collided=result.collided,
                       state=state.body_state())
@@ -69,10 +70,10 @@ async def drive(request: DriveRequest, ctx: SkillContext) -> DriveResult:
     state = _state(ctx)
     state.refuse_if_estopped()
     if state.motion.locked():
-        raise SkillError("busy", "a primitive is running on this body")
+        raise SkillError(BodyError.BUSY, "a primitive is running on this body")
     try:
         v, omega, clamped = state.gate.command(request.v, request.omega)
     except PermissionError:
-        raise SkillError("estop", "the e-stop is engaged; release it before moving") from None
+        raise SkillError(BodyError.ESTOP, "the e-stop is engaged; release it before moving") from None
     state.publish_command("drive", request.model_dump(), {"v": v, "omega": omega, "clamped": clamped})
     return DriveResult(v=v, omega=omega, clamped=clamped, deadman_s=state.settings.deadman_s)

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 import zenoh
+from agentvln.shared.contracts.body import BodyError
 from agentvln.services.robot import ros2
 from agentvln.services.robot.camera import CameraFrame, FramePairer, RealSenseCamera
 from agentvln.services.robot.motion import Limits, VelocityGate
@@ -57,6 +58,7 @@ class RobotState:
         self.base_to_camera = settings.base_to_camera()
         self.floor = np.eye(4)
         self.floor[2, 3] = settings.pose_frame_height
+        self.geometry = settings.geometry()
         limits = Limits(max_v=settings.max_v, max_omega=settings.max_omega, max_accel=settings.max_accel,
                         max_alpha=settings.max_alpha, deadman_s=settings.deadman_s,
                         control_hz=settings.control_hz, stop_repeats=settings.stop_repeats)
@@ -90,7 +92,7 @@ class RobotState:
         self.state_seq += 1
         return BodyState(seq=self.state_seq, x=float(t[0, 3]), y=float(t[1, 3]), yaw=yaw_of(t),
                          v=self.gate.output[0], omega=self.gate.output[1], estop=self.gate.estop,
-                         collided=self.collided)
+                         collided=self.collided, geometry=self.geometry)
 
     def _put(self, key: str, payload: bytes | str, encoding: str | None = None) -> None:
         """Publish; a session closing under a callback at shutdown is not an error worth a traceback."""
@@ -165,10 +167,10 @@ class RobotState:
         with self._frame_lock:
             frame = self.frame
         if frame is None:
-            raise SkillError("no_frame", "no camera frame with a pose yet (is odometry arriving?)")
+            raise SkillError(BodyError.NO_FRAME, "no camera frame with a pose yet (is odometry arriving?)")
         age = time.time() - frame.stamp
         if age > self.settings.frame_timeout_s:
-            raise SkillError("stale_frame", f"the newest frame is {age:.1f} s old (camera or odometry stopped?)")
+            raise SkillError(BodyError.STALE_FRAME, f"the newest frame is {age:.1f} s old (camera or odometry stopped?)")
         return frame
 
     def planar_pose(self) -> tuple[float, float, float] | None:
@@ -180,7 +182,7 @@ class RobotState:
 
     def refuse_if_estopped(self) -> None:
         if self.gate.estop:
-            raise SkillError("estop", "the e-stop is engaged; release it before moving")
+            raise SkillError(BodyError.ESTOP, "the e-stop is engaged; release it before moving")
 
 
 def odometry_from_msg(data: bytes) -> tuple[int, np.ndarray, float, float]:

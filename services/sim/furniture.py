@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agentvln.services.sim.scene import Part, Vec3
+from agentvln.shared.contracts.vocabulary import OBJECT_WORDS
 
 COLOURS: dict[str, Vec3] = {
     "red": (0.72, 0.12, 0.12), "blue": (0.16, 0.30, 0.70), "green": (0.20, 0.55, 0.25),
@@ -53,7 +54,11 @@ class Category:
     width: tuple[float, float]  # footprint along local x (min, max)
     depth: tuple[float, float]  # footprint along local y
     build: Callable[[float, float, Vec3, np.random.Generator], list[Part]]
-    words: tuple[str, ...] = ()  # synonyms an instruction may use
+
+    @property
+    def words(self) -> tuple[str, ...]:
+        """The words an instruction may use for it (the shared vocabulary's)."""
+        return OBJECT_WORDS[self.name]
 
     def sample(self, rng: np.random.Generator) -> tuple[float, float, str]:
         w = round(float(rng.uniform(*self.width)), 2)
@@ -174,41 +179,29 @@ def _armchair(w: float, d: float, c: Vec3, rng: np.random.Generator) -> list[Par
 
 CATEGORIES: dict[str, Category] = {c.name: c for c in [
     Category("sofa", ("blue", "red", "green", "grey", "beige", "brown", "black", "purple"), (1.7, 2.3), (0.8, 0.95),
-             _sofa, ("sofa", "couch")),
+             _sofa),
     Category("armchair", ("green", "orange", "red", "blue", "beige", "grey", "yellow"), (0.75, 0.9), (0.75, 0.9),
-             _armchair, ("armchair", "easy chair")),
-    Category("coffee_table", ("brown", "black", "white"), (0.9, 1.2), (0.5, 0.65), _coffee_table,
-             ("coffee table", "low table")),
-    Category("tv", ("black", "white", "brown"), (1.0, 1.6), (0.4, 0.45), _tv, ("tv", "television")),
-    Category("rug", ("red", "purple", "beige", "blue", "green"), (1.4, 2.2), (1.0, 1.6), _rug, ("rug", "carpet")),
-    Category("plant", ("brown", "white", "grey", "orange"), (0.4, 0.55), (0.4, 0.55), _plant,
-             ("plant", "potted plant")),
-    Category("lamp", ("beige", "white", "yellow", "orange"), (0.35, 0.45), (0.35, 0.45), _lamp,
-             ("lamp", "floor lamp")),
-    Category("bookshelf", ("brown", "white", "black"), (0.8, 1.2), (0.32, 0.4), _bookshelf,
-             ("bookshelf", "bookcase", "shelf")),
-    Category("counter", ("white", "brown", "grey"), (1.4, 2.2), (0.6, 0.65), _counter,
-             ("counter", "kitchen counter", "worktop")),
-    Category("fridge", ("white", "silver", "black"), (0.65, 0.8), (0.65, 0.7), _fridge,
-             ("fridge", "refrigerator")),
-    Category("oven", ("silver", "white", "black"), (0.6, 0.7), (0.6, 0.65), _oven, ("oven", "stove", "cooker")),
-    Category("sink", ("white", "grey", "brown"), (0.6, 0.9), (0.5, 0.6), _sink, ("sink", "washbasin")),
-    Category("table", ("brown", "white", "black", "grey"), (1.2, 1.8), (0.8, 1.0), _table,
-             ("table", "dining table")),
-    Category("chair", ("brown", "black", "white", "red", "blue", "green"), (0.45, 0.5), (0.45, 0.5), _chair,
-             ("chair",)),
-    Category("bed", ("beige", "white", "blue", "grey", "pink", "green"), (1.4, 1.8), (2.0, 2.1), _bed, ("bed",)),
-    Category("nightstand", ("white", "brown", "black"), (0.45, 0.55), (0.4, 0.45), _nightstand,
-             ("nightstand", "bedside table")),
-    Category("wardrobe", ("brown", "white", "grey"), (1.0, 1.6), (0.55, 0.62), _wardrobe,
-             ("wardrobe", "closet")),
-    Category("dresser", ("white", "brown", "beige"), (0.9, 1.3), (0.45, 0.5), _dresser,
-             ("dresser", "chest of drawers")),
-    Category("toilet", ("white",), (0.4, 0.45), (0.65, 0.72), _toilet, ("toilet",)),
-    Category("bathtub", ("white",), (0.75, 0.8), (1.6, 1.7), _bathtub, ("bathtub", "bath", "tub")),
-    Category("cabinet", ("grey", "white", "brown", "black"), (0.6, 1.0), (0.4, 0.5), _cabinet,
-             ("cabinet", "cupboard")),
-    Category("desk", ("brown", "white", "black"), (1.2, 1.6), (0.6, 0.75), _desk, ("desk",)),
-    Category("washing_machine", ("white", "silver"), (0.6, 0.62), (0.6, 0.62), _washing_machine,
-             ("washing machine", "washer")),
+             _armchair),
+    Category("coffee_table", ("brown", "black", "white"), (0.9, 1.2), (0.5, 0.65), _coffee_table),
+    Category("tv", ("black", "white", "brown"), (1.0, 1.6), (0.4, 0.45), _tv),
+    Category("rug", ("red", "purple", "beige", "blue", "green"), (1.4, 2.2), (1.0, 1.6), _rug),
+    Category("plant", ("brown", "white", "grey", "orange"), (0.4, 0.55), (0.4, 0.55), _plant),
+    Category("lamp", ("beige", "white", "yellow", "orange"), (0.35, 0.45), (0.35, 0.45), _lamp),
+    Category("bookshelf", ("brown", "white", "black"), (0.8, 1.2), (0.32, 0.4), _bookshelf),
+    Category("counter", ("white", "brown", "grey"), (1.4, 2.2), (0.6, 0.65), _counter),
+    Category("fridge", ("white", "silver", "black"), (0.65, 0.8), (0.65, 0.7), _fridge),
+    Category("oven", ("silver", "white", "black"), (0.6, 0.7), (0.6, 0.65), _oven),
+    Category("sink", ("white", "grey", "brown"), (0.6, 0.9), (0.5, 0.6), _sink),
+    Category("table", ("brown", "white", "black", "grey"), (1.2, 1.8), (0.8, 1.0), _table),
+    Category("chair", ("brown", "black", "white", "red", "blue", "green"), (0.45, 0.5), (0.45, 0.5), _chair),
+    Category("bed", ("beige", "white", "blue", "grey", "pink", "green"), (1.4, 1.8), (2.0, 2.1), _bed),
+    Category("nightstand", ("white", "brown", "black"), (0.45, 0.55), (0.4, 0.45), _nightstand),
+    Category("wardrobe", ("brown", "white", "grey"), (1.0, 1.6), (0.55, 0.62), _wardrobe),
+    Category("dresser", ("white", "brown", "beige"), (0.9, 1.3), (0.45, 0.5), _dresser),
+    Category("toilet", ("white",), (0.4, 0.45), (0.65, 0.72), _toilet),
+    Category("bathtub", ("white",), (0.75, 0.8), (1.6, 1.7), _bathtub),
+    Category("cabinet", ("grey", "white", "brown", "black"), (0.6, 1.0), (0.4, 0.5), _cabinet),
+    Category("desk", ("brown", "white", "black"), (1.2, 1.6), (0.6, 0.75), _desk),
+    Category("washing_machine", ("white", "silver"), (0.6, 0.62), (0.6, 0.62), _washing_machine),
 ]}
+assert set(CATEGORIES) == set(OBJECT_WORDS), "every furniture category is in the shared vocabulary, and only those"

@@ -15,6 +15,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from agentvln.shared.contracts.vocabulary import STRUCTURE
+
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
 
@@ -73,7 +75,7 @@ class SceneObject(BaseModel):
         return self.category in STRUCTURE_CATEGORIES
 
 
-STRUCTURE_CATEGORIES = frozenset({"wall", "floor", "ceiling"})
+STRUCTURE_CATEGORIES = STRUCTURE
 
 
 class Room(BaseModel):

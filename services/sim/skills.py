@@ -9,13 +9,10 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from pydantic import BaseModel, Field, field_validator, model_validator
-
 from agentvln.services.sim.state import SimState
-from agentvln.services.sim.world import Truth
-from agentvln.shared.arrays import Blob
-from agentvln.shared.body import ActRequest, ActResult, DriveRequest, DriveResult, Observation, ObserveRequest
-from agentvln.shared.messages import BodyState
+from agentvln.shared.contracts.body import ActRequest, ActResult, DriveRequest, DriveResult, Observation, ObserveRequest
+from agentvln.shared.contracts.sim import (ResetRequest, ResetResult, SimError, TopdownRequest, TopdownResult, Truth,
+                                           TruthRequest)
 from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
 
 skills = SkillSet("sim")
@@ -75,42 +72,6 @@ async def drive(request: DriveRequest, ctx: SkillContext) -> DriveResult:
     return DriveResult(v=v, omega=omega, clamped=clamped, deadman_s=state.settings.deadman_s)
 
 
-class Pose2D(BaseModel):
-    x: float
-    y: float
-    yaw: float = Field(default=0.0, description="radians")
-
-    @model_validator(mode="after")
-    def _finite(self) -> Pose2D:
-        if not all(math.isfinite(v) for v in (self.x, self.y, self.yaw)):
-            raise ValueError("pose values must be finite")
-        return self
-
-
-class ResetRequest(BaseModel):
-    """Load an episode (by id, from ``episodes_file`` or the service's configured file), or a scene and pose."""
-
-    episode_id: str | int | None = None
-    episodes_file: str | None = Field(default=None, description="R2R-CE .json(.gz) path readable by the service")
-    scene_id: str | None = Field(default=None, description="e.g. apt1-000042")
-    pose: Pose2D | None = Field(default=None, description="with scene_id; default: a free spot near the centre")
-
-    @model_validator(mode="after")
-    def _one_target(self) -> ResetRequest:
-        if (self.episode_id is None) == (self.scene_id is None):
-            raise ValueError("give either episode_id or scene_id")
-        if self.pose is not None and self.scene_id is None:
-            raise ValueError("pose goes with scene_id")
-        return self
-
-
-class ResetResult(BaseModel):
-    scene_id: str
-    episode_id: str | None
-    instruction: str | None
-    state: BodyState
-
-
 @skills.skill(tau=Tau.PLANNING)
 async def reset(request: ResetRequest, ctx: SkillContext) -> ResetResult:
     """Load an episode or a scene and place the body (simulator only)."""
@@ -122,7 +83,7 @@ async def reset(request: ResetRequest, ctx: SkillContext) -> ResetResult:
             if request.episode_id is not None:
                 path = request.episodes_file or state.settings.episodes_file
                 if path is None:
-                    raise SkillError("no_episodes_file", "give episodes_file (none is configured)")
+                    raise SkillError(SimError.NO_EPISODES_FILE, "give episodes_file (none is configured)")
                 episode = world.episode_from(Path(path), str(request.episode_id))
                 world.load_episode(episode)
             else:
@@ -131,9 +92,9 @@ async def reset(request: ResetRequest, ctx: SkillContext) -> ResetResult:
                 world.load(request.scene_id, pose.x if pose else None, pose.y if pose else None,
                            pose.yaw if pose else 0.0)
         except KeyError as exc:
-            raise SkillError("unknown_episode", str(exc.args[0])) from None
+            raise SkillError(SimError.UNKNOWN_EPISODE, str(exc.args[0])) from None
         except ValueError as exc:
-            raise SkillError("bad_reset", str(exc)) from None
+            raise SkillError(SimError.BAD_RESET, str(exc)) from None
         assert world.scene is not None
         ep = world.episode
         return ResetResult(scene_id=world.scene.scene_id, episode_id=str(ep.episode_id) if ep else None,
@@ -145,39 +106,12 @@ async def reset(request: ResetRequest, ctx: SkillContext) -> ResetResult:
     return result
 
 
-class TruthRequest(BaseModel):
-    trajectory: bool = Field(default=False, description="include the full trajectory")
-    points: list[tuple[float, float]] | None = Field(default=None, max_length=1000,
-                                                     description="world points to give the goal geodesic of")
-    path: bool = Field(default=False, description="include the shortest path from here to the goal")
-
-    @field_validator("points")
-    @classmethod
-    def _finite_points(cls, value: list[tuple[float, float]] | None) -> list[tuple[float, float]] | None:
-        if value is not None and not all(math.isfinite(c) for p in value for c in p):
-            raise ValueError("points must be finite")
-        return value
-
-
 @skills.skill(tau=Tau.PERCEPTION)
 async def truth(request: TruthRequest, ctx: SkillContext) -> Truth:
     """Privileged ground truth of the episode (geodesic distance to goal, success, path); never for the brain."""
     state = _state(ctx)
-    t = await state.run(lambda: state.world.truth(request.points, request.path))
+    t = await state.run(lambda: state.world.truth(request.points, request.path, request.navigable))
     return t if request.trajectory else t.model_copy(update={"trajectory": None})
-
-
-class TopdownRequest(BaseModel):
-    pixels_per_metre: float = Field(default=50.0, ge=5.0, le=200.0)
-    trajectory: bool = Field(default=True, description="draw the path walked so far")
-    reference: bool = Field(default=False, description="draw the episode's reference path and goal (privileged)")
-
-
-class TopdownResult(BaseModel):
-    png: Blob = Field(description="PNG image, north (+y) up; base64 in JSON")
-    width: int
-    height: int
-    pixels_per_metre: float
 
 
 @skills.skill(tau=Tau.PERCEPTION)

@@ -12,6 +12,7 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import TypeVar
 
 import zenoh
+from agentvln.shared.contracts.body import BodyError
 from agentvln.services.sim.mjcf import CameraSpec
 from agentvln.services.sim.settings import SimSettings
 from agentvln.services.sim.world import SimWorld
@@ -60,7 +61,7 @@ class SimState:
 
     def refuse_if_estopped(self) -> None:
         if self.estop:
-            raise SkillError("estop", "the e-stop is engaged; release it before moving")
+            raise SkillError(BodyError.ESTOP, "the e-stop is engaged; release it before moving")
 
     # -- velocity mode -------------------------------------------------------------------------
 

@@ -16,8 +16,8 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, Field
 
+from agentvln.shared.contracts.sim import Truth
 from agentvln.services.sim.body import Body, MoveResult, noise_scale
 from agentvln.services.sim.episodes import SUCCESS_RADIUS, Episode, load_episodes
 from agentvln.services.sim.generator import generate, seed_of
@@ -26,7 +26,7 @@ from agentvln.services.sim.navigation import NavGrid
 from agentvln.services.sim.render import Renderer
 from agentvln.services.sim.scene import Scene
 from agentvln.shared.geometry import camera_pose
-from agentvln.shared.messages import BodyState, CameraIntrinsics, Pose, RGBDFrame
+from agentvln.shared.messages import BodyGeometry, BodyState, CameraIntrinsics, Pose, RGBDFrame
 
 log = logging.getLogger(__name__)
 
@@ -42,29 +42,6 @@ def pick_backend(requested: str) -> str:
 def load_scene(scene_id: str, radius: float) -> tuple[Scene, NavGrid]:
     scene = generate(seed_of(scene_id))
     return scene, NavGrid(scene, radius=radius)
-
-
-class Truth(BaseModel):
-    """Privileged ground truth of the episode: for evaluation and dataset building only, never for the brain."""
-
-    scene_id: str
-    episode_id: str | None
-    position: tuple[float, float]
-    yaw: float
-    goal: tuple[float, float] | None
-    geodesic_to_goal: float | None
-    euclidean_to_goal: float | None
-    success_radius: float
-    within_success: bool | None
-    oracle_geodesic: float | None = Field(description="smallest geodesic distance to the goal so far")
-    path_length: float
-    steps: int
-    collisions: int
-    start: tuple[float, float, float]
-    reference_path: list[tuple[float, float]]
-    trajectory: list[tuple[float, float]] | None = None
-    point_geodesics: list[float | None] | None = Field(default=None, description="geodesic to the goal of each asked point")
-    shortest_path: list[tuple[float, float]] | None = Field(default=None, description="from here to the goal")
 
 
 @dataclass
@@ -93,6 +70,8 @@ class SimWorld:
         self._oracle = math.inf
         self._frame_cache: tuple[tuple[float, float, float, bool], RGBDFrame] | None = None
         self._episode_files: dict[Path, dict[str, Episode]] = {}
+        self.geometry = BodyGeometry(camera_height=self.camera.height_m, radius=self.radius,
+                                     forward_step=self.forward_step, turn_step_deg=round(math.degrees(self.turn_step), 9))
 
     # -- loading ------------------------------------------------------------------------------
 
@@ -161,7 +140,7 @@ class SimWorld:
         assert self.scene is not None
         return BodyState(seq=self.steps, x=body.x, y=body.y, yaw=body.yaw, v=v, omega=omega, estop=estop,
                          collided=self.last_collided, scene_id=self.scene.scene_id,
-                         episode_id=str(self.episode.episode_id) if self.episode else None)
+                         episode_id=str(self.episode.episode_id) if self.episode else None, geometry=self.geometry)
 
     # -- acting -------------------------------------------------------------------------------
 
@@ -196,7 +175,8 @@ class SimWorld:
 
     # -- ground truth (privileged) ------------------------------------------------------------
 
-    def truth(self, points: list[tuple[float, float]] | None = None, path: bool = False) -> Truth:
+    def truth(self, points: list[tuple[float, float]] | None = None, path: bool = False,
+              navigable: bool = False) -> Truth:
         body = self.require_body()
         assert self.scene is not None and self.grid is not None
         ep = self.episode
@@ -216,6 +196,7 @@ class SimWorld:
             reference_path=ep.reference if ep else [], trajectory=list(body.trajectory),
             point_geodesics=self._point_geodesics(points) if points is not None else None,
             shortest_path=self.grid.shortest_path((body.x, body.y), goal) if (path and goal) else None,
+            navigable=self.grid.navigable if navigable else None, grid_resolution=self.grid.resolution,
         )
 
     def _point_geodesics(self, points: list[tuple[float, float]]) -> list[float | None]:

@@ -8,11 +8,28 @@ brain drive any body the same way; a body adds its own skills beside them (the s
 from __future__ import annotations
 
 import math
+from enum import Enum
 from typing import Literal
 
 from pydantic import BaseModel, Field, field_validator, model_validator
 
-from agentvln.shared.messages import BodyState, RGBDFrame
+from agentvln.shared.messages import BodyGeometry, BodyState, RGBDFrame
+
+__all__ = ["ActRequest", "ActResult", "BodyError", "BodyGeometry", "BodyState", "DriveRequest", "DriveResult",
+           "Observation", "ObserveRequest"]
+
+
+class BodyError(str, Enum):
+    """Codes of the errors a body's skills reply with."""
+
+    ESTOP = "estop"  # the e-stop is engaged (or was engaged during the motion)
+    BUSY = "busy"  # another motion is running on this body
+    NO_FRAME = "no_frame"  # no camera frame paired with a pose yet
+    STALE_FRAME = "stale_frame"  # the newest frame is older than the body's limit
+    NO_POSE = "no_pose"  # odometry gave no pose for the motion
+    NO_INSTANCES = "no_instances"  # instance ids asked of a body without them (they are a simulator stand-in)
+    END_OF_RECORDING = "end_of_recording"  # a replayed body has no recorded command left
+    BAD_FRAME = "bad_frame"  # a replayed body asked for a frame it does not hold
 
 
 class ObserveRequest(BaseModel):

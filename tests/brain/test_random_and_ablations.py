@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from pydantic import BaseModel
 
 from agentvln.services.brain.backends.base import DecisionInput
 from agentvln.services.brain.backends.random import RandomPolicy
@@ -17,9 +18,9 @@ class Detections:
     def __init__(self) -> None:
         self.calls: list[str] = []
 
-    async def call(self, skill: str, request: dict, timeout: float = 0) -> dict:
+    async def call(self, skill: str, request: object, *, output: type[BaseModel], timeout: float = 0) -> BaseModel:
         self.calls.append(skill)
-        return {"objects": []}
+        return output.model_validate({"objects": [], "detector": "none", "frame_seq": 0})
 
 
 def decision(candidates: int, client: object = None) -> DecisionInput:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from pydantic import BaseModel
 import pytest
 
 from agentvln.services.brain.backends.base import DecisionInput
@@ -96,9 +97,9 @@ class Detect:
     def __init__(self, objects: list[dict]) -> None:
         self.objects = objects
 
-    async def call(self, skill: str, request: dict, timeout: float = 0) -> dict:
-        assert skill == "perception/detect"
-        return {"objects": self.objects}
+    async def call(self, skill: str, request: object, *, output: type[BaseModel], timeout: float = 0) -> BaseModel:
+        assert skill == "perception/detect"  # validated like SkillClient.call(output=...) does
+        return output.model_validate({"objects": self.objects, "detector": "test", "frame_seq": 0})
 
 
 def view(instruction: str, objects: list[dict]) -> DecisionInput:

@@ -7,13 +7,19 @@ import json
 import pytest
 
 from agentvln.services.brain.dialects.tools import (
+    ToolArgumentError,
     ToolParseError,
+    motion_request,
     openai_tools,
+    perception_request,
     parse_tool_call,
     qwen_tools_block,
     tool_name,
     user_text,
 )
+from agentvln.shared.contracts.perception import Answer, MeasureRequest, PixelRequest
+from agentvln.shared.contracts.planner import MoveRequest
+from agentvln.shared.messages import CandidateWaypoint, SkillCall
 from agentvln.shared.skills import SkillDescription, Tau
 
 
@@ -24,13 +30,16 @@ def _described(service: str, name: str, properties: dict) -> SkillDescription:
 
 
 def test_tools_come_from_the_skills_describe_schemas() -> None:
-    described = [_described("planner", "navigate", {"candidate": {"type": "integer"}}),
-                 _described("perception", "measure", {"question": {"type": "string"}}),
+    described = [_described("planner", "navigate", {"waypoint": {"type": "object"}, "frame_seq": {"type": "integer"}}),
+                 _described("perception", "measure", {"question": {"type": "string"}, "frame_seq": {"type": "integer"}}),
                  _described("sim", "truth", {})]  # privileged: never offered
     tools = openai_tools(described)
     names = [t["function"]["name"] for t in tools]
     assert names == ["perception__measure", "planner__navigate", "done"]
-    assert tools[1]["function"]["parameters"]["properties"]["candidate"] == {"type": "integer"}
+    # the model picks by this decision's candidate ids and pixels; frame numbers are the brain's to fill
+    assert tools[0]["function"]["parameters"]["properties"] == {"question": {"type": "string"}}
+    navigate = tools[1]["function"]["parameters"]["properties"]
+    assert {"candidate", "pixel"} <= set(navigate) and not {"waypoint", "frame_seq"} & set(navigate)
     assert tools[1]["function"]["description"] == "navigate it."
     block = qwen_tools_block(tools)
     listed = block.split("<tools>\n", 1)[1].split("\n</tools>", 1)[0].splitlines()
@@ -75,3 +84,38 @@ def test_bad_tool_calls_are_parse_errors(raw: str) -> None:
 
 def test_tool_names_are_openai_safe() -> None:
     assert tool_name("planner/navigate") == "planner__navigate"
+
+
+CANDIDATES = [CandidateWaypoint(id=i, pixel=(100.0 * i, 400.0), world=(1.0 + i, 0.5, 0.0), distance=1.0 + i, bearing=0.1)
+              for i in range(3)]
+
+
+def test_a_candidate_id_becomes_the_waypoint_it_names_and_a_pixel_takes_the_frame_number() -> None:
+    by_id = motion_request(SkillCall(skill="planner/navigate", arguments={"candidate": 2}), CANDIDATES, 41, 30)
+    assert by_id.waypoint == CANDIDATES[2] and by_id.max_steps == 30 and by_id.frame_seq is None
+    by_pixel = motion_request(SkillCall(skill="planner/navigate", arguments={"pixel": [320, 300], "max_steps": 5}),
+                              CANDIDATES, 41, 30)
+    assert by_pixel.pixel == (320, 300) and by_pixel.frame_seq == 41 and by_pixel.max_steps == 5
+    move = motion_request(SkillCall(skill="planner/move", arguments={"action": "left", "count": 2}), CANDIDATES, 41, 30)
+    assert move == MoveRequest(action="left", count=2)
+
+
+@pytest.mark.parametrize(("skill", "arguments", "match"), [
+    ("planner/navigate", {"candidate": 7}, "candidate 7 is not among this decision's 3"),
+    ("planner/navigate", {}, "exactly one of candidate, pixel"),
+    ("planner/navigate", {"candidate": 1, "pixel": [1, 2]}, "exactly one of candidate, pixel"),
+    ("planner/move", {"action": "jump"}, "Input should be"),
+    ("perception/measure", {"pixel": "here"}, None),
+])
+def test_tool_arguments_a_skill_cannot_take_are_a_clear_error(skill: str, arguments: dict, match: str | None) -> None:
+    call = SkillCall(skill=skill, arguments=arguments)
+    with pytest.raises(ToolArgumentError, match=match):
+        perception_request(call, 41) if skill.startswith("perception/") else motion_request(call, CANDIDATES, 41, 30)
+
+
+def test_questions_refer_to_the_decisions_frame() -> None:
+    request, output = perception_request(SkillCall(skill="perception/measure",
+                                                   arguments={"question": "How far is <320, 300>?", "frame_seq": 3}), 41)
+    assert isinstance(request, MeasureRequest) and request.frame_seq == 41 and output is Answer
+    request, _ = perception_request(SkillCall(skill="perception/pixel_to_world", arguments={"u": 1, "v": 2}), 41)
+    assert isinstance(request, PixelRequest) and request.frame_seq == 41

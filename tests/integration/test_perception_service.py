@@ -84,7 +84,7 @@ async def test_measure_and_pixel_to_world(client: SkillClient) -> None:
     assert not unknown["answered"] and "cannot see a dragon" in unknown["answer"]
 
 
-async def test_pixels_refer_to_the_frame_of_the_last_perceive(client: SkillClient) -> None:
+async def test_pixels_refer_to_the_frame_they_name(client: SkillClient) -> None:
     """The brain's pixel is in the image it was shown, even after the body moved and the map took new frames."""
     await client.call("sim/reset", {"scene_id": "apt1-000002"}, timeout=20)
     decided = await client.call("perception/perceive", {}, timeout=30)
@@ -96,8 +96,15 @@ async def test_pixels_refer_to_the_frame_of_the_last_perceive(client: SkillClien
         await asyncio.sleep(0.1)
     else:
         pytest.fail("the frame published after the turn was not mapped")
-    point = await client.call("perception/pixel_to_world", {"u": 320, "v": 460}, timeout=30)
+    point = await client.call("perception/pixel_to_world", {"u": 320, "v": 460, "frame_seq": decided["frame_seq"]},
+                              timeout=30)
     assert point["frame_seq"] == decided["frame_seq"]
+    now = await client.call("perception/pixel_to_world", {"u": 320, "v": 460}, timeout=30)  # no frame named
+    assert now["frame_seq"] > decided["frame_seq"] and now["world"] != point["world"]  # the body's latest view
+    with pytest.raises(SkillReplyError) as refused:
+        await client.call("perception/pixel_to_world", {"u": 320, "v": 460, "frame_seq": decided["frame_seq"] + 10**6},
+                          timeout=30)
+    assert refused.value.code == "stale_frame"
 
 
 def _depth(metres: float) -> dict:

@@ -42,7 +42,7 @@ async def test_navigating_to_perceived_candidates_reaches_them(client: SkillClie
             await client.call("sim/reset", {"scene_id": scene, "pose": pose}, timeout=20)
             again = await client.call("perception/perceive", {"reset_map": True}, timeout=30)
             assert [c["world"] for c in again["candidates"]] == [c["world"] for c in first["candidates"]]
-            result = await client.call("planner/navigate", {"candidate": candidate["id"]}, timeout=120)
+            result = await client.call("planner/navigate", {"waypoint": candidate}, timeout=120)
             tried += 1
             reached += result["reason"] == "reached"
             collisions += result["collisions"]
@@ -92,8 +92,10 @@ async def test_replans_follow_the_growing_map(client: SkillClient) -> None:
 
 @pytest.mark.parametrize(("request_", "code"), [
     ({"point": [1e6, 1e6]}, "goal_outside_map"),
-    ({"candidate": 99}, "unknown_candidate"),
-    ({"candidate": 0, "point": [1, 1]}, "invalid_input"),
+    ({"candidate": 0}, "invalid_input"),  # ids are the brain's; the planner takes the waypoint itself
+    ({"point": [1, 1], "frame_seq": 3}, "invalid_input"),
+    ({"pixel": [320, 400]}, "invalid_input"),  # a pixel without the frame it is in
+    ({"pixel": [320, 400], "frame_seq": 999_999}, "stale_frame"),
     ({}, "invalid_input"),
     ({"point": ["a", 1]}, "invalid_input"),
 ])
@@ -129,8 +131,8 @@ async def test_a_goal_on_an_obstacle_is_refused(client: SkillClient) -> None:
 async def test_a_pixel_on_an_object_docks_beside_it(client: SkillClient) -> None:
     """Local target localization: the VLM points at the object; the planner docks next to it."""
     await client.call("sim/reset", {"scene_id": "apt1-000002"}, timeout=20)
-    await client.call("perception/perceive", {"reset_map": True}, timeout=30)
-    seen = (await client.call("perception/detect", {}, timeout=30))["objects"]
+    perceived = await client.call("perception/perceive", {"reset_map": True}, timeout=30)
+    seen = (await client.call("perception/detect", {}, timeout=30))["objects"]  # the body has not moved since
     grid = await client.call("perception/map", {"raw": True, "png": False}, timeout=30)
     import numpy as np
 
@@ -144,7 +146,8 @@ async def test_a_pixel_on_an_object_docks_beside_it(client: SkillClient) -> None
     on_obstacle = [d for d in seen if d["distance"] < 4.0 and lethal(d["world"])]
     assert on_obstacle, seen
     target = on_obstacle[0]
-    result = await client.call("planner/navigate", {"pixel": target["pixel"]}, timeout=60)
+    result = await client.call("planner/navigate", {"pixel": target["pixel"], "frame_seq": perceived["frame_seq"]},
+                               timeout=60)
     assert result["reason"] == "reached", result
     docked = result["goal"]
     assert 0 < np.hypot(docked[0] - target["world"][0], docked[1] - target["world"][1]) <= 1.0 + grid["resolution"]
@@ -157,7 +160,7 @@ async def _start_long_navigation(client: SkillClient) -> tuple[asyncio.Task, lis
     far = max(perceived["candidates"], key=lambda c: c["distance"])
     assert far["distance"] > 2.0
     events: list = []
-    task = asyncio.create_task(client.call("planner/navigate", {"candidate": far["id"]}, timeout=120,
+    task = asyncio.create_task(client.call("planner/navigate", {"waypoint": far}, timeout=120,
                                            on_progress=events.append))
     for _ in range(100):
         if len(events) >= 2:

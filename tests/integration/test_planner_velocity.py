@@ -58,7 +58,7 @@ async def test_stop_halts_a_velocity_body(client: SkillClient) -> None:
     await client.call("sim/reset", {"scene_id": "apt1-000002"}, timeout=20)
     perceived = await client.call("perception/perceive", {"reset_map": True}, timeout=30)
     far = max(perceived["candidates"], key=lambda c: c["distance"])
-    task = asyncio.create_task(client.call("planner/navigate", {"candidate": far["id"]}, timeout=120))
+    task = asyncio.create_task(client.call("planner/navigate", {"waypoint": far}, timeout=120))
     await asyncio.sleep(1.5)
     await client.call("planner/stop", {}, timeout=10)
     result = await asyncio.wait_for(task, 10)
@@ -74,7 +74,7 @@ async def _far_navigation(client: SkillClient, events: list | None = None, **ext
     await client.call("sim/reset", {"scene_id": "apt1-000002"}, timeout=20)
     perceived = await client.call("perception/perceive", {"reset_map": True}, timeout=30)
     far = max(perceived["candidates"], key=lambda c: c["distance"])
-    return asyncio.create_task(client.call("planner/navigate", {"candidate": far["id"], **extra}, timeout=120,
+    return asyncio.create_task(client.call("planner/navigate", {"waypoint": far, **extra}, timeout=120,
                                            on_progress=events.append if events is not None else None))
 
 

@@ -8,6 +8,8 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+
+from agentvln.shared.contracts.body import ObserveRequest
 from pydantic import ValidationError
 
 from agentvln.services.perception import skills as S
@@ -43,8 +45,8 @@ def ctx(state: PerceptionState) -> SimpleNamespace:
 class RealBody:
     """A body's skill client that, like services/robot, has no instance ids to give."""
 
-    async def call(self, skill: str, request: dict, timeout: float = 10) -> dict:
-        assert request.get("instances"), "only an instances request should reach the body here"
+    async def call(self, skill: str, request: ObserveRequest, *, output: type, timeout: float = 10) -> object:
+        assert request.instances, "only an instances request should reach the body here"
         raise SkillReplyError(skill, "no_instances", "a real camera has no instance ids (they are a simulator stand-in)")
 
 
@@ -145,7 +147,7 @@ async def test_non_finite_intrinsics_are_refused_and_the_map_is_untouched(world:
 
 # -- which frame a pixel refers to -------------------------------------------------------------------
 
-async def test_pixels_refer_to_the_last_perceive_frame_not_the_last_frame_mapped(world: SimWorld) -> None:
+async def test_pixels_refer_to_the_frame_they_name_not_the_last_frame_mapped(world: SimWorld) -> None:
     state = make_state()
     decided = world.observe()
     await S.perceive(S.PerceiveRequest(frame=decided), ctx(state))
@@ -155,9 +157,25 @@ async def test_pixels_refer_to_the_last_perceive_frame_not_the_last_frame_mapped
         async with state.lock:
             state.integrate(later)  # the background mapping folds in a frame the brain has not seen
         assert state.current is later
-        p = await S.pixel_to_world(S.PixelRequest(u=320, v=240), ctx(state))
+        p = await S.pixel_to_world(S.PixelRequest(u=320, v=240, frame_seq=decided.seq), ctx(state))
         assert p.frame_seq == decided.seq
-        wall = await S.measure(S.MeasureRequest(pixel=(320, 240)), ctx(state))
+        wall = await S.measure(S.MeasureRequest(pixel=(320, 240), frame_seq=decided.seq), ctx(state))
         assert wall.world[0] == pytest.approx(p.world[0]) and wall.world[0] > 4.0  # the sofa / east wall, not north
+        with pytest.raises(SkillError, match="frame 99999 is not among the last 8 perceived") as refused:
+            await S.pixel_to_world(S.PixelRequest(u=320, v=240, frame_seq=99_999), ctx(state))
+        assert refused.value.code == "stale_frame"
     finally:
         world.act("turn", math.radians(-90))
+
+
+async def test_only_the_last_perceived_frames_are_held(world: SimWorld) -> None:
+    state = make_state()
+    state.settings = state.settings.model_copy(update={"perceived_frames": 2})
+    frames = [world.observe() for _ in range(3)]
+    frames = [f.model_copy(update={"seq": 100 + i}) for i, f in enumerate(frames)]
+    for f in frames:
+        await S.perceive(S.PerceiveRequest(frame=f), ctx(state))
+    assert list(state.perceived) == [101, 102]
+    with pytest.raises(SkillError, match=r"held: 101\.\.102") as refused:
+        await S.pixel_to_world(S.PixelRequest(u=320, v=240, frame_seq=100), ctx(state))
+    assert refused.value.code == "stale_frame"

@@ -9,7 +9,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import pytest
@@ -23,6 +23,9 @@ from agentvln.services.planner.state import PlannerState
 from agentvln.services.sim.body import Body
 from agentvln.shared.messages import BodyState
 from agentvln.shared.skills import SkillContext, SkillError
+from pydantic import BaseModel
+
+ResultT = TypeVar("ResultT", bound=BaseModel)
 
 RES, RADIUS, MARGIN = 0.05, 0.18, 0.1
 W, H = 8.0, 6.0  # metres: one room, walls all round
@@ -89,11 +92,11 @@ class FakePlanner(PlannerState):
         self.motion = asyncio.Lock()
         self.active = None
         self.body_state = None
-        self.candidates = None
-        self.keepout = KeepOut(settings.keepout, settings.robot_radius, settings.keepout_margin)
+        self._keepout = KeepOut(settings.keepout, self.geometry.radius, settings.keepout_margin)
         self.truth = Body(Floor(truth), *start)  # type: ignore[arg-type]
         self.maps, self.map_calls = maps, 0
-        self.clock = clock or Clock()
+        self.virtual = clock or Clock()
+        self.clock, self.sleep = self.virtual.now, self.virtual.sleep  # injected, as PlannerState allows
         self.v = self.omega = 0.0
         self.drives: list[tuple[float, float]] = []
         self.on_drive: Callable[[FakePlanner], None] | None = None
@@ -104,17 +107,21 @@ class FakePlanner(PlannerState):
         return BodyState(seq=0, x=b.x, y=b.y, yaw=b.yaw, v=self.v, omega=self.omega, estop=self.estop,
                          collided=collided)
 
-    async def body(self, skill: str, request: dict[str, Any], timeout: float = 10.0) -> Any:
+    async def body(self, skill: str, request: BaseModel, output: type[ResultT], timeout: float = 10.0) -> ResultT:
+        """The body's reply, validated into ``output`` as ``PlannerState.body`` does."""
+        return output.model_validate(self._body(skill, request.model_dump(exclude_none=True)))
+
+    def _body(self, skill: str, request: dict[str, Any]) -> dict[str, Any]:
         if skill in ("act", "drive") and self.body_estop:
             raise SkillError("estop", "the e-stop is engaged")
         if skill == "act":
-            self.clock.t += self.act_seconds
+            self.virtual.t += self.act_seconds
             if "forward" in request:
                 result = self.truth.forward(request["forward"])
             elif "turn" in request:
                 result = self.truth.turn(math.radians(request["turn"]))
             elif request["action"] == "forward":
-                result = self.truth.forward(self.settings.forward_step)
+                result = self.truth.forward(self.geometry.forward_step)
             else:
                 result = self.truth.turn(math.radians(15.0 if request["action"] == "left" else -15.0))
             return {"moved": result.moved, "turned": math.degrees(result.turned), "collided": result.collided,
@@ -138,22 +145,23 @@ class FakePlanner(PlannerState):
         self.body_state = self._state(collided)
         return self.body_state
 
-    async def perception(self, skill: str, request: dict[str, Any], timeout: float = 10.0) -> Any:
+    async def perception(self, skill: str, request: BaseModel, output: type[ResultT],
+                         timeout: float = 10.0) -> ResultT:
         assert skill == "map"
         shown = self.maps(self.map_calls)
         self.map_calls += 1
         if isinstance(shown, dict):
-            return shown
-        return {"frames": self.map_calls, "costmap": costmap(shown), "resolution": RES, "origin": [0.0, 0.0],
-                "updated_at": time.time()}
+            reply = {"resolution": RES, "origin": [0.0, 0.0], "shape": [0, 0], "explored_m2": 0.0, "frames": 0,
+                     "updated_at": 0.0, **shown}
+        else:
+            reply = {"frames": self.map_calls, "costmap": costmap(shown), "resolution": RES, "origin": [0.0, 0.0],
+                     "shape": list(shown.shape), "explored_m2": 0.0, "updated_at": time.time()}
+        return output.model_validate(reply)
 
 
-@pytest.fixture(autouse=True)
-def virtual_clock(monkeypatch: pytest.MonkeyPatch) -> Clock:
-    clock = Clock()
-    monkeypatch.setattr(planner, "_clock", clock.now)
-    monkeypatch.setattr(planner, "_sleep", clock.sleep)
-    return clock
+@pytest.fixture
+def virtual_clock() -> Clock:
+    return Clock()
 
 
 def _settings(**values: Any) -> PlannerSettings:

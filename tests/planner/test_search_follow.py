@@ -160,8 +160,9 @@ class _StubPerception:
 
         self.settings = PlannerSettings(map_max_age_s=5.0)
 
-    async def perception(self, skill: str, request: dict) -> dict:
-        return self.reply
+    async def perception(self, skill: str, request: object, output: type) -> object:
+        defaults = {"resolution": 0.05, "origin": [0, 0], "shape": [0, 0], "explored_m2": 0.0, "updated_at": 0.0}
+        return output.model_validate({**defaults, **self.reply})  # as PlannerState.perception validates
 
 
 @pytest.mark.parametrize(("reply", "code"), [

@@ -7,8 +7,25 @@ from typing import Protocol
 
 import numpy as np
 
-from agentvln.shared.messages import CandidateWaypoint, RGBDFrame
+from agentvln.shared.messages import DEFAULT_GEOMETRY, BodyGeometry, CandidateWaypoint, RGBDFrame
 from agentvln.shared.skills import SkillClient
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What one motion skill call came to, as later decisions see it (the rules backend reads it)."""
+
+    skill: str
+    reason: str | None = None  # the termination condition that fired (navigate: reached, blocked, ...)
+    error: str | None = None  # the refusal's code, when the skill said no
+    steps: int = 0
+
+    @property
+    def failed(self) -> bool:
+        return self.error is not None
+
+    def text(self) -> str:
+        return f"{self.skill} failed: {self.error}" if self.error else f"{self.skill}: {self.reason}"
 
 
 @dataclass
@@ -21,9 +38,10 @@ class DecisionInput:
     decision: int
     client: SkillClient  # privileged backends (oracle) may ask the simulator; VLM backends never do
     body: str = "sim"
-    results: list[str] = field(default_factory=list)  # what earlier calls returned, as text
+    results: list[Outcome] = field(default_factory=list)  # what earlier motion calls came to, oldest first
     system: str | None = None  # a system message (the tools dialect has one; the official prompt none)
     tools: list[dict] | None = None  # OpenAI tools (the tools dialect)
+    geometry: BodyGeometry = DEFAULT_GEOMETRY  # the body's camera height, radius and steps (its state says)
 
 
 class Policy(Protocol):

@@ -1,6 +1,6 @@
 """The simulator-only expert: reads privileged ground truth (`truth`) and answers in the official grammar.
 
-Like the official labeller (agentvln-official.md 4.6 / 7.2): STOP once the goal is near; the target
+Like the official code's labeller for AgentVLN-Instruct: STOP once the goal is near; the target
 pixel when the goal is visible; otherwise the candidate that most shortens the geodesic distance to
 the goal; otherwise fine-grained actions along the true shortest path. It is the upper bound of the
 skill layer and the dataset labeller - never a deployable policy.
@@ -14,6 +14,7 @@ import numpy as np
 
 from agentvln.services.brain.backends.base import DecisionInput
 from agentvln.services.brain.dialects.agentvln import actions_text, target_text, waypoint_text
+from agentvln.shared.contracts.sim import Truth, TruthRequest
 from agentvln.shared.geometry import project_to_image
 
 
@@ -27,27 +28,29 @@ class OraclePolicy:
 
     async def decide(self, inp: DecisionInput) -> str:
         points = [(c.world[0], c.world[1]) for c in inp.candidates]
-        truth = await inp.client.call(f"{inp.body}/truth", {"points": points, "path": True}, timeout=20)
-        here = truth["geodesic_to_goal"]
+        truth = await inp.client.call(f"{inp.body}/truth", TruthRequest(points=points, path=True), output=Truth,
+                                      timeout=20)
+        here = truth.geodesic_to_goal
         if here is None:
             return "STOP"  # no episode goal: nothing to follow
         if here <= self.stop_radius:
             return "STOP"
-        goal = truth["goal"]
+        goal = truth.goal
+        assert goal is not None  # a geodesic to it was measured
         pixel = self._visible(inp, goal)
         if pixel is not None and here <= self.target_range:
             return target_text(pixel)
-        geodesics = truth["point_geodesics"] or []
+        geodesics = truth.point_geodesics or []
         scored = [(g, c) for g, c in zip(geodesics, inp.candidates, strict=True) if g is not None]
         if scored:
             best, cand = min(scored, key=lambda t: t[0])
             if best < here - 0.5:
                 return waypoint_text(cand.pixel)
-        return self._along_path(inp, truth["shortest_path"] or [goal])
+        return self._along_path(inp, truth.shortest_path or [goal])
 
-    def _visible(self, inp: DecisionInput, goal: list[float]) -> tuple[float, float] | None:
+    def _visible(self, inp: DecisionInput, goal: tuple[float, float]) -> tuple[float, float] | None:
         frame = inp.frame
-        floor = frame.pose.position[2] - 1.25
+        floor = frame.pose.position[2] - inp.geometry.camera_height
         proj = project_to_image(frame.intrinsics, frame.pose, np.array([[goal[0], goal[1], floor]]))
         if not proj.in_image[0]:
             return None
@@ -57,7 +60,7 @@ class OraclePolicy:
             return None
         return float(u), float(v)
 
-    def _along_path(self, inp: DecisionInput, path: list[list[float]]) -> str:
+    def _along_path(self, inp: DecisionInput, path: list[tuple[float, float]]) -> str:
         x, y = inp.frame.pose.position[0], inp.frame.pose.position[1]
         forward = inp.frame.pose.rotation[:, 2]
         yaw = math.atan2(forward[1], forward[0])

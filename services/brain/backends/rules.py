@@ -30,16 +30,16 @@ from typing import Literal
 
 import numpy as np
 
-from agentvln.services.brain.backends.base import DecisionInput
+from agentvln.services.brain.backends.base import DecisionInput, Outcome
 from agentvln.services.brain.dialects.agentvln import actions_text, target_text, waypoint_text
-from agentvln.services.perception.detect import COLOUR_WORDS, colour_score, known_labels
+from agentvln.shared.contracts.perception import DetectedObject, DetectRequest, DetectResult
+from agentvln.shared.contracts.vocabulary import COLOUR_WORDS, colour_score, known_labels
 from agentvln.shared.geometry import project_to_image
+from agentvln.shared.messages import DEFAULT_GEOMETRY
 
 STOP_WITHIN = 1.0  # metres from the goal object's visible middle: near its centre, so whichever side
 # of it "next to" means is not far round
 APPROACH_GAP = 0.5  # the floor target stops this short of the object
-TURN_DEG = 15.0  # one turn primitive
-CAMERA_HEIGHT = 1.25  # metres above the floor (perception's camera_height): where the floor is in a frame
 SCAN_TURNS = 3  # a look-around: three quarter turns (with a 110 degree view, the full circle)
 SCAN_SPACING = 2.5  # metres from every earlier look-around before the next one
 SAME_OBJECT = (0.5, 1.2)  # metres: sightings of one category closer than half the object's width
@@ -179,14 +179,14 @@ class Seen:
     def colours(self) -> dict[str, float]:
         return {k: v / self.weight for k, v in self.colour_pixels.items()} if self.weight else {}
 
-    def add(self, obj: dict, decision: int) -> None:
+    def add(self, obj: DetectedObject, decision: int) -> None:
         """One more sighting. Each view's colours count with its pixels capped, so the many pixels of a
         close-up (a plant seen from above hides its pot) do not outvote the views that show the colour."""
-        n = float(obj.get("pixels", 1))
+        n = float(obj.pixels)
         w = self.pixels / (self.pixels + n)
-        self.xy = (self.xy[0] * w + obj["world"][0] * (1 - w), self.xy[1] * w + obj["world"][1] * (1 - w))
+        self.xy = (self.xy[0] * w + obj.world[0] * (1 - w), self.xy[1] * w + obj.world[1] * (1 - w))
         weight = min(n, VIEW_WEIGHT)
-        for name, frac in (obj.get("colours") or {}).items():
+        for name, frac in obj.colours.items():
             self.colour_pixels[name] = self.colour_pixels.get(name, 0.0) + frac * weight
         self.pixels += n
         self.weight += weight
@@ -216,6 +216,7 @@ class RulesPolicy:
     def __init__(self, perception: str = "perception", scan_turns: int = SCAN_TURNS, scan_spacing: float = SCAN_SPACING,
                  ablations: frozenset[str] = frozenset()) -> None:
         self.perception = perception
+        self.geometry = DEFAULT_GEOMETRY  # the body's, from each decision's input
         self.self_correction = "self_correction" not in ablations  # fine-grained actions: look around, face
         self.queries = "queries" not in ablations  # ask perception what is in view (detect)
         self.scan_turns = scan_turns
@@ -248,8 +249,8 @@ class RulesPolicy:
             text = self._explore(inp, *self._pose(inp)) if inp.candidates else "STOP"
             if text.startswith("<action>"):  # every candidate already failed from here: try one anyway
                 text = waypoint_text(inp.candidates[0].pixel)
-        last = inp.results[-1] if inp.results else ""
-        if text == self.last_text and (" failed: " in last or last.endswith((": no_path", ": blocked"))):
+        last = inp.results[-1] if inp.results else None
+        if text == self.last_text and last is not None and (last.failed or last.reason in ("no_path", "blocked")):
             text = actions_text(["left"] * 2)  # the same refused call again would loop: change the view
         self.last_text = text
         if not self.scanned:
@@ -270,6 +271,7 @@ class RulesPolicy:
 
     async def _decide(self, inp: DecisionInput) -> str:
         self.scanned = False
+        self.geometry = inp.geometry
         if self.route is None:
             self.route = read_instruction(inp.instruction)
         x, y, heading = self._pose(inp)
@@ -279,8 +281,9 @@ class RulesPolicy:
         if not self.stands or math.dist(self.stands[-1], (x, y)) > 0.3:
             self.stands.append((x, y))
         self._count_steps(x, y, heading)
-        self._check_last_move(inp.results[-1] if inp.results else "")
-        detected = (await inp.client.call(f"{self.perception}/detect", {}, timeout=20))["objects"] if self.queries else []
+        self._check_last_move(inp.results[-1] if inp.results else None)
+        detected = (await inp.client.call(f"{self.perception}/detect", DetectRequest(), output=DetectResult,
+                                          timeout=20)).objects if self.queries else []
         live = self._remember(detected, inp)
         self._remember_frontiers(inp, x, y)
         self._advance_route(x, y)
@@ -289,14 +292,14 @@ class RulesPolicy:
             return self._go_to_goal(inp, goal, live.get(id(goal)), x, y, heading)
         if self.self_correction and self._should_scan(x, y):
             self.scanned = True
-            return actions_text(["left"] * round(90 / TURN_DEG))
+            return actions_text(["left"] * round(90 / self.geometry.turn_step_deg))
         return self._explore(inp, x, y, heading)
 
-    def _check_last_move(self, result: str) -> None:
+    def _check_last_move(self, result: Outcome | None) -> None:
         """A move that ended blocked or without a path is not tried again from there."""
         if self.pending is None:
             return
-        if " failed: " in result or result.endswith((": blocked", ": no_path")):
+        if result is not None and (result.failed or result.reason in ("blocked", "no_path")):
             self.failed.append(self.pending)
             self.failures += 1
             self.steps += BLOCKED_STEPS
@@ -317,10 +320,12 @@ class RulesPolicy:
         return target_text(pixel) if target else waypoint_text(pixel)
 
     def _count_steps(self, x: float, y: float, heading: float) -> None:
-        """The budget spent so far, estimated from the poses: 0.25 m per forward, 15 degrees per turn."""
+        """The budget spent so far, estimated from the poses and the body's primitive sizes."""
         if self.last_pose is not None:
             px, py, ph = self.last_pose
-            self.steps += 1.3 * math.dist((x, y), (px, py)) / 0.25 + abs(math.degrees(_wrap(heading - ph))) / TURN_DEG
+            g = self.geometry
+            self.steps += (1.3 * math.dist((x, y), (px, py)) / g.forward_step
+                           + abs(math.degrees(_wrap(heading - ph))) / g.turn_step_deg)
         self.last_pose = (x, y, heading)
 
     @staticmethod
@@ -329,22 +334,22 @@ class RulesPolicy:
         forward = pose.rotation[:, 2]
         return pose.position[0], pose.position[1], math.atan2(forward[1], forward[0])
 
-    def _remember(self, detected: list[dict], inp: DecisionInput) -> dict[int, dict]:
+    def _remember(self, detected: list[DetectedObject], inp: DecisionInput) -> dict[int, DetectedObject]:
         """Fold this view's detections into the memory; returns id(Seen) -> the detection seen now."""
-        live: dict[int, dict] = {}
+        live: dict[int, DetectedObject] = {}
         fx = inp.frame.intrinsics.fx
         for obj in detected:
-            xy = (obj["world"][0], obj["world"][1])
-            width = (obj["box"][2] - obj["box"][0] + 1) / fx * obj["depth"]
+            xy = (obj.world[0], obj.world[1])
+            width = (obj.box[2] - obj.box[0] + 1) / fx * obj.depth
             near = min(SAME_OBJECT[1], max(SAME_OBJECT[0], 0.5 * width))
-            same = [s for s in self.memory if s.label == obj["label"] and math.dist(s.xy, xy) < near]
+            same = [s for s in self.memory if s.label == obj.label and math.dist(s.xy, xy) < near]
             seen = min(same, key=lambda s: math.dist(s.xy, xy)) if same else None
             if seen is None:
-                seen = Seen(obj["label"], xy)
+                seen = Seen(obj.label, xy)
                 self.memory.append(seen)
             seen.add(obj, inp.decision)
             seen.stand = len(self.stands) - 1
-            if id(seen) not in live or obj["distance"] < live[id(seen)]["distance"]:
+            if id(seen) not in live or obj.distance < live[id(seen)].distance:
                 live[id(seen)] = obj
         return live
 
@@ -407,15 +412,15 @@ class RulesPolicy:
             score += 0.5 * room_votes(obj, self.memory).get(route.goal_room, 0.0)
         return score + 0.01 * min(obj.views, 10)
 
-    def _go_to_goal(self, inp: DecisionInput, goal: Seen, live: dict | None, x: float, y: float, heading: float) -> str:
+    def _go_to_goal(self, inp: DecisionInput, goal: Seen, live: DetectedObject | None, x: float, y: float, heading: float) -> str:
         """Stop within reach; approach it when in view; face it when not; head its way when hidden."""
         self.scan_left = 0
-        distance = live["distance"] if live else math.dist((x, y), goal.xy)
+        distance = live.distance if live else math.dist((x, y), goal.xy)
         tries = self.approaches.get(id(goal), 0)
         if distance <= STOP_WITHIN or (tries >= GIVE_UP_TRIES and distance <= GIVE_UP_WITHIN):
             return "STOP"  # within reach; or near, and the way closer is blocked (a wall, furniture)
         if live is not None:
-            if live["distance"] > FAR_GOAL or self.failures:
+            if live.distance > FAR_GOAL or self.failures:
                 # far (the floor short of it may be unmapped) or the last try failed: a candidate its way
                 step = self._toward(self._usable(inp, x, y), goal.xy, x, y)
                 if step is not None:
@@ -425,7 +430,7 @@ class RulesPolicy:
         bearing = _wrap(math.atan2(goal.xy[1] - y, goal.xy[0] - x) - heading)
         if abs(bearing) > math.radians(40) and self.self_correction and not _near_pair(self.faced, (x, y), goal.xy):
             self.faced.append(((x, y), goal.xy))
-            return _turn_towards(bearing)  # once from here: it may be hidden from here
+            return _turn_towards(bearing, self.geometry.turn_step_deg)  # once from here: it may be hidden from here
         return (self._toward(self._usable(inp, x, y), goal.xy, x, y) or self._retrace(inp, goal.stand, x, y, heading)
                 or self._explore(inp, x, y, heading))
 
@@ -443,25 +448,25 @@ class RulesPolicy:
         bearing = _wrap(math.atan2(hop[1] - y, hop[0] - x) - heading)
         if self.self_correction and abs(bearing) > math.radians(40) and not _near_pair(self.faced, (x, y), hop):
             self.faced.append(((x, y), hop))
-            return _turn_towards(bearing)
+            return _turn_towards(bearing, self.geometry.turn_step_deg)
         return None
 
-    def _approach(self, inp: DecisionInput, obj: dict) -> str:
+    def _approach(self, inp: DecisionInput, obj: DetectedObject) -> str:
         """A floor pixel short of the object, toward it; the object itself (the planner docks beside it)
         when that floor is under the camera or did not work; turn to face it when it is off to the side."""
         frame = inp.frame
         cam = np.array(frame.pose.position)
         x, y = float(cam[0]), float(cam[1])
         forward = frame.pose.rotation[:, 2]
-        ang = math.atan2(forward[1], forward[0]) + obj["bearing"]
-        reach = max(0.3, obj["distance"] - APPROACH_GAP)
+        ang = math.atan2(forward[1], forward[0]) + obj.bearing
+        reach = max(0.3, obj.distance - APPROACH_GAP)
         short = (x + reach * math.cos(ang), y + reach * math.sin(ang))
         pixel = _floor_pixel(inp, short)
         if pixel is not None and not self.failures:
             return self._move(pixel, short, x, y, target=True)
-        if abs(obj["bearing"]) < math.radians(35):
-            return self._move(tuple(obj["pixel"]), (obj["world"][0], obj["world"][1]), x, y, target=True)
-        return _turn_towards(obj["bearing"])
+        if abs(obj.bearing) < math.radians(35):
+            return self._move(tuple(obj.pixel), (obj.world[0], obj.world[1]), x, y, target=True)
+        return _turn_towards(obj.bearing, self.geometry.turn_step_deg)
 
     # -- the route and exploration ---------------------------------------------------------------
 
@@ -516,19 +521,19 @@ class RulesPolicy:
             bearing = _wrap(math.atan2(target[1] - y, target[0] - x) - heading)
             if self.self_correction and abs(bearing) > math.radians(40) and not _near_pair(self.faced, (x, y), target):
                 self.faced.append(((x, y), target))
-                return _turn_towards(bearing)
+                return _turn_towards(bearing, self.geometry.turn_step_deg)
             self.given_up.append(((x, y), target))
         if usable:
             cand = self._newest_ground(usable)
             return self._move(cand.pixel, (cand.world[0], cand.world[1]), x, y)
         if self.self_correction and self.failures >= 2:
             self.failures = 0
-            return _turn_towards(math.pi)  # stuck against something: face the other way
+            return _turn_towards(math.pi, self.geometry.turn_step_deg)  # stuck against something: face the other way
         if self.self_correction and self.turns >= 2:
             floor = _open_floor(inp)
             if floor is not None:
                 return self._move(floor[0], floor[1], x, y, target=True)
-        return actions_text(["left"] * round(90 / TURN_DEG))
+        return actions_text(["left"] * round(90 / self.geometry.turn_step_deg))
 
     def _targets(self, x: float, y: float) -> list[tuple[float, float]]:
         """Where to head, best first: the next seen route item, then the three best frontiers."""
@@ -581,16 +586,16 @@ def _near_pair(pairs: list[tuple[tuple[float, float], tuple[float, float]]], her
     return any(math.dist(frm, here) < 1.0 and math.dist(to, target) < FAILED_NEAR for frm, to in pairs)
 
 
-def _turn_towards(bearing: float) -> str:
-    """Primitive turns that face a bearing (radians, left positive), at most 180 degrees at once."""
-    n = max(1, min(12, round(abs(math.degrees(bearing)) / TURN_DEG)))
+def _turn_towards(bearing: float, turn_deg: float) -> str:
+    """Primitive turns (of ``turn_deg``) that face a bearing (radians, left positive), at most 180 degrees at once."""
+    n = max(1, min(round(180 / turn_deg), round(abs(math.degrees(bearing)) / turn_deg)))
     return actions_text(["left" if bearing > 0 else "right"] * n)
 
 
 def _floor_pixel(inp: DecisionInput, xy: tuple[float, float]) -> tuple[float, float] | None:
     """The pixel of a floor point, if it is in view and depth shows nothing in front of it."""
     frame = inp.frame
-    point = np.array([[xy[0], xy[1], frame.pose.position[2] - CAMERA_HEIGHT]])
+    point = np.array([[xy[0], xy[1], frame.pose.position[2] - inp.geometry.camera_height]])
     proj = project_to_image(frame.intrinsics, frame.pose, point)
     if not proj.in_image[0]:
         return None

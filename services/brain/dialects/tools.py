@@ -13,7 +13,11 @@ import json
 import re
 from typing import Any
 
-from agentvln.shared.messages import SkillCall
+from pydantic import BaseModel, Field, ValidationError, model_validator
+
+from agentvln.shared.contracts.perception import Answer, MeasureRequest, PixelRequest, PixelResult
+from agentvln.shared.contracts.planner import MoveRequest, NavigateRequest
+from agentvln.shared.messages import CandidateWaypoint, SkillCall
 from agentvln.shared.skills import SkillDescription
 
 # The skills a navigating VLM may call, by their tool names (perception first: "perceive before act").
@@ -36,6 +40,36 @@ def tool_name(qualified: str) -> str:
     return qualified.replace("/", "__")
 
 
+class NavigateArguments(BaseModel):
+    """What the model gives `planner/navigate`: a candidate id of this decision, or a pixel of its image.
+
+    The brain turns it into the skill's request (the candidate's waypoint, the pixel with this
+    decision's frame number): the model never sees frame numbers or world coordinates.
+    """
+
+    candidate: int | None = Field(default=None, ge=0, description="a numbered candidate waypoint in the current image")
+    pixel: tuple[float, float] | None = Field(default=None, description="(u, v) of a visible target in the current image")
+    max_steps: int | None = Field(default=None, ge=1, le=10_000)
+    goal_radius: float | None = Field(default=None, gt=0.05, le=3.0)
+
+    @model_validator(mode="after")
+    def _one_goal(self) -> NavigateArguments:
+        if (self.candidate is None) == (self.pixel is None):
+            raise ValueError("give exactly one of candidate, pixel")
+        return self
+
+
+_DECISION_FIELDS = frozenset({"frame", "frame_seq"})
+"""Request fields the brain fills from the decision itself, hidden from the model's tool schemas."""
+
+
+def _parameters(qualified: str, schema: dict[str, Any]) -> dict[str, Any]:
+    if qualified == "planner/navigate":
+        return NavigateArguments.model_json_schema()
+    properties = {k: v for k, v in (schema.get("properties") or {}).items() if k not in _DECISION_FIELDS}
+    return {**schema, "properties": properties}
+
+
 def openai_tools(descriptions: list[SkillDescription]) -> list[dict[str, Any]]:
     """The OpenAI `tools` list for the offered skills that are live, plus `done`."""
     tools = []
@@ -43,7 +77,8 @@ def openai_tools(descriptions: list[SkillDescription]) -> list[dict[str, Any]]:
         qualified = f"{d.service}/{d.name}"
         if qualified in OFFERED:
             tools.append({"type": "function", "function": {
-                "name": tool_name(qualified), "description": d.description, "parameters": d.input_schema}})
+                "name": tool_name(qualified), "description": d.description,
+                "parameters": _parameters(qualified, d.input_schema)}})
     tools.sort(key=lambda t: OFFERED.index(t["function"]["name"].replace("__", "/")))
     return [*tools, DONE_TOOL]
 
@@ -98,3 +133,52 @@ def parse_tool_call(text: str | None = None, openai_calls: list[dict[str, Any]] 
     if qualified != "done" and qualified not in OFFERED:
         raise ToolParseError(f"unknown tool {name!r}")
     return SkillCall(skill=qualified, arguments=args)
+
+
+class ToolArgumentError(ValueError):
+    """A parsed tool call whose arguments the skill cannot take (an unknown candidate, a missing field)."""
+
+
+def _validated(model: type[BaseModel], arguments: dict[str, Any]) -> Any:
+    try:
+        return model.model_validate(arguments)
+    except ValidationError as exc:
+        raise ToolArgumentError("; ".join(e["msg"] for e in exc.errors())) from None
+
+
+def motion_request(call: SkillCall, candidates: list[CandidateWaypoint], frame_seq: int,
+                   remaining_steps: int) -> NavigateRequest | MoveRequest:
+    """The planner request a motion tool call stands for, in this decision's terms."""
+    if call.skill == "planner/move":
+        return _validated(MoveRequest, call.arguments)
+    if call.skill != "planner/navigate":
+        raise ToolArgumentError(f"{call.skill} is not a motion skill")
+    args: NavigateArguments = _validated(NavigateArguments, call.arguments)
+    budget = {"max_steps": args.max_steps or remaining_steps, "goal_radius": args.goal_radius}
+    if args.pixel is not None:
+        return NavigateRequest(pixel=args.pixel, frame_seq=frame_seq, **budget)
+    chosen = next((c for c in candidates if c.id == args.candidate), None)
+    if chosen is None:
+        raise ToolArgumentError(f"candidate {args.candidate} is not among this decision's {len(candidates)}")
+    return NavigateRequest(waypoint=chosen, **budget)
+
+
+def perception_request(call: SkillCall, frame_seq: int) -> tuple[BaseModel, type[BaseModel]]:
+    """A QD-PCoT question's request (pixels in it refer to this decision's frame) and its result model."""
+    arguments = {k: v for k, v in call.arguments.items() if k not in _DECISION_FIELDS}
+    if call.skill == "perception/measure":
+        request = _validated(MeasureRequest, arguments)
+        return request.model_copy(update={"frame_seq": frame_seq}), Answer
+    if call.skill == "perception/pixel_to_world":
+        return _validated(PixelRequest, {**arguments, "frame_seq": frame_seq}), PixelResult
+    raise ToolArgumentError(f"{call.skill} is not a question this dialect asks")
+
+
+def answer_text(result: BaseModel) -> str:
+    """A perception result as the next prompt quotes it."""
+    if isinstance(result, Answer):
+        return result.answer
+    if isinstance(result, PixelResult):
+        return (f"that pixel is at world ({result.world[0]:.2f}, {result.world[1]:.2f}), {result.distance:.2f} m "
+                f"away, bearing {result.bearing:.2f} rad")
+    return result.model_dump_json()[:400]

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import base64
 from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Path, Query, Response
 
+from agentvln.shared.contracts.perception import MapRequest, MapResult
 from agentvln.services.gateway.deps import GatewayState, Mutating, Reading, StateDep
 from agentvln.services.gateway.models import ErrorBody, EstopRequest, EstopStatus, RobotStatus
 from agentvln.shared.skills import SkillCallError
@@ -53,13 +53,11 @@ async def read_map(robot: Robot, state: StateDep) -> Response:
     """The perception service's occupancy map (north up) with the camera trajectory drawn."""
     _known(state, robot)
     try:
-        reply = await state.hub.client(robot).call("perception/map", {"png": True, "trajectory": True},
-                                                   timeout=state.settings.skill_timeout_s)
+        reply = await state.hub.client(robot).call("perception/map", MapRequest(png=True, trajectory=True),
+                                                   output=MapResult, timeout=state.settings.skill_timeout_s)
     except SkillCallError as exc:
         raise HTTPException(503, f"perception/map of {robot}: {exc}") from None
-    png = reply.get("png")
-    data = base64.b64decode(png) if isinstance(png, str) else bytes(png or b"")
-    return Response(data, media_type="image/png", headers={"Cache-Control": "no-store"})
+    return Response(bytes(reply.png or b""), media_type="image/png", headers={"Cache-Control": "no-store"})
 
 
 @router.get("/estop", dependencies=Reading, response_model=list[EstopStatus])

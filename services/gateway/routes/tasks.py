@@ -7,9 +7,11 @@ import contextlib
 import json
 from typing import Annotated
 
+from pydantic import ValidationError
 from fastapi import APIRouter, Header, HTTPException, Path, Query, Response, WebSocket, WebSocketDisconnect, status
 from sse_starlette import EventSourceResponse
 
+from agentvln.shared.contracts.brain import SubmitRequest, TaskRef
 from agentvln.services.gateway.deps import (
     GatewayState,
     Mutating,
@@ -51,8 +53,10 @@ async def create_task(body: TaskCreate, state: StateDep, response: Response) -> 
     robot = body.robot or s.robot
     if not await state.hub.brain_alive(robot):
         raise HTTPException(404 if robot not in state.hub.brains else 503, f"no brain serves robot {robot!r}")
-    request = {"instruction": body.instruction, "episode_id": body.episode_id,
-               "options": body.options.model_dump(exclude_none=True)}
+    try:
+        request = SubmitRequest(instruction=body.instruction, episode_id=body.episode_id, options=body.options)
+    except ValidationError as exc:  # the brain's own limits, where they are tighter than the gateway's
+        raise HTTPException(422, f"the brain would refuse this task: {exc.errors()[0]['msg']}") from None
     task = await state.hub.client(robot).call("brain/submit", request, output=Task, timeout=s.skill_timeout_s)
     state.store.upsert_task(task, robot)
     state.metrics.submitted.labels(robot).inc()
@@ -85,7 +89,7 @@ async def cancel_task(task_id: TaskId, state: StateDep) -> TaskPublic:
     row = _row(state, task_id)
     if row.task.state.terminal:
         raise HTTPException(409, f"task {task_id} already ended ({row.task.state.value})")
-    task = await state.hub.client(row.robot).call("brain/cancel", {"task_id": task_id}, output=Task,
+    task = await state.hub.client(row.robot).call("brain/cancel", TaskRef(task_id=task_id), output=Task,
                                                   timeout=state.settings.skill_timeout_s)
     state.store.upsert_task(task, row.robot)
     updated = state.store.get(task_id)

@@ -179,7 +179,7 @@ function chosenPixel(d) {
   if (d.parsed && Array.isArray(d.parsed.pixel)) return d.parsed.pixel;
   const args = (d.call && d.call.arguments) || {};
   if (Array.isArray(args.pixel)) return args.pixel;
-  if (typeof args.candidate === "number" && d.candidates && d.candidates[args.candidate]) return d.candidates[args.candidate];
+  if (args.waypoint && Array.isArray(args.waypoint.pixel)) return args.waypoint.pixel;
   return null;
 }
 

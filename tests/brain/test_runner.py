@@ -1,0 +1,111 @@
+"""The brain's decision loop in-process, against a fake skill client: what each decision asks of the
+other services, with the frame number carried from `observe` to the motion call."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+from pydantic import BaseModel
+
+from agentvln.services.brain.backends.replay import ReplayPolicy
+from agentvln.services.brain.dialects.agentvln import PromptBuilder, actions_text, target_text, waypoint_text
+from agentvln.services.brain.loop import Runner
+from agentvln.services.brain.settings import BrainSettings
+from agentvln.services.brain.tasks import EventPublisher
+from agentvln.shared.contracts.body import Observation, ObserveRequest
+from agentvln.shared.contracts.perception import PerceiveRequest, PerceiveResult
+from agentvln.shared.contracts.planner import MoveRequest, MoveResult, NavigateRequest, NavigateResult
+from agentvln.shared.messages import BodyState, CameraIntrinsics, CandidateWaypoint, Pose, RGBDFrame, Task, TaskState
+from agentvln.shared.skills import SkillReplyError
+
+K = CameraIntrinsics.from_hfov(64, 48, 110.0)
+CANDIDATES = [CandidateWaypoint(id=i, pixel=(10.0 + 20 * i, 40.0), world=(1.0 + i, 0.5, 0.0), distance=1.0 + i,
+                                bearing=0.1 * i) for i in range(3)]
+
+
+class FakeServices:
+    """The brain's one seam: its skill client. Frames are numbered 100, 101, ...; `navigate` and `move`
+    answer as the planner would, or with the refusal queued in ``refusals``."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[str, BaseModel]] = []
+        self.seq = 99
+        self.refusals: list[str] = []
+
+    async def call(self, skill: str, request: BaseModel, *, output: type[BaseModel] | None = None,
+                   timeout: float = 0) -> Any:
+        self.calls.append((skill, request))
+        if skill == "sim/observe":
+            assert isinstance(request, ObserveRequest)
+            self.seq += 1
+            frame = RGBDFrame(seq=self.seq, stamp=0.0, intrinsics=K, pose=Pose.from_planar(0.0, 0.0, 0.0, 1.25),
+                              rgb=np.full((48, 64, 3), self.seq % 256, np.uint8), depth=np.ones((48, 64), np.float32))
+            return Observation(frame=frame, state=BodyState(seq=self.seq, x=0.0, y=0.0, yaw=0.0))
+        if skill == "perception/perceive":
+            assert isinstance(request, PerceiveRequest) and request.frame is not None
+            return PerceiveResult(candidates=CANDIDATES, source="depth", frame_seq=request.frame.seq, pose=(0, 0, 0),
+                                  image_size=(64, 48), coordinates="", explored_m2=1.0)
+        if self.refusals:
+            code = self.refusals.pop(0)
+            raise SkillReplyError(skill, code, f"refused: {code}")
+        if skill == "planner/navigate":
+            assert isinstance(request, NavigateRequest) and output is NavigateResult
+            return NavigateResult(reason="reached", steps=4, path_length=1.0, final_distance=0.1, collisions=0,
+                                  replans=0, goal=(1.0, 0.5))
+        if skill == "planner/move":
+            assert isinstance(request, MoveRequest) and output is MoveResult
+            return MoveResult(executed=request.count, collisions=0, moved=0.25, turned=0.0, reason="done")
+        raise AssertionError(skill)
+
+    def motions(self) -> list[BaseModel]:
+        return [r for s, r in self.calls if s.startswith("planner/")]
+
+
+async def run(outputs: list[str], services: FakeServices) -> tuple[Task, list]:
+    settings = BrainSettings(_env_file=None, robot="unit", event_frame_width=0)  # type: ignore[call-arg]
+    task = Task(task_id="t1", instruction="Walk past the sofa and stop by the plant.")
+    events = EventPublisher(None, settings.keys)
+    runner = Runner(task, ReplayPolicy(outputs), services, settings, events, PromptBuilder(),  # type: ignore[arg-type]
+                    is_cancelled=lambda: False)
+    await runner.run()
+    return task, events.log["t1"]
+
+
+async def test_each_motion_names_what_it_refers_to_and_the_frame_number_goes_through() -> None:
+    services = FakeServices()
+    task, events = await run([waypoint_text(CANDIDATES[1].pixel), target_text((30, 20)),
+                              actions_text(["left", "left", "forward"]), "STOP"], services)
+    assert task.state is TaskState.SUCCEEDED and task.reason == "stop" and task.decisions == 4
+    waypoint, target, turn = services.motions()
+    assert waypoint == NavigateRequest(waypoint=CANDIDATES[1], max_steps=500)  # the candidate itself, not an id
+    assert target.pixel == (30, 20) and target.frame_seq == 101  # the pixel of the second decision's frame
+    assert turn == MoveRequest(action="left", count=2)
+    assert task.steps == 4 + 4 + 2
+    decisions = [e for e in events if e.kind == "decision"]
+    assert [e.data["frame_seq"] for e in decisions] == [100, 101, 102, 103]
+    assert decisions[1].data["call"]["arguments"] == {"pixel": [30.0, 20.0], "frame_seq": 101, "max_steps": 496}
+    assert [e.data["stage"] if "stage" in e.data else e.message for e in decisions] == \
+        ["global", "local", "correction", "stop"]
+
+
+async def test_a_refusal_is_recorded_for_the_next_decision_and_an_estop_ends_the_task() -> None:
+    services = FakeServices()
+    services.refusals = ["goal_in_obstacle", "estop"]
+    task, events = await run([target_text((30, 20)), waypoint_text(CANDIDATES[0].pixel), "STOP"], services)
+    assert task.state is TaskState.CANCELLED and task.reason == "estop" and task.decisions == 1
+    first = next(e for e in events if e.kind == "decision")
+    assert first.data["result"] == {"error": "goal_in_obstacle", "detail": "refused: goal_in_obstacle"}
+
+
+@pytest.mark.parametrize("raw", ["no grammar at all", "<frontiers_coord> (9999, 9999)"])
+async def test_unusable_outputs_fall_back_as_the_official_code_does(raw: str) -> None:
+    services = FakeServices()
+    task, _ = await run([raw, "STOP"], services)
+    (motion,) = services.motions()
+    if raw.startswith("<frontiers"):  # a waypoint pixel no candidate is near: navigate to the pixel itself
+        assert isinstance(motion, NavigateRequest) and motion.pixel == (9999, 9999) and motion.frame_seq == 100
+    else:
+        assert motion == MoveRequest(action="forward", count=1)
+    assert task.state is TaskState.SUCCEEDED
