@@ -132,7 +132,7 @@ def rollout(world: SimWorld, episode: Episode, config: GenerationConfig, candida
             rng: random.Random) -> Rollout:
     world.load_episode(episode)
     expert = Expert(world, episode, config)
-    truth = TruthMap(episode.scene_key, radius=world.radius)
+    truth = TruthMap(world.truth(navigable=True))  # the scene's navigability grid, as perception gets it from sim/truth
     cols: dict[str, list[Any]] = {k: [] for k in (
         "topdown_coords", "pixel_coords", "world_coords", "visibility_status", "history_info", "trajectory_pixel",
         "trajectory_world", "trajectory_status", "trajectory_goal_distances", "trajectory_is_endpoint", "actions",

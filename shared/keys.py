@@ -62,12 +62,18 @@ class Keys:
         return f"{self.prefix}/body/command"
 
     @property
+    def body_velocity(self) -> str:
+        """Velocity commands as a stream (JSON ``VelocityCommand``): each put holds until the next, or the
+        body's deadman stops it. The `drive` skill is the same command as an answered query."""
+        return f"{self.prefix}/body/velocity"
+
+    @property
     def estop(self) -> str:
         return f"{self.prefix}/safety/estop"
 
     @property
     def candidates(self) -> str:
-        """The candidates of the latest decision (perception publishes, the planner resolves ids)."""
+        """Each perceive's candidates with their frame number (for recordings and dashboards)."""
         return f"{self.prefix}/perception/candidates"
 
     def task_event(self, task_id: str) -> str:

@@ -12,6 +12,7 @@ import json
 import logging
 import resource
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -136,6 +137,31 @@ def subscribe_estop(session: zenoh.Session, key: str, on_change: Callable[[bool]
             log.warning("ignoring %s", exc)
             return
         on_change(engaged)
+
+    return session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=False))
+
+
+def subscribe_velocity(session: zenoh.Session, key: str, on_command: Callable[[Any], None]) -> zenoh.Subscriber:
+    """Call ``on_command(VelocityCommand)`` for each valid velocity command on ``key``, on zenoh's thread.
+
+    Anyone on the network can put there: a malformed or non-finite command is dropped with a
+    warning (at most one a second, so a flood cannot fill the log) and never reaches the body.
+    """
+    from pydantic import ValidationError
+
+    from agentvln.shared.contracts.body import VelocityCommand
+
+    warned = [0.0]
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        try:
+            command = VelocityCommand.model_validate_json(sample.payload.to_bytes())
+        except (ValidationError, ValueError) as exc:
+            if time.monotonic() - warned[0] >= 1.0:
+                warned[0] = time.monotonic()
+                log.warning("ignoring a malformed velocity command on %s: %s", sample.key_expr, str(exc)[:200])
+            return
+        on_command(command)
 
     return session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=False))
 

@@ -15,6 +15,9 @@ class PlannerSettings(ServiceSettings):
 
     body: str = Field(default="sim", description="service with the body skills (act, drive, observe)")
     perception: str = Field(default="perception", description="service with perceive / map / pixel_to_world")
+    velocity_transport: Literal["stream", "query"] = Field(
+        default="stream", description="velocity mode: each tick a put on the body's velocity stream, or a drive query "
+                                      "(one round trip per control period)")
     body_mode: Literal["discrete", "velocity"] = Field(default="discrete",
                                                        description="primitives (sim) or velocity commands (robots)")
     goal_radius: float = Field(default=0.3, gt=0.05, le=3.0, description="reached within this, metres")

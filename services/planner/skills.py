@@ -183,6 +183,7 @@ class _Runner:
         self.path: Plan = []
         self.detail: str | None = None
         self.follower: VertexFollower | None = None
+        self._tick_due: float | None = None  # velocity mode: when the next control tick is due
         self.control: PurePursuit | None = None
         self.new_plan = False
         self.replanned_at = 0  # the step count of the last scheduled replan (once per step count)
@@ -195,11 +196,17 @@ class _Runner:
                               goal=self.goal, planned_length=self.planned, plan=self.path or None)
 
     def _interrupted(self) -> Reason | None:
+        return self._interruption()[0]
+
+    def _interruption(self) -> tuple[Reason | None, str | None]:
         if self.state.estop:
-            return "estop"
+            return "estop", None
+        body = self.state.body_state
+        if body is not None and body.estop:  # the body's own latch (a stream command gets no refusal)
+            return "estop", "the body reports its e-stop engaged"
         if self.ctx.cancelled:
-            return "cancelled"
-        return None
+            return "cancelled", None
+        return None, None
 
     def _use(self, path: Plan) -> None:
         s = self.state.settings
@@ -239,8 +246,9 @@ class _Runner:
         best, best_step, best_at = math.dist((pose.x, pose.y), self.goal), 0, self.state.clock()
         guarded = False  # a replan was just made because the next step would enter a keep-out zone
         while True:
-            if (reason := self._interrupted()) is not None:
-                return reason, None, pose
+            reason, why = self._interruption()
+            if reason is not None:
+                return reason, why, pose
             distance = math.dist((pose.x, pose.y), self.goal)
             if distance <= self.radius:
                 return "reached", None, pose
@@ -361,13 +369,22 @@ class _Runner:
                 if zones.enters((pose.x, pose.y), ahead(v)):
                     v = 0.0  # ... or at once: the zone is a hard limit, like an e-stop
                 control.v = v
-        await self.state.body("drive", DriveRequest(v=v, omega=omega), DriveResult)
-        await self.state.sleep(dt)
+        await self.state.drive(v, omega)
+        await self._next_tick(dt)
         self.steps += 1
         new = await self.state.pose()
         self.travelled += math.dist((pose.x, pose.y), (new.x, new.y))
         self.collisions += int(new.collided)
         return new
+
+    async def _next_tick(self, dt: float) -> None:
+        """Sleep until the next tick of a fixed-rate schedule: the time spent sending, planning and
+        reading the pose comes out of the period instead of adding to it. A late tick is not made up
+        for with a burst: the schedule restarts from now."""
+        now = self.state.clock()
+        due = self._tick_due + dt if self._tick_due is not None else now + dt
+        self._tick_due = due if due > now else now
+        await self.state.sleep(self._tick_due - now)
 
     async def _halt(self, reason: Reason, pose: BodyState) -> BodyState:
         """Bring a velocity body to rest: ramped down within max_accel and max_alpha, except after a
@@ -383,10 +400,10 @@ class _Runner:
                 v, omega = _toward_zero(v, s.max_accel * dt), _toward_zero(omega, s.max_alpha * dt)
                 control.v, control.omega = v, omega
                 try:
-                    await self.state.body("drive", DriveRequest(v=v, omega=omega), DriveResult)
+                    await self.state.drive(v, omega)
                 except SkillError:
                     break
-                await self.state.sleep(dt)
+                await self._next_tick(dt)
                 new = await self.state.pose()
                 self.travelled += math.dist((pose.x, pose.y), (new.x, new.y))
                 pose = new

@@ -12,7 +12,8 @@ from typing import TypeVar
 import zenoh
 from agentvln.services.planner.search import KeepOut
 from agentvln.services.planner.settings import PlannerSettings
-from agentvln.shared.contracts.body import BodyError, Observation, ObserveRequest
+from agentvln.shared.contracts.body import (BodyError, DriveRequest, DriveResult, Observation, ObserveRequest,
+                                            VelocityCommand)
 from agentvln.shared.contracts.planner import PlannerError
 from agentvln.shared.messages import DEFAULT_GEOMETRY, BodyGeometry, BodyState
 from agentvln.shared.skills import SkillCallError, SkillClient, SkillContext, SkillError, SkillReplyError
@@ -33,6 +34,7 @@ class PlannerState:
         self.active: SkillContext | None = None
         self.body_state: BodyState | None = None
         self._keepout = KeepOut(settings.keepout, self.geometry.radius, settings.keepout_margin)
+        self._velocity_seq = 0
         # the navigate loop's clock and control-period sleep: a test runs them on virtual time
         self.clock: Callable[[], float] = time.monotonic
         self.sleep: Callable[[float], Awaitable[None]] = asyncio.sleep
@@ -92,6 +94,17 @@ class PlannerState:
         """A body skill's typed result; its e-stop refusal stays ``estop``, any other failure is
         ``body_error`` with the body's own code as ``data.cause``."""
         return await self._call(self.settings.body, skill, request, output, timeout, PlannerError.BODY_ERROR)
+
+    async def drive(self, v: float, omega: float) -> None:
+        """One velocity-mode tick: a put on the body's velocity stream (``velocity_transport = stream``:
+        no round trip in the control period), or an answered `drive` query (``query``)."""
+        if self.settings.velocity_transport == "query":
+            await self.body("drive", DriveRequest(v=v, omega=omega), DriveResult)
+            return
+        self.refuse_if_estopped()
+        self._velocity_seq += 1
+        command = VelocityCommand(v=v, omega=omega, seq=self._velocity_seq)
+        self.session.put(self.settings.keys.body_velocity, command.model_dump_json(), encoding="application/json")
 
     async def pose(self) -> BodyState:
         """The body's latest state (from its topic; asked for when none has arrived)."""

@@ -29,6 +29,7 @@ import zenoh
 from pydantic import BaseModel, Field
 from pydantic_settings import SettingsConfigDict
 
+from agentvln.shared.zenoh_session import subscribe_velocity
 from agentvln.services.robot import ros2
 from agentvln.services.robot.mcap_log import McapFileError, read_mcap
 from agentvln.services.robot.recording import Topics, pose_from_meta
@@ -308,12 +309,17 @@ async def replay_lifespan(settings: ReplaySettings, session: zenoh.Session) -> A
     state = ReplayState(settings, recording, session)
     log.info("replaying %s: %d frames, %d commands, %s mode", settings.file, len(recording.frames),
              len(recording.commands), settings.mode)
+    loop = asyncio.get_running_loop()
+    velocity = subscribe_velocity(  # logged, not executed, like `drive`
+        session, settings.keys.body_velocity,
+        lambda command: loop.call_soon_threadsafe(state.log_command, "drive", command.model_dump()))
     clock = asyncio.create_task(state.clock()) if settings.mode == "realtime" else None
     if clock is None:
         await asyncio.to_thread(state.publish)
     try:
         yield state
     finally:
+        velocity.undeclare()
         if clock is not None:
             clock.cancel()
             with contextlib.suppress(asyncio.CancelledError):

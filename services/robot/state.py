@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 import zenoh
-from agentvln.shared.contracts.body import BodyError
+from agentvln.shared.contracts.body import BodyError, VelocityCommand
 from agentvln.services.robot import ros2
 from agentvln.services.robot.camera import CameraFrame, FramePairer, RealSenseCamera
 from agentvln.services.robot.motion import Limits, VelocityGate
@@ -28,7 +28,7 @@ from agentvln.services.robot.settings import RobotSettings
 from agentvln.shared.codec import Encoding, encode
 from agentvln.shared.messages import BodyCommand, BodyState, Pose, RGBDFrame
 from agentvln.shared.skills import SkillError
-from agentvln.shared.zenoh_session import subscribe_estop
+from agentvln.shared.zenoh_session import subscribe_estop, subscribe_velocity
 
 log = logging.getLogger(__name__)
 
@@ -85,6 +85,18 @@ class RobotState:
         else:
             payload = ros2.twist_cdr(v, omega)
         self._put(self.cmd_key, payload)
+
+    def on_velocity(self, command: VelocityCommand) -> None:
+        """A command from the velocity stream (on the loop): what `drive` does, without a reply to send.
+        Dropped while a primitive runs or the e-stop is latched (the gate refuses it then)."""
+        if self.motion.locked():
+            return
+        try:
+            v, omega, clamped = self.gate.command(command.v, command.omega)
+        except PermissionError:  # e-stopped
+            return
+        self.publish_command("drive", {"v": command.v, "omega": command.omega, "seq": command.seq},
+                             {"v": v, "omega": omega, "clamped": clamped})
 
     def body_state(self) -> BodyState:
         latest = self.poses.latest()
@@ -245,6 +257,7 @@ class RosCamera:
 @contextlib.asynccontextmanager
 async def robot_lifespan(settings: RobotSettings, session: zenoh.Session) -> AsyncIterator[RobotState]:
     state = RobotState(settings, session)
+    loop = asyncio.get_running_loop()
     key = lambda topic: ros2.bridge_key(topic, settings.ros_namespace)  # noqa: E731
     camera: RealSenseCamera | RosCamera
     if settings.camera == "realsense":  # first: without a camera there is nothing to subscribe for
@@ -255,6 +268,8 @@ async def robot_lifespan(settings: RobotSettings, session: zenoh.Session) -> Asy
         camera = RosCamera(state, session)
     subscribers = [
         subscribe_estop(session, settings.keys.estop, state.on_estop),
+        subscribe_velocity(session, settings.keys.body_velocity,
+                           lambda command: loop.call_soon_threadsafe(state.on_velocity, command)),
         session.declare_subscriber(key(settings.odom_topic), zenoh.handlers.Callback(state.on_odometry, indirect=False)),
     ]
     if settings.localization_topic:

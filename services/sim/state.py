@@ -12,14 +12,14 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import TypeVar
 
 import zenoh
-from agentvln.shared.contracts.body import BodyError
+from agentvln.shared.contracts.body import BodyError, VelocityCommand
 from agentvln.services.sim.mjcf import CameraSpec
 from agentvln.services.sim.settings import SimSettings
 from agentvln.services.sim.world import SimWorld
 from agentvln.shared.codec import Encoding, encode
 from agentvln.shared.messages import BodyCommand, BodyState
 from agentvln.shared.skills import SkillError
-from agentvln.shared.zenoh_session import subscribe_estop
+from agentvln.shared.zenoh_session import subscribe_estop, subscribe_velocity
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -74,6 +74,14 @@ class SimState:
 
     def stop_velocity(self) -> None:
         self.v = self.omega = 0.0
+
+    def on_velocity(self, command: VelocityCommand) -> None:
+        """A command from the velocity stream (on the loop): what `drive` does, without a reply to send."""
+        if self.estop:
+            return  # the sender sees the e-stop in the body state and on the e-stop topic
+        v, omega, clamped = self.command_velocity(command.v, command.omega)
+        self.publish_command("drive", {"v": command.v, "omega": command.omega, "seq": command.seq},
+                             {"v": v, "omega": omega, "clamped": clamped})
 
     async def control_loop(self) -> None:
         """Integrate velocity commands at ``control_hz``; the deadman zeroes them when they stop coming.
@@ -168,7 +176,10 @@ class SimState:
 async def sim_lifespan(settings: SimSettings, session: zenoh.Session) -> AsyncIterator[SimState]:
     state = SimState(settings, session)
     await state.run(lambda: state.world.load(settings.scene))
-    subscriber = subscribe_estop(session, settings.keys.estop, state.on_estop)
+    loop = asyncio.get_running_loop()
+    subscribers = [subscribe_estop(session, settings.keys.estop, state.on_estop),
+                   subscribe_velocity(session, settings.keys.body_velocity,
+                                      lambda command: loop.call_soon_threadsafe(state.on_velocity, command))]
     control = asyncio.create_task(state.control_loop())
     await state.publish_after_motion()
     try:
@@ -180,7 +191,8 @@ async def sim_lifespan(settings: SimSettings, session: zenoh.Session) -> AsyncIt
         if state._frame_task is not None:
             with contextlib.suppress(asyncio.CancelledError, RuntimeError):
                 await state._frame_task
-        subscriber.undeclare()
+        for subscriber in subscribers:
+            subscriber.undeclare()
         state.close()
 
 

@@ -8,6 +8,7 @@ brain drive any body the same way; a body adds its own skills beside them (the s
 from __future__ import annotations
 
 import math
+import time
 from enum import Enum
 from typing import Literal
 
@@ -16,7 +17,7 @@ from pydantic import BaseModel, Field, field_validator, model_validator
 from agentvln.shared.messages import BodyGeometry, BodyState, RGBDFrame
 
 __all__ = ["ActRequest", "ActResult", "BodyError", "BodyGeometry", "BodyState", "DriveRequest", "DriveResult",
-           "Observation", "ObserveRequest"]
+           "Observation", "ObserveRequest", "VelocityCommand"]
 
 
 class BodyError(str, Enum):
@@ -82,6 +83,18 @@ class DriveRequest(BaseModel):
         if not math.isfinite(value):
             raise ValueError("must be a finite number")
         return value
+
+
+class VelocityCommand(DriveRequest):
+    """One tick of velocity mode as a stream, put on ``<ns>/<robot>/body/velocity`` (JSON).
+
+    The same command as `drive` without the round trip: a 10 Hz controller puts it and moves on, and
+    the body's deadman covers silence. An e-stopped body ignores it (the sender sees the e-stop in the
+    body's state and on the e-stop topic); a malformed one is logged and dropped.
+    """
+
+    seq: int = Field(ge=0, description="the sender's counter (recordings order by it)")
+    stamp: float = Field(default_factory=time.time, description="sender's wall clock, seconds")
 
 
 class DriveResult(BaseModel):

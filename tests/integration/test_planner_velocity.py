@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import time
 
 import pytest
 import zenoh
@@ -141,3 +142,28 @@ async def test_velocity_navigation_keeps_out_of_keepout_zones(client: SkillClien
         assert_clear_of(zone, plan, "a replan")
     walked = (await client.call("sim/truth", {"trajectory": True}, timeout=20))["trajectory"]
     assert_clear_of(zone, walked, "the body's trajectory")
+
+
+async def test_the_velocity_stream_moves_the_body_and_drops_what_a_hostile_peer_puts(
+        client: SkillClient, session: zenoh.Session, network: Network, services) -> None:
+    """The stream anyone on the network can put on: garbage and non-finite commands never move the body."""
+    await client.call("sim/reset", {"scene_id": "apt1-000002"}, timeout=20)
+    key = network.keys.body_velocity
+    start = (await client.call("sim/truth", {}, timeout=20))["position"]
+    for bad in (b"not json", b'{"v": 1e999, "omega": 0, "seq": 1}', b'{"v": "fast", "omega": 0, "seq": 2}',
+                b'{"v": 0.3, "omega": 0}', b"[" * 10_000):
+        session.put(key, bad)
+    await asyncio.sleep(0.6)  # more than the deadman: whatever slipped through would have moved it by now
+    assert (await client.call("sim/truth", {}, timeout=20))["position"] == start
+    began = time.monotonic()
+    for seq in range(8):  # 0.8 s of a valid 10 Hz stream (longer on a busy machine: measured)
+        session.put(key, json.dumps({"v": 0.3, "omega": 0.0, "seq": seq}))
+        await asyncio.sleep(0.1)
+    streamed = time.monotonic() - began
+    moved = (await client.call("sim/truth", {}, timeout=20))["position"]
+    assert 0.1 < math.dist(moved, start) <= 0.3 * (streamed + 0.5 + 0.3)  # + the deadman + three late ticks
+    await asyncio.sleep(1.0)  # the deadman stops it once the stream goes quiet
+    stopped = (await client.call("sim/truth", {}, timeout=20))["position"]
+    await asyncio.sleep(0.5)
+    assert (await client.call("sim/truth", {}, timeout=20))["position"] == stopped
+    assert services[0].alive() and "malformed velocity command" in services[0].output()

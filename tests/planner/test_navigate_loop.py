@@ -104,8 +104,18 @@ class FakePlanner(PlannerState):
 
     def _state(self, collided: bool = False) -> BodyState:
         b = self.truth
-        return BodyState(seq=0, x=b.x, y=b.y, yaw=b.yaw, v=self.v, omega=self.omega, estop=self.estop,
-                         collided=collided)
+        return BodyState(seq=0, x=b.x, y=b.y, yaw=b.yaw, v=self.v, omega=self.omega,
+                         estop=self.estop or self.body_estop, collided=collided)
+
+    async def drive(self, v: float, omega: float) -> None:
+        """A velocity tick: an answered drive query, or (the default) a put on the stream, which an
+        e-stopped body drops without a word (the planner sees the e-stop in the body's state)."""
+        if self.settings.velocity_transport == "query":
+            return await super().drive(v, omega)  # PlannerState.drive -> self.body("drive", ...)
+        self.refuse_if_estopped()
+        if self.body_estop:
+            return
+        self._body("drive", {"v": v, "omega": omega})
 
     async def body(self, skill: str, request: BaseModel, output: type[ResultT], timeout: float = 10.0) -> ResultT:
         """The body's reply, validated into ``output`` as ``PlannerState.body`` does."""
@@ -335,8 +345,10 @@ async def test_velocity_estop_halts_at_once(virtual_clock: Clock) -> None:
     assert len(state.drives) == 42
 
 
-async def test_velocity_estop_latched_by_the_body(virtual_clock: Clock) -> None:
-    state = FakePlanner(_velocity(), room(), lambda _: room(), clock=virtual_clock)
+@pytest.mark.parametrize("transport", ["stream", "query"])
+async def test_velocity_estop_latched_by_the_body(virtual_clock: Clock, transport: str) -> None:
+    """Through a drive query the body refuses; on the stream it drops the command and says so in its state."""
+    state = FakePlanner(_velocity(velocity_transport=transport), room(), lambda _: room(), clock=virtual_clock)
 
     def engage(fake: FakePlanner) -> None:
         if len(fake.drives) == 30:

@@ -143,6 +143,30 @@ async def test_velocity_is_clamped_ramped_and_stopped_by_the_watchdog(robot: dic
         twists.close()
 
 
+async def test_the_velocity_stream_drives_the_robot_and_the_estop_silences_it(
+        robot: dict, session: zenoh.Session, network: Network) -> None:
+    twists = Twists(session)
+    key = network.keys.body_velocity
+    try:
+        start = time.monotonic()
+        session.put(key, b'{"v": NaN, "omega": 0, "seq": 0}')  # a hostile peer: never reaches cmd_vel
+        for seq in range(1, 6):
+            session.put(key, json.dumps({"v": 0.3, "omega": 0.0, "seq": seq}))
+            time.sleep(0.1)
+        wait_for(lambda: any(v > 0.0 for _, v, _ in twists.since(start)), 3, "a twist from the stream")
+        assert all(math.isfinite(v) and v <= 0.3 + 1e-9 for _, v, _ in twists.since(start))
+        session.put(network.keys.estop, estop_payload(True))
+        engaged = time.monotonic()
+        wait_for(lambda: any(v == 0.0 for _, v, _ in twists.since(engaged)), 2, "a zero twist after the e-stop")
+        for seq in range(6, 10):  # ignored while the e-stop is latched
+            session.put(key, json.dumps({"v": 0.3, "omega": 0.0, "seq": seq}))
+            time.sleep(0.1)
+        assert all(v == 0.0 for _, v, _ in twists.since(engaged + 0.3))
+    finally:
+        session.put(network.keys.estop, estop_payload(False))
+        twists.close()
+
+
 async def test_the_estop_stops_and_refuses(robot: dict, client: SkillClient, session: zenoh.Session,
                                            network: Network) -> None:
     twists = Twists(session)
