@@ -27,7 +27,8 @@ from agentvln.services.brain.settings import BrainSettings
 from agentvln.services.brain.tasks import EventPublisher, Task
 from agentvln.shared.contracts.body import BodyError, Observation, ObserveRequest
 from agentvln.shared.contracts.perception import PerceiveRequest, PerceiveResult
-from agentvln.shared.contracts.planner import MoveRequest, MoveResult, NavigateRequest, NavigateResult
+from agentvln.shared.contracts.planner import (MoveRequest, MoveResult, NavigateRequest, NavigateResult, StopRequest,
+                                               StopResult)
 from agentvln.shared.messages import DEFAULT_GEOMETRY, CandidateWaypoint, RGBDFrame, SkillCall, TaskState
 from agentvln.shared.skills import SkillCallError, SkillClient, SkillReplyError, SkillTimeout, SkillUnavailable
 from agentvln.shared.visual_prompt import MarkerStyle, draw_candidates, encode_image
@@ -216,6 +217,18 @@ class Runner:
         self.last_dispatch_s = 0.0
         if call is not None and call.skill == "done":
             return "stop", None, None
+        if call is not None and call.skill == "planner/stop":  # halt: the e-stop is not the model's to latch
+            skill = f"{self.settings.planner}/stop"
+            started = time.perf_counter()
+            try:
+                stopped = await self._call(skill, StopRequest(), StopResult)
+                result: Any = stopped.model_dump(mode="json")
+                self.results.append(Outcome(skill=skill, reason="stopped"))
+            except SkillReplyError as exc:
+                result = {"error": exc.code, "detail": exc.detail}
+                self.results.append(Outcome(skill=skill, error=exc.code))
+            self.last_dispatch_s = time.perf_counter() - started
+            return "correction", {"skill": skill, "arguments": {}}, result
         remaining = max(1, self.max_steps - self.task.steps)
         request: NavigateRequest | MoveRequest
         try:

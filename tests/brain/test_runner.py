@@ -3,6 +3,7 @@ other services, with the frame number carried from `observe` to the motion call.
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 import numpy as np
@@ -16,9 +17,11 @@ from agentvln.services.brain.settings import BrainSettings
 from agentvln.services.brain.tasks import EventPublisher
 from agentvln.shared.contracts.body import Observation, ObserveRequest
 from agentvln.shared.contracts.perception import PerceiveRequest, PerceiveResult
-from agentvln.shared.contracts.planner import MoveRequest, MoveResult, NavigateRequest, NavigateResult
+from agentvln.shared.contracts.perception import Answer, MeasureRequest
+from agentvln.shared.contracts.planner import (MoveRequest, MoveResult, NavigateRequest, NavigateResult, StopRequest,
+                                               StopResult)
 from agentvln.shared.messages import BodyState, CameraIntrinsics, CandidateWaypoint, Pose, RGBDFrame, Task, TaskState
-from agentvln.shared.skills import SkillReplyError
+from agentvln.shared.skills import SkillDescription, SkillReplyError, Tau
 
 K = CameraIntrinsics.from_hfov(64, 48, 110.0)
 CANDIDATES = [CandidateWaypoint(id=i, pixel=(10.0 + 20 * i, 40.0), world=(1.0 + i, 0.5, 0.0), distance=1.0 + i,
@@ -57,14 +60,26 @@ class FakeServices:
         if skill == "planner/move":
             assert isinstance(request, MoveRequest) and output is MoveResult
             return MoveResult(executed=request.count, collisions=0, moved=0.25, turned=0.0, reason="done")
+        if skill == "planner/stop":
+            assert isinstance(request, StopRequest) and output is StopResult
+            return StopResult(stopped=False, estop=request.estop == "engage")
+        if skill == "perception/measure":
+            assert isinstance(request, MeasureRequest) and output is Answer
+            return Answer(answered=True, answer=f"The pixel of frame {request.frame_seq} is 2.0 meters away.")
         raise AssertionError(skill)
+
+    async def describe(self, skill: str) -> SkillDescription:
+        service, name = skill.split("/")
+        return SkillDescription(name=name, service=service, key=f"k/{skill}", description=f"{name} it.",
+                                tau=Tau.PLANNING, input_schema={"type": "object", "properties": {}}, output_schema={},
+                                cancellable=True)
 
     def motions(self) -> list[BaseModel]:
         return [r for s, r in self.calls if s.startswith("planner/")]
 
 
-async def run(outputs: list[str], services: FakeServices) -> tuple[Task, list]:
-    settings = BrainSettings(_env_file=None, robot="unit", event_frame_width=0)  # type: ignore[call-arg]
+async def run(outputs: list[str], services: FakeServices, **settings_: Any) -> tuple[Task, list]:
+    settings = BrainSettings(_env_file=None, robot="unit", event_frame_width=0, **settings_)  # type: ignore[call-arg]
     task = Task(task_id="t1", instruction="Walk past the sofa and stop by the plant.")
     events = EventPublisher(None, settings.keys)
     runner = Runner(task, ReplayPolicy(outputs), services, settings, events, PromptBuilder(),  # type: ignore[arg-type]
@@ -109,3 +124,25 @@ async def test_unusable_outputs_fall_back_as_the_official_code_does(raw: str) ->
     else:
         assert motion == MoveRequest(action="forward", count=1)
     assert task.state is TaskState.SUCCEEDED
+
+
+def tool_call(name: str, **arguments: Any) -> str:
+    return f'<tool_call>{{"name": "{name}", "arguments": {json.dumps(arguments)}}}</tool_call>'
+
+
+async def test_the_tools_dialect_speaks_in_candidate_ids_and_the_brain_sends_what_they_name() -> None:
+    services = FakeServices()
+    outputs = [tool_call("perception__measure", pixel=[30, 20]), tool_call("planner__navigate", candidate=2),
+               tool_call("planner__stop", estop="engage"),  # a halt, never the model's e-stop
+               tool_call("planner__navigate", candidate=9),  # no such candidate: recorded, one FORWARD
+               tool_call("done")]
+    task, events = await run(outputs, services, dialect="tools")
+    assert task.state is TaskState.SUCCEEDED and task.decisions == 4
+    asked = next(r for s, r in services.calls if s == "perception/measure")
+    assert asked.frame_seq == 100  # the question's pixel is in the decision's frame
+    navigate, stop, fallback = services.motions()
+    assert navigate == NavigateRequest(waypoint=CANDIDATES[2], max_steps=500)
+    assert stop == StopRequest() and fallback == MoveRequest(action="forward", count=1)
+    decisions = [e for e in events if e.kind == "decision"]
+    assert decisions[0].data["queries"][0]["answer"] == "The pixel of frame 100 is 2.0 meters away."
+    assert [d.data["stage"] for d in decisions] == ["global", "correction", "correction", "stop"]
