@@ -323,15 +323,3 @@ class SkillCall(BaseModel):
 
     skill: str = Field(min_length=1, max_length=128, description="'<service>/<skill>' or a unique skill name")
     arguments: dict[str, Any] = Field(default_factory=dict)
-
-
-class SkillOutcome(BaseModel):
-    """What one skill call came to: the response envelope folded into the brain's context."""
-
-    call_id: str
-    skill: str
-    ok: bool
-    result: dict[str, Any] | None = None
-    error: str | None = Field(default=None, description="error code when not ok")
-    detail: str | None = None
-    latency_s: float = Field(ge=0)
