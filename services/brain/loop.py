@@ -92,8 +92,7 @@ class Runner:
         if time.time() - (t.started or time.time()) > self.max_seconds:
             raise TaskEnded(TaskState.FAILED, "budget: time")
 
-    async def _call(self, skill: str, request: BaseModel | dict[str, Any], output: type[ResultT] | None = None,
-                    timeout: float | None = None) -> Any:
+    async def _call(self, skill: str, request: BaseModel, output: type[ResultT], timeout: float | None = None) -> Any:
         try:
             return await self.client.call(skill, request, output=output,
                                           timeout=timeout or self.settings.skill_timeout_s)
@@ -219,16 +218,7 @@ class Runner:
             return "stop", None, None
         if call is not None and call.skill == "planner/stop":  # halt: the e-stop is not the model's to latch
             skill = f"{self.settings.planner}/stop"
-            started = time.perf_counter()
-            try:
-                stopped = await self._call(skill, StopRequest(), StopResult)
-                result: Any = stopped.model_dump(mode="json")
-                self.results.append(Outcome(skill=skill, reason="stopped"))
-            except SkillReplyError as exc:
-                result = {"error": exc.code, "detail": exc.detail}
-                self.results.append(Outcome(skill=skill, error=exc.code))
-            self.last_dispatch_s = time.perf_counter() - started
-            return "correction", {"skill": skill, "arguments": {}}, result
+            return "correction", {"skill": skill, "arguments": {}}, await self._run_skill(skill, StopRequest())
         remaining = max(1, self.max_steps - self.task.steps)
         request: NavigateRequest | MoveRequest
         try:
@@ -268,12 +258,12 @@ class Runner:
         call = {"skill": skill, "arguments": request.model_dump(mode="json", exclude_none=True)}
         return call, await self._run_skill(skill, request)
 
-    async def _run_skill(self, skill: str, request: NavigateRequest | MoveRequest) -> dict[str, Any]:
+    async def _run_skill(self, skill: str, request: NavigateRequest | MoveRequest | StopRequest) -> dict[str, Any]:
         """One motion skill call: steps counted, e-stop ends the task, refusals recorded and survived."""
         started = time.perf_counter()
-        output = NavigateResult if isinstance(request, NavigateRequest) else MoveResult
+        output = _RESULTS[type(request)]
         try:
-            result: NavigateResult | MoveResult = await self._call(skill, request, output)
+            result: NavigateResult | MoveResult | StopResult = await self._call(skill, request, output)
         except SkillReplyError as exc:
             self.last_dispatch_s = time.perf_counter() - started
             if exc.code == BodyError.ESTOP:
@@ -281,12 +271,20 @@ class Runner:
             self.results.append(Outcome(skill=skill, error=exc.code))
             return {"error": exc.code, "detail": exc.detail}
         self.last_dispatch_s = time.perf_counter() - started
-        steps = result.steps if isinstance(result, NavigateResult) else result.executed
+        if isinstance(result, StopResult):
+            steps, reason = 0, "stopped"
+        else:
+            steps, reason = (result.steps if isinstance(result, NavigateResult) else result.executed), result.reason
         self.task.steps += steps
-        if result.reason == "estop":
+        if reason == "estop":
             raise TaskEnded(TaskState.CANCELLED, "estop")
-        self.results.append(Outcome(skill=skill, reason=result.reason, steps=steps))
+        self.results.append(Outcome(skill=skill, reason=reason, steps=steps))
         return result.model_dump(mode="json", exclude_none=True)
+
+
+_RESULTS: dict[type[BaseModel], type[BaseModel]] = {NavigateRequest: NavigateResult, MoveRequest: MoveResult,
+                                                     StopRequest: StopResult}
+"""The result model of each planner request the loop sends."""
 
 
 def _planar_pose(frame: RGBDFrame) -> dict[str, float]:

@@ -165,12 +165,11 @@ def motion_request(call: SkillCall, candidates: list[CandidateWaypoint], frame_s
 
 def perception_request(call: SkillCall, frame_seq: int) -> tuple[BaseModel, type[BaseModel]]:
     """A QD-PCoT question's request (pixels in it refer to this decision's frame) and its result model."""
-    arguments = {k: v for k, v in call.arguments.items() if k not in _DECISION_FIELDS}
+    arguments = {**{k: v for k, v in call.arguments.items() if k not in _DECISION_FIELDS}, "frame_seq": frame_seq}
     if call.skill == "perception/measure":
-        request = _validated(MeasureRequest, arguments)
-        return request.model_copy(update={"frame_seq": frame_seq}), Answer
+        return _validated(MeasureRequest, arguments), Answer
     if call.skill == "perception/pixel_to_world":
-        return _validated(PixelRequest, {**arguments, "frame_seq": frame_seq}), PixelResult
+        return _validated(PixelRequest, arguments), PixelResult
     raise ToolArgumentError(f"{call.skill} is not a question this dialect asks")
 
 
