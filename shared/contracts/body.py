@@ -7,13 +7,13 @@ brain drive any body the same way; a body adds its own skills beside them (the s
 
 from __future__ import annotations
 
-import math
 import time
 from enum import Enum
 from typing import Literal
 
-from pydantic import BaseModel, Field, field_validator, model_validator
+from pydantic import BaseModel, Field, model_validator
 
+from agentvln.shared.contracts.fields import FiniteFloat
 from agentvln.shared.messages import BodyGeometry, BodyState, RGBDFrame
 
 __all__ = ["ActRequest", "ActResult", "BodyError", "BodyGeometry", "BodyState", "DriveRequest", "DriveResult",
@@ -48,15 +48,9 @@ class ActRequest(BaseModel):
 
     action: Literal["forward", "left", "right"] | None = Field(
         default=None, description="forward (default 0.25 m), left / right (default 15 degrees)")
+    # bounded: the bounds refuse NaN and infinities too (every comparison with NaN is false)
     forward: float | None = Field(default=None, ge=-2.0, le=2.0, description="metres; negative backs up")
     turn: float | None = Field(default=None, ge=-180.0, le=180.0, description="degrees, positive to the left")
-
-    @field_validator("forward", "turn")
-    @classmethod
-    def _finite(cls, value: float | None) -> float | None:
-        if value is not None and not math.isfinite(value):
-            raise ValueError("must be a finite number")
-        return value
 
     @model_validator(mode="after")
     def _exactly_one(self) -> ActRequest:
@@ -74,15 +68,8 @@ class ActResult(BaseModel):
 
 
 class DriveRequest(BaseModel):
-    v: float = Field(description="forward velocity, m/s (clamped)")
-    omega: float = Field(description="turn rate, rad/s, left positive (clamped)")
-
-    @field_validator("v", "omega")
-    @classmethod
-    def _finite(cls, value: float) -> float:
-        if not math.isfinite(value):
-            raise ValueError("must be a finite number")
-        return value
+    v: FiniteFloat = Field(description="forward velocity, m/s (clamped)")
+    omega: FiniteFloat = Field(description="turn rate, rad/s, left positive (clamped)")
 
 
 class VelocityCommand(DriveRequest):

@@ -6,12 +6,12 @@ prompts, 3D points, objects, answers, maps) and never move the body.
 
 from __future__ import annotations
 
-import math
 from enum import Enum
 from typing import Literal
 
-from pydantic import BaseModel, Field, field_validator
+from pydantic import BaseModel, Field
 
+from agentvln.shared.contracts.fields import FiniteFloat
 from agentvln.shared.arrays import Blob, NDArray
 from agentvln.shared.messages import CandidateWaypoint, RGBDFrame
 
@@ -53,19 +53,12 @@ class PerceiveResult(BaseModel):
 
 
 class PixelRequest(BaseModel):
-    u: float
-    v: float
+    u: FiniteFloat
+    v: FiniteFloat
     patch_radius: int = Field(default=3, ge=0, le=20, description="median depth over a (2r+1)^2 patch")
     frame_seq: int | None = Field(default=None, ge=0, description="a frame perceive was given (the image a decision "
                                                                    "saw); refused with stale_frame once no longer held")
     frame: RGBDFrame | None = Field(default=None, description="a frame to use; neither: the body's latest frame")
-
-    @field_validator("u", "v")
-    @classmethod
-    def _finite(cls, value: float) -> float:
-        if not math.isfinite(value):
-            raise ValueError("must be a finite number")
-        return value
 
 
 class PixelResult(BaseModel):
