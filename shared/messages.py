@@ -156,8 +156,12 @@ def _quaternion_from_rotation(r: np.ndarray) -> tuple[float, float, float, float
     return ((r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s)
 
 
-class RGBDFrame(BaseModel):
-    """One aligned colour + metric depth observation with the camera pose it was taken from."""
+class CameraView(BaseModel):
+    """One colour image with the camera pose and intrinsics it was taken with: what a VLM is shown.
+
+    A body answers ``observe {"depth": false}`` with it, a third of a frame's bytes: the brain gives
+    the VLM colour only, and perception gets the depth from the body's frame topic.
+    """
 
     model_config = ConfigDict(arbitrary_types_allowed=True)
 
@@ -166,19 +170,33 @@ class RGBDFrame(BaseModel):
     intrinsics: CameraIntrinsics
     pose: Pose = Field(description="camera (optical frame) to world")
     rgb: NDArray = Field(description="H x W x 3 uint8")
+
+    @model_validator(mode="after")
+    def _rgb_shape(self) -> CameraView:
+        h, w = self.intrinsics.height, self.intrinsics.width
+        if self.rgb.dtype != np.uint8 or self.rgb.shape != (h, w, 3):
+            raise ValueError(f"rgb must be uint8 {h}x{w}x3, got {self.rgb.dtype} {self.rgb.shape}")
+        return self
+
+
+class RGBDFrame(CameraView):
+    """One aligned colour + metric depth observation with the camera pose it was taken from."""
+
     depth: NDArray = Field(description="H x W float32 metres along the optical axis; 0 or NaN = no reading")
     instance: NDArray | None = Field(default=None, description="H x W int32 instance ids (simulator only)")
 
     @model_validator(mode="after")
     def _shapes_agree(self) -> RGBDFrame:
         h, w = self.intrinsics.height, self.intrinsics.width
-        if self.rgb.dtype != np.uint8 or self.rgb.shape != (h, w, 3):
-            raise ValueError(f"rgb must be uint8 {h}x{w}x3, got {self.rgb.dtype} {self.rgb.shape}")
         if self.depth.dtype != np.float32 or self.depth.shape != (h, w):
             raise ValueError(f"depth must be float32 {h}x{w} metres, got {self.depth.dtype} {self.depth.shape}")
         if self.instance is not None and (self.instance.dtype != np.int32 or self.instance.shape != (h, w)):
             raise ValueError(f"instance must be int32 {h}x{w}, got {self.instance.dtype} {self.instance.shape}")
         return self
+
+    def view(self) -> CameraView:
+        """The colour image alone (arrays shared, not copied)."""
+        return CameraView(seq=self.seq, stamp=self.stamp, intrinsics=self.intrinsics, pose=self.pose, rgb=self.rgb)
 
 
 class CandidateWaypoint(BaseModel):

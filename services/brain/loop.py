@@ -29,7 +29,7 @@ from agentvln.shared.contracts.body import BodyError, Observation, ObserveReques
 from agentvln.shared.contracts.perception import PerceiveRequest, PerceiveResult
 from agentvln.shared.contracts.planner import (MoveRequest, MoveResult, NavigateRequest, NavigateResult, StopRequest,
                                                StopResult)
-from agentvln.shared.messages import DEFAULT_GEOMETRY, CandidateWaypoint, RGBDFrame, SkillCall, TaskState
+from agentvln.shared.messages import DEFAULT_GEOMETRY, CameraView, CandidateWaypoint, SkillCall, TaskState
 from agentvln.shared.skills import SkillCallError, SkillClient, SkillReplyError, SkillTimeout, SkillUnavailable
 from agentvln.shared.visual_prompt import MarkerStyle, draw_candidates, encode_image
 
@@ -103,13 +103,16 @@ class Runner:
         """One decision on one frame: every call after `observe` names the frame it is about (``seq``)."""
         s = self.settings
         t0 = time.perf_counter()
-        observed: Observation = await self._call(f"{s.body}/observe", ObserveRequest(), Observation)
+        # the colour the policy is shown (depth only for a policy that reads it); perception maps the same
+        # frame, by number, from what the body published: the frame crosses the network once
+        observed: Observation = await self._call(
+            f"{s.body}/observe", ObserveRequest(depth=self.policy.needs_depth), Observation)
         frame = observed.frame
         self.geometry = observed.state.geometry or self.geometry
         ta = time.perf_counter()
         perceived: PerceiveResult = await self._call(
-            f"{s.perception}/perceive", PerceiveRequest(frame=frame, source=self.task.options.map_source or "depth"),
-            PerceiveResult)
+            f"{s.perception}/perceive",
+            PerceiveRequest(frame_seq=frame.seq, source=self.task.options.map_source or "depth"), PerceiveResult)
         tc = time.perf_counter()
         candidates = perceived.candidates
         shown = agentvln.sample_history(len(self.history), s.history_frames)
@@ -143,13 +146,13 @@ class Runner:
         finally:
             self.policy_s += time.perf_counter() - started
 
-    def _input(self, frame: RGBDFrame, candidates: list[CandidateWaypoint], prompt: str, images: list[Any],
+    def _input(self, frame: CameraView, candidates: list[CandidateWaypoint], prompt: str, images: list[Any],
                **extra: Any) -> DecisionInput:
         return DecisionInput(instruction=self.task.instruction, prompt=prompt, images=images, frame=frame,
                              candidates=candidates, decision=self.task.decisions, client=self.client,
                              body=self.settings.body, results=list(self.results), geometry=self.geometry, **extra)
 
-    async def _agentvln_decision(self, frame: RGBDFrame, candidates: list[CandidateWaypoint],
+    async def _agentvln_decision(self, frame: CameraView, candidates: list[CandidateWaypoint],
                                  history: list[Any]) -> dict[str, Any]:
         prompt = self.builder.build(self.task.instruction, [c.pixel for c in candidates], len(history))
         raw = await self._ask(self._input(frame, candidates, prompt, [*history, frame.rgb]))
@@ -159,7 +162,7 @@ class Runner:
                 "parsed": {"kind": parsed.kind, "pixel": parsed.pixel, "actions": list(parsed.actions)},
                 "call": call, "result": result}
 
-    async def _tools_decision(self, frame: RGBDFrame, candidates: list[CandidateWaypoint],
+    async def _tools_decision(self, frame: CameraView, candidates: list[CandidateWaypoint],
                               history: list[Any]) -> dict[str, Any]:
         """Tool calls, with up to ``qd_rounds`` perception questions answered before the motion (QD-PCoT)."""
         tools = await self._tool_list()
@@ -188,7 +191,7 @@ class Runner:
         return {"stage": stage, "prompt": prompt[:300], "raw": raw, "queries": queries,
                 "parsed": call.model_dump() if call else None, "call": dispatched, "result": result}
 
-    async def _perception_answer(self, call: SkillCall, frame: RGBDFrame) -> str:
+    async def _perception_answer(self, call: SkillCall, frame: CameraView) -> str:
         """A QD-PCoT question answered in words; a pixel in it refers to this decision's frame."""
         started = time.perf_counter()
         try:
@@ -212,7 +215,7 @@ class Runner:
         return self.tools
 
     async def _dispatch_tool(self, call: SkillCall | None, candidates: list[CandidateWaypoint],
-                             frame: RGBDFrame) -> tuple[str, dict[str, Any] | None, Any]:
+                             frame: CameraView) -> tuple[str, dict[str, Any] | None, Any]:
         self.last_dispatch_s = 0.0
         if call is not None and call.skill == "done":
             return "stop", None, None
@@ -237,7 +240,7 @@ class Runner:
         return stage, {"skill": skill, "arguments": request.model_dump(mode="json", exclude_none=True)}, result
 
     async def _dispatch(self, parsed: agentvln.Parsed, candidates: list[CandidateWaypoint],
-                        frame: RGBDFrame) -> tuple[dict[str, Any] | None, Any]:
+                        frame: CameraView) -> tuple[dict[str, Any] | None, Any]:
         s, remaining = self.settings, max(1, self.max_steps - self.task.steps)
         self.last_dispatch_s = 0.0
         if parsed.kind == "stop":
@@ -287,7 +290,7 @@ _RESULTS: dict[type[BaseModel], type[BaseModel]] = {NavigateRequest: NavigateRes
 """The result model of each planner request the loop sends."""
 
 
-def _planar_pose(frame: RGBDFrame) -> dict[str, float]:
+def _planar_pose(frame: CameraView) -> dict[str, float]:
     """Where the camera stood, as a person reads a map: x, y and heading of the optical axis."""
     rotation, t = frame.pose.rotation, frame.pose.translation
     return {"x": float(t[0]), "y": float(t[1]), "yaw": math.atan2(float(rotation[1, 2]), float(rotation[0, 2]))}

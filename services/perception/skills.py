@@ -38,9 +38,15 @@ def _heading(frame: RGBDFrame) -> float:
 
 @skills.skill(tau=Tau.PERCEPTION)
 async def perceive(request: PerceiveRequest, ctx: SkillContext) -> PerceiveResult:
-    """Integrate the latest RGB-D frame into the map and return the candidate waypoints in view (visual prompts)."""
+    """Integrate an RGB-D frame (given, by number, or the latest) into the map; return the candidate waypoints in
+    view as visual prompts."""
     state = _state(ctx)
-    frame = request.frame if request.frame is not None else (await state.fresh_frame())[0]
+    if request.frame is not None:
+        frame = request.frame
+    elif request.frame_seq is not None:
+        frame = await state.numbered_frame(request.frame_seq)
+    else:
+        frame = (await state.fresh_frame())[0]
     async with state.lock:
         if request.reset_map:
             state.reset()

@@ -152,8 +152,36 @@ class PerceptionState:
             raise SkillError(PerceptionError.NO_FRAME, f"could not get a frame from {self.settings.body}: {exc}") from None
         except SkillCallError as exc:
             raise SkillError(PerceptionError.NO_FRAME, f"could not get a frame from {self.settings.body}: {exc}") from None
+        if not isinstance(reply.frame, RGBDFrame):
+            raise SkillError(PerceptionError.NO_FRAME, f"{self.settings.body} answered observe without depth")
         self.follow_body((reply.state.scene_id, reply.state.episode_id), reply.state.geometry)
         return reply.frame, reply.categories
+
+    async def numbered_frame(self, seq: int) -> RGBDFrame:
+        """The body's frame ``seq``: the topic's copy when it came (the usual case), else the body's.
+
+        The brain observes a frame's colour and asks for it by number, so the depth crosses the network
+        once, on ``sensor/rgbd``. A body that publishes fewer frames than it takes (a robot's camera
+        at 30 Hz, the topic at 5) or a reply that overtook the topic costs one ``observe {"seq": n}``.
+        """
+        held = [self.latest, self.current, *self.pending.copy(), *self.perceived.values()]  # copy: zenoh threads append
+        frame = next((f for f in held if f is not None and f.seq == seq), None)
+        if frame is not None:
+            return frame
+        if self.client is None:
+            raise SkillError(PerceptionError.STALE_FRAME, f"frame {seq} never arrived and there is no body to ask")
+        try:
+            reply = await self.client.call(f"{self.settings.body}/observe", ObserveRequest(seq=seq),
+                                           output=Observation, timeout=10)
+        except SkillReplyError as exc:
+            code = PerceptionError.STALE_FRAME if exc.code == BodyError.STALE_FRAME else PerceptionError.NO_FRAME
+            raise SkillError(code, f"frame {seq} from {self.settings.body}: {exc.detail}") from None
+        except SkillCallError as exc:
+            raise SkillError(PerceptionError.NO_FRAME, f"could not get frame {seq} from {self.settings.body}: {exc}") from None
+        if not isinstance(reply.frame, RGBDFrame):
+            raise SkillError(PerceptionError.NO_FRAME, f"{self.settings.body} answered frame {seq} without depth")
+        self.follow_body((reply.state.scene_id, reply.state.episode_id), reply.state.geometry)
+        return reply.frame
 
     # -- the map ------------------------------------------------------------------------------
 

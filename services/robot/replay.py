@@ -34,7 +34,7 @@ from agentvln.services.robot import ros2
 from agentvln.services.robot.mcap_log import McapFileError, read_mcap
 from agentvln.services.robot.recording import Topics, pose_from_meta
 from agentvln.shared.contracts.body import (ActRequest, ActResult, BodyError, DriveRequest, DriveResult, Observation,
-                                            ObserveRequest)
+                                            ObserveRequest, observation)
 from agentvln.shared.codec import Encoding, encode
 from agentvln.shared.config import ServiceSettings
 from agentvln.shared.messages import BodyCommand, BodyState, RGBDFrame
@@ -210,15 +210,20 @@ def _state(ctx: SkillContext) -> ReplayState:
 async def observe(request: ObserveRequest, ctx: SkillContext) -> Observation:
     """The current recorded frame (exactly as recorded) and the recorded body state."""
     state = _state(ctx)
-    frame = await asyncio.to_thread(state.recording.frame, state.index)
+    index = state.index
+    if request.seq is not None:  # the current frame or one before it, as the recording numbered them
+        held = [i for i in range(max(0, index - 8), index + 1) if state.recording.frames[i].seq == request.seq]
+        if not held:
+            raise SkillError(BodyError.STALE_FRAME, f"frame {request.seq} is not among the replay's recent frames "
+                             f"(the current one is {state.recording.frames[index].seq})")
+        index = held[-1]
+    frame = await asyncio.to_thread(state.recording.frame, index)
     categories = None
     if request.instances:
         if frame.instance is None:
             raise SkillError(BodyError.NO_INSTANCES, "this recording has no instance ids (only simulator recordings do)")
-        categories = state.recording.categories_at(state.recording.frames[state.index].log_ns)
-    elif frame.instance is not None:
-        frame = frame.model_copy(update={"instance": None})
-    return Observation(frame=frame, state=state.state(), categories=categories)
+        categories = state.recording.categories_at(state.recording.frames[index].log_ns)
+    return observation(frame, state.state(), request, categories)
 
 
 @skills.skill(tau=Tau.PLANNING)

@@ -92,6 +92,9 @@ class RobotSettings(ServiceSettings):
     # -- publishing ------------------------------------------------------------------------------
     publish_hz: float = Field(default=5.0, gt=0, le=60, description="frames on sensor/rgbd per second")
     frame_timeout_s: float = Field(default=1.0, gt=0, le=30, description="observe fails when the newest frame is older")
+    frames_held: int = Field(default=30, ge=1, le=300, description="recent camera frames kept for observe "
+                                                                    "{\"seq\": n} (perception fetches a decision's frame "
+                                                                    "the topic did not carry)")
 
     @field_validator("camera_xyz", "camera_rpy_deg")
     @classmethod

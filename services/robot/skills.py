@@ -13,7 +13,7 @@ import math
 from agentvln.services.robot.motion import run_primitive
 from agentvln.services.robot.state import RobotState
 from agentvln.shared.contracts.body import (ActRequest, ActResult, BodyError, DriveRequest, DriveResult, Observation,
-                                            ObserveRequest)
+                                            ObserveRequest, observation)
 from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
 
 skills = SkillSet("robot")
@@ -29,7 +29,8 @@ async def observe(request: ObserveRequest, ctx: SkillContext) -> Observation:
     state = _state(ctx)
     if request.instances:
         raise SkillError(BodyError.NO_INSTANCES, "a real camera has no instance ids (they are a simulator stand-in)")
-    return Observation(frame=state.latest_frame(), state=state.body_state())
+    frame = state.latest_frame() if request.seq is None else state.held_frame(request.seq)
+    return observation(frame, state.body_state(), request)
 
 
 @skills.skill(tau=Tau.PLANNING)

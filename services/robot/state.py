@@ -14,6 +14,7 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import AsyncIterator
 from typing import Any
 
@@ -66,6 +67,7 @@ class RobotState:
         self.gate = VelocityGate(limits, self.send_twist)
         self.motion = asyncio.Lock()  # one motion skill at a time
         self.frame: RGBDFrame | None = None
+        self.recent: deque[RGBDFrame] = deque(maxlen=settings.frames_held)  # for observe {"seq": n}
         self.frame_seq = 0
         self.state_seq = 0
         self.command_seq = 0
@@ -163,6 +165,7 @@ class RobotState:
         with self._frame_lock:
             self.frame_seq += 1
             self.frame = rgbd
+            self.recent.append(rgbd)
         now = time.monotonic()
         if self.session is not None and now - self._last_frame_put >= 1.0 / self.settings.publish_hz:
             self._last_frame_put = now
@@ -183,6 +186,17 @@ class RobotState:
         age = time.time() - frame.stamp
         if age > self.settings.frame_timeout_s:
             raise SkillError(BodyError.STALE_FRAME, f"the newest frame is {age:.1f} s old (camera or odometry stopped?)")
+        return frame
+
+    def held_frame(self, seq: int) -> RGBDFrame:
+        """A recent frame by number: the one a decision was made on, which perception may not have had on
+        ``sensor/rgbd`` (the topic carries ``publish_hz`` of the camera's frames)."""
+        with self._frame_lock:
+            frame = next((f for f in reversed(self.recent) if f.seq == seq), None)
+            newest = self.frame_seq
+        if frame is None:
+            raise SkillError(BodyError.STALE_FRAME, f"frame {seq} is no longer held (the last {self.recent.maxlen} "
+                             f"camera frames are; the newest is {newest})")
         return frame
 
     def planar_pose(self) -> tuple[float, float, float] | None:

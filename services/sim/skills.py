@@ -10,7 +10,8 @@ import math
 from pathlib import Path
 
 from agentvln.services.sim.state import SimState
-from agentvln.shared.contracts.body import ActRequest, ActResult, DriveRequest, DriveResult, Observation, ObserveRequest
+from agentvln.shared.contracts.body import (ActRequest, ActResult, BodyError, DriveRequest, DriveResult, Observation,
+                                            ObserveRequest, observation)
 from agentvln.shared.contracts.sim import (ResetRequest, ResetResult, SimError, TopdownRequest, TopdownResult, Truth,
                                            TruthRequest)
 from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
@@ -28,10 +29,18 @@ async def observe(request: ObserveRequest, ctx: SkillContext) -> Observation:
     state = _state(ctx)
 
     def run() -> Observation:
-        frame = state.world.observe(instances=request.instances)
+        if request.seq is not None:
+            frame = state.world.held_frame(request.seq)
+            if frame is None:
+                raise SkillError(BodyError.STALE_FRAME, f"frame {request.seq} is no longer held (the last "
+                                 f"{state.world.recent.maxlen} rendered are; the newest is {state.world.seq})")
+            if request.instances and frame.instance is None:
+                raise SkillError(BodyError.STALE_FRAME, f"frame {request.seq} was rendered without instance ids")
+        else:
+            frame = state.world.observe(instances=request.instances)
         assert state.world.scene is not None
         categories = state.world.scene.instance_categories() if request.instances else None
-        return Observation(frame=frame, state=state.body_state(), categories=categories)
+        return observation(frame, state.body_state(), request, categories)
 
     return await state.run(run)
 

@@ -11,6 +11,7 @@ import ctypes.util
 import logging
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -69,6 +70,7 @@ class SimWorld:
         self._goal_field: np.ndarray | None = None
         self._oracle = math.inf
         self._frame_cache: tuple[tuple[float, float, float, bool], RGBDFrame] | None = None
+        self.recent: deque[RGBDFrame] = deque(maxlen=8)  # the last frames rendered, for observe {"seq": n}
         self._episode_files: dict[Path, dict[str, Episode]] = {}
         self.geometry = BodyGeometry(camera_height=self.camera.height_m, radius=self.radius,
                                      forward_step=self.forward_step, turn_step_deg=round(math.degrees(self.turn_step), 9))
@@ -133,7 +135,12 @@ class SimWorld:
         frame = RGBDFrame(seq=self.seq, stamp=time.time(), intrinsics=self.intrinsics, pose=self.camera_pose(),
                           rgb=rgb, depth=depth, instance=ids)
         self._frame_cache = (key, frame)
+        self.recent.append(frame)
         return frame
+
+    def held_frame(self, seq: int) -> RGBDFrame | None:
+        """A recently rendered frame by number (perception fetches a decision's frame it did not get)."""
+        return next((f for f in reversed(self.recent) if f.seq == seq), None)
 
     def state(self, v: float = 0.0, omega: float = 0.0, estop: bool = False) -> BodyState:
         body = self.require_body()

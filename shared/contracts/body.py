@@ -11,13 +11,15 @@ import time
 from enum import Enum
 from typing import Literal
 
-from pydantic import BaseModel, Field, model_validator
+from typing import Annotated, Any
+
+from pydantic import BaseModel, Discriminator, Field, Tag, model_validator
 
 from agentvln.shared.contracts.fields import FiniteFloat
-from agentvln.shared.messages import BodyGeometry, BodyState, RGBDFrame
+from agentvln.shared.messages import BodyGeometry, BodyState, CameraView, RGBDFrame
 
-__all__ = ["ActRequest", "ActResult", "BodyError", "BodyGeometry", "BodyState", "DriveRequest", "DriveResult",
-           "Observation", "ObserveRequest", "VelocityCommand"]
+__all__ = ["ActRequest", "ActResult", "BodyError", "BodyGeometry", "BodyState", "CameraView", "DriveRequest",
+           "DriveResult", "Observation", "ObserveRequest", "VelocityCommand", "observation"]
 
 
 class BodyError(str, Enum):
@@ -35,12 +37,36 @@ class BodyError(str, Enum):
 
 class ObserveRequest(BaseModel):
     instances: bool = Field(default=False, description="also return per-pixel instance ids (simulator only)")
+    depth: bool = Field(default=True, description="false: colour, pose and intrinsics only (what a VLM is shown)")
+    seq: int | None = Field(default=None, ge=0, description="this frame, if the body still holds it (stale_frame "
+                                                            "otherwise); default: the newest")
+
+    @model_validator(mode="after")
+    def _instances_need_depth(self) -> ObserveRequest:
+        if self.instances and not self.depth:
+            raise ValueError("instances come with the depth frame: drop depth=false or instances=true")
+        return self
+
+
+def _frame_kind(value: Any) -> str:
+    """A frame with depth is an RGBDFrame; one without is a CameraView (``observe {"depth": false}``)."""
+    has_depth = "depth" in value if isinstance(value, dict) else isinstance(value, RGBDFrame)
+    return "rgbd" if has_depth else "view"
 
 
 class Observation(BaseModel):
-    frame: RGBDFrame
+    frame: Annotated[Annotated[RGBDFrame, Tag("rgbd")] | Annotated[CameraView, Tag("view")],
+                     Discriminator(_frame_kind)]
     state: BodyState
     categories: dict[int, str] | None = Field(default=None, description="instance id -> category, with instances")
+
+
+def observation(frame: RGBDFrame, state: BodyState, request: ObserveRequest,
+                categories: dict[int, str] | None = None) -> Observation:
+    """What a body answers ``observe`` with: the frame, or only its colour view when depth is not wanted."""
+    if not request.instances and frame.instance is not None:
+        frame = frame.model_copy(update={"instance": None})
+    return Observation(frame=frame if request.depth else frame.view(), state=state, categories=categories)
 
 
 class ActRequest(BaseModel):

@@ -30,7 +30,10 @@ class PerceptionError(str, Enum):
 
 
 class PerceiveRequest(BaseModel):
-    frame: RGBDFrame | None = Field(default=None, description="a frame to use; default: the body's latest")
+    frame_seq: int | None = Field(default=None, ge=0, description="the body's frame of this number (the one the "
+                                                                   "brain observed): from sensor/rgbd, else fetched from "
+                                                                   "the body; stale_frame once it holds it no longer")
+    frame: RGBDFrame | None = Field(default=None, description="a frame to use; neither: the body's latest")
     source: Literal["depth", "truth"] = Field(
         default="depth", description="depth: the map built from depth and pose; truth: the simulator's privileged map")
     overlay: bool = Field(default=False, description="also return the frame with numbered markers drawn")

@@ -15,12 +15,13 @@ from agentvln.services.brain.dialects.agentvln import PromptBuilder, actions_tex
 from agentvln.services.brain.loop import Runner
 from agentvln.services.brain.settings import BrainSettings
 from agentvln.services.brain.tasks import EventPublisher
-from agentvln.shared.contracts.body import Observation, ObserveRequest
+from agentvln.shared.contracts.body import ObserveRequest, observation
 from agentvln.shared.contracts.perception import PerceiveRequest, PerceiveResult
 from agentvln.shared.contracts.perception import Answer, MeasureRequest
 from agentvln.shared.contracts.planner import (MoveRequest, MoveResult, NavigateRequest, NavigateResult, StopRequest,
                                                StopResult)
-from agentvln.shared.messages import BodyState, CameraIntrinsics, CandidateWaypoint, Pose, RGBDFrame, Task, TaskState
+from agentvln.shared.messages import (BodyState, CameraIntrinsics, CameraView, CandidateWaypoint, Pose, RGBDFrame, Task,
+                                      TaskState)
 from agentvln.shared.skills import SkillDescription, SkillReplyError, Tau
 
 K = CameraIntrinsics.from_hfov(64, 48, 110.0)
@@ -45,10 +46,10 @@ class FakeServices:
             self.seq += 1
             frame = RGBDFrame(seq=self.seq, stamp=0.0, intrinsics=K, pose=Pose.from_planar(0.0, 0.0, 0.0, 1.25),
                               rgb=np.full((48, 64, 3), self.seq % 256, np.uint8), depth=np.ones((48, 64), np.float32))
-            return Observation(frame=frame, state=BodyState(seq=self.seq, x=0.0, y=0.0, yaw=0.0))
-        if skill == "perception/perceive":
-            assert isinstance(request, PerceiveRequest) and request.frame is not None
-            return PerceiveResult(candidates=CANDIDATES, source="depth", frame_seq=request.frame.seq, pose=(0, 0, 0),
+            return observation(frame, BodyState(seq=self.seq, x=0.0, y=0.0, yaw=0.0), request)
+        if skill == "perception/perceive":  # by number: the brain never sends the frame itself
+            assert isinstance(request, PerceiveRequest) and request.frame is None and request.frame_seq == self.seq
+            return PerceiveResult(candidates=CANDIDATES, source="depth", frame_seq=request.frame_seq, pose=(0, 0, 0),
                                   image_size=(64, 48), coordinates="", explored_m2=1.0)
         if self.refusals:
             code = self.refusals.pop(0)
@@ -146,3 +147,32 @@ async def test_the_tools_dialect_speaks_in_candidate_ids_and_the_brain_sends_wha
     decisions = [e for e in events if e.kind == "decision"]
     assert decisions[0].data["queries"][0]["answer"] == "The pixel of frame 100 is 2.0 meters away."
     assert [d.data["stage"] for d in decisions] == ["global", "correction", "correction", "stop"]
+
+
+class DepthReader(ReplayPolicy):
+    """A policy that reads depth (as rules and oracle do): the brain must observe the whole frame for it."""
+
+    needs_depth = True
+
+    def __init__(self, outputs: list[str]) -> None:
+        super().__init__(outputs)
+        self.frames: list[CameraView] = []
+
+    async def decide(self, inp):  # noqa: ANN001, ANN201 - the Policy protocol's signature
+        self.frames.append(inp.frame)
+        return await super().decide(inp)
+
+
+@pytest.mark.parametrize("needs_depth", [False, True])
+async def test_the_policy_is_shown_colour_only_unless_it_reads_depth(needs_depth: bool) -> None:
+    services = FakeServices()
+    settings = BrainSettings(_env_file=None, robot="unit", event_frame_width=0)  # type: ignore[call-arg]
+    policy = DepthReader(["STOP"])
+    policy.needs_depth = needs_depth
+    runner = Runner(Task(task_id="t1", instruction="Stop."), policy, services, settings,  # type: ignore[arg-type]
+                    EventPublisher(None, settings.keys), PromptBuilder(), is_cancelled=lambda: False)
+    await runner.run()
+    (observe,) = [r for s, r in services.calls if s == "sim/observe"]
+    assert observe == ObserveRequest(depth=needs_depth)
+    (frame,) = policy.frames
+    assert isinstance(frame, RGBDFrame) is needs_depth and frame.seq == 100

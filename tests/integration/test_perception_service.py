@@ -107,6 +107,28 @@ async def test_pixels_refer_to_the_frame_they_name(client: SkillClient) -> None:
     assert refused.value.code == "stale_frame"
 
 
+async def test_perceive_by_number_maps_the_frame_the_brain_observed(client: SkillClient) -> None:
+    """The brain observes colour only and names the frame: perception maps it from the topic, or fetches it."""
+    await client.call("sim/reset", {"scene_id": "apt1-000002"}, timeout=20)
+    seen = (await client.call("sim/observe", {"depth": False}, timeout=30))["frame"]
+    assert "depth" not in seen and seen["rgb"]["shape"] == [480, 640, 3]
+    perceived = await client.call("perception/perceive", {"frame_seq": seen["seq"]}, timeout=30)
+    assert perceived["frame_seq"] == seen["seq"] and perceived["candidates"]
+    # instance ids make the simulator render again, and observe publishes nothing: the topic never carried
+    # this frame, so perception asks the body for it by number
+    unpublished = (await client.call("sim/observe", {"instances": True}, timeout=30))["frame"]
+    assert unpublished["seq"] > seen["seq"]
+    again = await client.call("perception/perceive", {"frame_seq": unpublished["seq"]}, timeout=30)
+    assert again["frame_seq"] == unpublished["seq"] and again["candidates"] == perceived["candidates"]
+    for skill, request_ in [("perception/perceive", {"frame_seq": unpublished["seq"] + 10**6}),
+                            ("sim/observe", {"seq": unpublished["seq"] + 10**6})]:
+        with pytest.raises(SkillReplyError) as refused:
+            await client.call(skill, request_, timeout=30)
+        assert refused.value.code == "stale_frame" and str(unpublished["seq"] + 10**6) in refused.value.detail
+    with pytest.raises(SkillInputRejected, match="instances come with the depth frame"):
+        await client.call("sim/observe", {"instances": True, "depth": False}, timeout=30)
+
+
 def _depth(metres: float) -> dict:
     return {"dtype": "float32", "shape": [3, 4], "data": base64.b64encode(np.full((3, 4), metres, np.float32).tobytes()).decode()}
 

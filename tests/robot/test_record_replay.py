@@ -127,6 +127,11 @@ async def test_replay_steps_through_recorded_commands_and_rejects_bad_requests(
     first = await client.call("replay/act", {"action": "forward"}, timeout=5)
     assert first["moved"] == 0.25 and not first["collided"]
     assert (await client.call("replay/observe", {}, timeout=5))["frame"]["seq"] == 2
+    assert (await client.call("replay/observe", {"seq": 1}, timeout=5))["frame"]["seq"] == 1  # the one before
+    assert "depth" not in (await client.call("replay/observe", {"depth": False}, timeout=5))["frame"]
+    with pytest.raises(SkillReplyError) as err:
+        await client.call("replay/observe", {"seq": 3}, timeout=5)  # not reached yet
+    assert err.value.code == "stale_frame"
     second = await client.call("replay/act", {"action": "left"}, timeout=5)  # not what was recorded
     assert second["collided"]  # the recorded body's answer, whatever was asked
     status = await client.call("replay/status", {}, timeout=5)

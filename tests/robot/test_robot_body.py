@@ -82,11 +82,11 @@ def robot(network: Network, session: zenoh.Session, tmp_path_factory: pytest.Tem
     return {"fake": fake, "body": body, "perception": perception}
 
 
-async def _observe(client: SkillClient) -> dict:
+async def _observe(client: SkillClient, request: dict | None = None) -> dict:
     deadline = time.monotonic() + 20
     while True:
         try:
-            return await client.call("robot/observe", {}, timeout=5)
+            return await client.call("robot/observe", request or {}, timeout=5)
         except SkillReplyError as exc:
             if exc.code not in ("no_frame", "stale_frame") or time.monotonic() > deadline:
                 raise
@@ -113,6 +113,17 @@ async def test_frames_are_paired_with_odometry_and_perception_maps_them(robot: d
         await client.call("robot/act", {"turn": 60}, timeout=30)
     perceived = await client.call("perception/perceive", {}, timeout=20)
     assert perceived["candidates"], "no candidate waypoints from the robot's frames"
+    # the brain's path: colour only, then the frame by number (the topic carries 5 of the camera's frames a
+    # second, so perception may have to fetch this one from the body's recent frames)
+    seen = (await _observe(client, {"depth": False}))["frame"]
+    assert "depth" not in seen
+    by_number = await client.call("perception/perceive", {"frame_seq": seen["seq"]}, timeout=20)
+    assert by_number["frame_seq"] == seen["seq"]
+    held = await client.call("robot/observe", {"seq": seen["seq"]}, timeout=5)
+    assert held["frame"]["seq"] == seen["seq"] and held["frame"]["depth"]["shape"] == [240, 320]
+    with pytest.raises(SkillReplyError) as gone:
+        await client.call("robot/observe", {"seq": seen["seq"] + 10**6}, timeout=5)
+    assert gone.value.code == "stale_frame"
     grid = await client.call("perception/map", {}, timeout=20)
     assert grid["explored_m2"] > 4.0, grid["explored_m2"]
 

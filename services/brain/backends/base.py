@@ -7,7 +7,7 @@ from typing import Protocol
 
 import numpy as np
 
-from agentvln.shared.messages import DEFAULT_GEOMETRY, BodyGeometry, CandidateWaypoint, RGBDFrame
+from agentvln.shared.messages import DEFAULT_GEOMETRY, BodyGeometry, CameraView, CandidateWaypoint, RGBDFrame
 from agentvln.shared.skills import SkillClient
 
 
@@ -33,7 +33,7 @@ class DecisionInput:
     instruction: str
     prompt: str  # the dialect's prompt; <image> marks history frames then the current frame
     images: list[np.ndarray]  # RGB: history frames, then the current one
-    frame: RGBDFrame  # the current observation
+    frame: CameraView  # the current observation: an RGBDFrame for a policy that needs_depth
     candidates: list[CandidateWaypoint]
     decision: int
     client: SkillClient  # privileged backends (oracle) may ask the simulator; VLM backends never do
@@ -44,8 +44,16 @@ class DecisionInput:
     geometry: BodyGeometry = DEFAULT_GEOMETRY  # the body's camera height, radius and steps (its state says)
 
 
+def depth_of(frame: CameraView) -> np.ndarray:
+    """The frame's depth, for a policy that declared ``needs_depth`` (the brain observed colour only otherwise)."""
+    if not isinstance(frame, RGBDFrame):
+        raise TypeError("this policy reads depth but does not declare needs_depth = True")
+    return frame.depth
+
+
 class Policy(Protocol):
     name: str
+    needs_depth: bool  # the brain observes depth only for a policy that reads it (VLMs are shown colour)
 
     async def decide(self, inp: DecisionInput) -> str:
         """The raw output, exactly as a model would produce it."""

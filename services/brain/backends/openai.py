@@ -46,6 +46,7 @@ def user_content(prompt: str, images: list[np.ndarray]) -> list[dict[str, Any]]:
 
 class OpenAIPolicy:
     name = "openai"
+    needs_depth = False  # a VLM is shown colour only
 
     def __init__(self, base_url: str, model: str, api_key: str | None = None, timeout: float = 60.0,
                  retries: int = 3, max_tokens: int = 128) -> None:

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from agentvln.services.brain.backends.base import DecisionInput
+from agentvln.services.brain.backends.base import DecisionInput, depth_of
 from agentvln.services.brain.dialects.agentvln import actions_text, target_text, waypoint_text
 from agentvln.shared.contracts.sim import Truth, TruthRequest
 from agentvln.shared.geometry import project_to_image
@@ -20,6 +20,7 @@ from agentvln.shared.geometry import project_to_image
 
 class OraclePolicy:
     name = "oracle"
+    needs_depth = True  # reads the frame's depth at pixels it picks
 
     def __init__(self, stop_radius: float = 1.0, target_range: float = 4.0, occlusion: float = 0.2) -> None:
         self.stop_radius = stop_radius
@@ -55,7 +56,7 @@ class OraclePolicy:
         if not proj.in_image[0]:
             return None
         u, v = proj.pixels[0]
-        d = frame.depth[int(round(v)), int(round(u))]
+        d = depth_of(frame)[int(round(v)), int(round(u))]
         if not (np.isfinite(d) and d > 0 and d + self.occlusion >= proj.depth[0]):
             return None
         return float(u), float(v)

@@ -14,6 +14,7 @@ from agentvln.services.brain.dialects.agentvln import actions_text, waypoint_tex
 
 class RandomPolicy:
     name = "random"
+    needs_depth = False  # colour only, as a VLM is shown
 
     def __init__(self, seed: int) -> None:
         self.rng = random.Random(seed)

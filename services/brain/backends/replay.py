@@ -7,6 +7,7 @@ from agentvln.services.brain.backends.base import DecisionInput
 
 class ReplayPolicy:
     name = "replay"
+    needs_depth = False  # colour only, as a VLM is shown
 
     def __init__(self, outputs: list[str]) -> None:
         self.outputs = list(outputs)

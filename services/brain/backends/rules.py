@@ -30,7 +30,7 @@ from typing import Literal
 
 import numpy as np
 
-from agentvln.services.brain.backends.base import DecisionInput, Outcome
+from agentvln.services.brain.backends.base import DecisionInput, Outcome, depth_of
 from agentvln.services.brain.dialects.agentvln import actions_text, target_text, waypoint_text
 from agentvln.shared.contracts.perception import DetectedObject, DetectRequest, DetectResult
 from agentvln.shared.contracts.vocabulary import COLOUR_WORDS, colour_score, known_labels
@@ -212,6 +212,7 @@ def room_votes(obj: Seen, memory: list[Seen]) -> dict[str, float]:
 
 class RulesPolicy:
     name = "rules"
+    needs_depth = True  # reads the frame's depth at pixels it picks
 
     def __init__(self, perception: str = "perception", scan_turns: int = SCAN_TURNS, scan_spacing: float = SCAN_SPACING,
                  ablations: frozenset[str] = frozenset()) -> None:
@@ -601,7 +602,7 @@ def _floor_pixel(inp: DecisionInput, xy: tuple[float, float]) -> tuple[float, fl
         return None
     size = (frame.intrinsics.width, frame.intrinsics.height)
     u, v = (int(np.clip(round(c), 0, n - 1)) for c, n in zip(proj.pixels[0], size, strict=True))
-    seen = float(frame.depth[v, u])
+    seen = float(depth_of(frame)[v, u])
     return (float(u), float(v)) if np.isfinite(seen) and seen >= 0.9 * float(proj.depth[0]) else None
 
 

@@ -43,6 +43,7 @@ def fit_pixels(rgb: np.ndarray, max_pixels: int) -> Any:
 
 class TransformersPolicy:
     name = "transformers"
+    needs_depth = False  # a VLM is shown colour only
 
     def __init__(self, folder: Path, device: str = "auto", max_new_tokens: int = 128,
                  current_max_pixels: int = 640 * 480, history_max_pixels: int = 128 * 28 * 28,
