@@ -17,9 +17,8 @@
 # router, ~0.15 s of CPU; `agentvln skills describe` answers the same at ~1 s) and the gateway's /healthz.
 #
 # Wiring is explicit: every process connects to tcp/router:7447 (no multicast scouting, which
-# Docker bridge networks drop). Zenoh shared memory and the services' payload inboxes (frames
-# passed by reference, docs/skill-protocol.md) need one /dev/shm, so every service joins the
-# router's IPC namespace. The body is a profile:
+# Docker bridge networks drop). Zenoh shared memory needs one /dev/shm, so every service joins
+# the router's IPC namespace. The body is a profile:
 #   sim   (default, .env)  the simulator
 #   robot                  a real robot: the RealSense + ROS 2 body and zenoh-bridge-ros2dds to the
 #                          robot's ROS graph (Unitree Go2 + D455 by default; docs/deploy-go2.md):
@@ -59,7 +58,7 @@ services:
       - "${AGENTVLN_ROUTER_PUBLISH:-127.0.0.1:7447}:7447"
     ipc: shareable
     ulimits: *memlock
-    shm_size: "1g"  # zenoh's pools (16 MiB a process) + payload inboxes (only blocks in use take memory)
+    shm_size: "1g"  # zenoh's pools: 16 MiB a process
 
   sim:
     <<: *agentvln

@@ -1,12 +1,13 @@
-"""Decision latency and episodes per minute with large payloads by reference (shared/local_payloads.py)
-and without, in the same run: the keep-or-delete measurement for local payloads.
+"""Decision latency and episodes per minute end to end, this code against an earlier commit's in the
+same run (how the one-trip decision path and the removal of local payloads were measured).
 
-    .venv/bin/python benchmarks/decision_trip.py [--brains rules,random] [--scenes 2 --per-scene 4] [--rounds 2]
+    .venv/bin/python benchmarks/decision_trip.py [--brains rules,random] [--scenes 2 --per-scene 4] [--rounds 2] \
+        [--baseline-pythonpath DIR]
 
 Each run is a real `agentvln eval` (a router and one robot's sim, perception, planner and brain as
-processes) on the same val_unseen episodes; rounds alternate the order of the two transports
-(``AGENTVLN_LOCAL_PAYLOADS`` true / false) so machine noise hits both alike. Figures come from the
-brain's decision events that eval keeps in results.json:
+processes) on the same val_unseen episodes; rounds alternate the order of the configurations so
+machine noise hits them alike. Figures come from the brain's decision events that eval keeps in
+results.json:
 
 - decision latency: a decision's time before its motion skill, observe + perceive + policy + the
   brain's own work (the motion itself is the planner's and the body's, whatever the transport);
@@ -31,16 +32,11 @@ from pathlib import Path
 from typing import Any
 
 AGENTVLN = str(Path(sys.executable).parent / "agentvln")
-MODES = {"by reference": "true", "through zenoh": "false"}
 
 
 def configurations(baseline: str | None) -> dict[str, dict[str, str]]:
-    """Label -> environment of each run: both transports, and the same for a baseline's code if given."""
-    configs = {mode: {"AGENTVLN_LOCAL_PAYLOADS": value} for mode, value in MODES.items()}
-    if baseline:
-        configs |= {f"baseline, {mode}": {"AGENTVLN_LOCAL_PAYLOADS": value, "PYTHONPATH": baseline}
-                    for mode, value in MODES.items()}
-    return configs
+    """Label -> environment of each run: this code, and the baseline's code when given."""
+    return {"this code": {}} | ({"baseline": {"PYTHONPATH": baseline}} if baseline else {})
 
 
 def run_eval(brain: str, env: dict[str, str], out: Path, args: argparse.Namespace) -> dict[str, Any]:
@@ -74,8 +70,9 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--json", type=Path, default=None, help="also write every run's figures here")
     parser.add_argument("--baseline-pythonpath", default=None,
-                        help="an earlier commit's code as an import root (a folder holding agentvln/ whose "
-                             "subfolders link to that checkout's shared, services, cli, ...): run it too")
+                        help="an earlier commit's code as an import root (a folder holding agentvln/__init__.py "
+                             "and links agentvln/shared, agentvln/services, ... to that checkout's folders): "
+                             "run it too")
     args = parser.parse_args()
     print(f"# {platform.node()} {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
           f"load {os.getloadavg()[0]:.1f}, {time.strftime('%Y-%m-%d %H:%M')}", file=sys.stderr)
@@ -92,16 +89,17 @@ def main() -> None:
                     print(f"{brain:7s} round {round_} {label:28s} " + "  ".join(
                         f"{k} {v:.1f}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()
                         if k not in ("brain", "round", "config")), file=sys.stderr, flush=True)
-    print("\n| brain | figure | " + " | ".join(configs) + " | by reference / through zenoh |")
-    print("|---|---|" + "---|" * len(configs) + "---|")
+    ratio = "baseline" in configs
+    print("\n| brain | figure | " + " | ".join(configs) + (" | this code / baseline |" if ratio else " |"))
+    print("|---|---|" + "---|" * (len(configs) + ratio))
     for brain in args.brains.split(","):
         for key in ("decision_ms", "observe_ms", "perceive_ms", "episodes_per_min"):
             means = {label: statistics.mean(r[key] for r in runs if r["brain"] == brain and r["config"] == label)
                      for label in configs}
             print(f"| {brain} | {key} | " + " | ".join(f"{v:.2f}" for v in means.values()) +
-                  f" | x{means['by reference'] / means['through zenoh']:.3f} |")
+                  (f" | x{means['this code'] / means['baseline']:.3f} |" if ratio else " |"))
         outcomes = {(r["success"], r["steps"]) for r in runs if r["brain"] == brain}
-        print(f"| {brain} | outcomes (successes, steps) | {sorted(outcomes)} |" + " |" * (len(configs) - 1) +
+        print(f"| {brain} | outcomes (successes, steps) | {sorted(outcomes)} |" + " |" * (len(configs) - 1 + ratio) +
               f" {'same in every run' if len(outcomes) == 1 else 'DIFFER'} |")
     if args.json is not None:
         args.json.write_text(json.dumps(runs, indent=1))

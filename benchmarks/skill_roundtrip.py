@@ -15,9 +15,9 @@ cases call with the blocking ``SkillClient.call_sync`` instead of ``await call``
 case is the frame echoed each way; a robot's usual shape, a tiny request answered with a frame
 (``frame_reply``), is measured too, against TCP sending the same reply bytes.
 
-Frames between the benchmark's processes go by reference (shared/local_payloads.py: packed once
-into the receiver's /dev/shm inbox, decoded there in place); run with AGENTVLN_LOCAL_PAYLOADS=false
-for the inline path through zenoh, to compare the two.
+Frames go through zenoh (staged in its shared memory when AGENTVLN_ZENOH_SHM allows); the by-reference
+path this benchmark once compared against was removed when it bought under 5 % end to end
+(benchmarks/decision_trip.py, docs/performance.md).
 """
 
 from __future__ import annotations
@@ -313,13 +313,6 @@ def measure(endpoint: str, tcp_port: int, rounds: int, tiny_n: int, frame_n: int
     try:
         for _name, is_async, fn, n in plan:  # warm up every path and the shared-memory pools
             timed(is_async, fn, 50 if n == tiny_n else 10, [])
-        if any(name.startswith("skill_frame") for name in samples):
-            from agentvln.shared.local_payloads import local_payloads
-
-            back = client.call_sync("bench/echo_frame_worker", frame, output=RGBDFrame)
-            by_ref = local_payloads.holds(back.rgb)
-            del back
-            print(f"frames by reference (shared/local_payloads.py): {'yes' if by_ref else 'no'}", file=sys.stderr)
         for r in range(rounds):
             for name, is_async, fn, n in plan:
                 timed(is_async, fn, n, samples[name])

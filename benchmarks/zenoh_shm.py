@@ -3,9 +3,8 @@ published back, through a router, with zenoh's shared memory on and off in the s
 
     .venv/bin/python benchmarks/zenoh_shm.py [--rounds 5] [--frames 40] [--json results.json]
 
-Frames on pub/sub (``sensor/rgbd``: body -> perception, gateway, recorder) always go through zenoh;
-skill calls between processes of one host pass large payloads by reference in /dev/shm instead
-(shared/local_payloads.py) and do not depend on zenoh's shared memory. In a container whose
+Frames on pub/sub (``sensor/rgbd``: body -> perception, gateway, recorder) and large skill replies
+(``observe``) go through zenoh, in its shared memory when it is on. In a container whose
 memory-lock limit is below zenoh's pools (Docker's default 8 MiB; docker-compose.yml lifts it with
 AGENTVLN_MEMLOCK=-1) the services turn zenoh's shared memory off: this is its price there.
 

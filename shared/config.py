@@ -61,10 +61,6 @@ class ZenohSettings(BaseSettings):
                     "when this process may lock the memory zenoh's pools need (RLIMIT_MEMLOCK or "
                     "CAP_IPC_LOCK), off with a warning otherwise",
     )
-    local_payloads: bool = Field(default=True, validation_alias=_common("local_payloads"),
-                                 description="pass large payloads by reference to processes on this host")
-    payload_inbox_mib: int = Field(default=64, ge=4, le=4096, validation_alias=_common("payload_inbox_mib"),
-                                   description="size of this process's inbox for large payloads, in /dev/shm")
     namespace: str = Field(default="agentvln", validation_alias=_common("namespace"))
     robot: str = Field(default="robot0", validation_alias=_common("robot"))
 

@@ -18,7 +18,6 @@ from typing import Any
 
 import zenoh
 from agentvln.shared.config import ZenohSettings
-from agentvln.shared.local_payloads import local_payloads
 from agentvln.shared.msgpack_fast import Packed
 
 log = logging.getLogger(__name__)
@@ -60,7 +59,6 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
     if not _logging_ready:
         zenoh.init_log_from_env_or("error")
         _logging_ready = True
-    local_payloads.configure(enabled=settings.local_payloads, inbox_bytes=settings.payload_inbox_mib * 1024 * 1024)
     config = zenoh_config(settings)
     _staging.enabled = shm_enabled(settings)
     return zenoh.open(config)

@@ -7,11 +7,8 @@ handler). A call that times out or whose awaiting task is cancelled also sends `
 call id, so a planning skill does not keep driving the robot for a caller that has gone.
 ``client.call_sync(...)`` is the same call for code without an event loop (it blocks its thread).
 
-Every call tells the skill this process's host key and inbox (an attachment), and every reply
-tells them back: a large request to a skill on the same host is then written into the skill's
-inbox and sent by reference (``local_payloads``), and the skill answers into ours the same way. A
-skill that cannot resolve the reference (it moved to another host, or the block was reclaimed)
-refuses it before running, and the call is resent inline.
+Large payloads go through zenoh as they are; a skill stages a large reply in zenoh's shared memory
+when zenoh SHM is on (``AGENTVLN_ZENOH_SHM``), so a caller on the same host maps it, not copies it.
 """
 
 from __future__ import annotations
@@ -30,8 +27,6 @@ from pydantic import BaseModel, ValidationError
 
 from agentvln.shared.codec import CodecError, Encoding, decode, encode_message, parse_encoding
 from agentvln.shared.keys import Keys
-from agentvln.shared.local_payloads import PayloadRefError, PeerInfo, local_payloads, parse_attachment
-from agentvln.shared.msgpack_fast import Packed
 from agentvln.shared.skills.errors import (
     SkillBadReply,
     SkillInputRejected,
@@ -56,8 +51,6 @@ ModelT = TypeVar("ModelT", bound=BaseModel)
 
 _INPUT_CODES = {c.value for c in (ErrorCode.MALFORMED_PAYLOAD, ErrorCode.INVALID_INPUT, ErrorCode.PAYLOAD_TOO_LARGE,
                                   ErrorCode.UNSUPPORTED_ENCODING, ErrorCode.BAD_PARAMETERS)}
-_REF_REFUSED = {ErrorCode.PAYLOAD_UNREACHABLE.value, ErrorCode.PAYLOAD_EXPIRED.value}  # resent inline
-_MAX_PEERS = 1024
 _GRACE_S = 1.0  # beyond the zenoh timeout, in case the query is never finalised
 _ZENOH_ENCODING = {e: zenoh.Encoding(e.value) for e in Encoding}
 
@@ -114,7 +107,6 @@ class SkillClient:
         self._id_prefix = uuid.uuid4().hex[:16]  # call ids: unique per client, cheap per call
         self._ids = itertools.count()
         self._refs: dict[str, SkillRef] = {}  # "service/skill" -> its ref (a pure function of the name)
-        self._peers: dict[str, PeerInfo] = {}  # skill key -> host and inbox its last reply gave
 
     def _new_call_id(self) -> str:
         return f"{self._id_prefix}-{next(self._ids)}"
@@ -139,29 +131,21 @@ class SkillClient:
         ref = await self.resolve(skill)
         message = encode_message(request if request is not None else {}, encoding)
         call_id = call_id or self._new_call_id()
-        by_ref = self._by_reference(ref, message)
-        if by_ref is not None:
-            try:
-                return await self._call(ref, by_ref, True, output, timeout, encoding, call_id, on_progress)
-            except SkillReplyError as exc:
-                if not self._reference_refused(ref, exc):
-                    raise
-        return await self._call(ref, outgoing(message), False, output, timeout, encoding, call_id, on_progress)
+        return await self._call(ref, outgoing(message), output, timeout, encoding, call_id, on_progress)
 
     async def call_raw(self, skill: str, payload: bytes | zenoh.ZBytes, *, output: type[ModelT] | None = None,
                        timeout: float = 10.0, encoding: Encoding = Encoding.JSON, call_id: str | None = None,
                        on_progress: Callable[[ProgressEvent], Any] | None = None) -> Any:
         """Call with a payload already encoded (the CLI sends what a person typed, for the skill to judge)."""
         ref = await self.resolve(skill)
-        return await self._call(ref, payload, False, output, timeout, encoding, call_id or self._new_call_id(),
-                                on_progress)
+        return await self._call(ref, payload, output, timeout, encoding, call_id or self._new_call_id(), on_progress)
 
-    async def _call(self, ref: SkillRef, payload: bytes | zenoh.ZBytes, by_ref: bool, output: type[ModelT] | None,
+    async def _call(self, ref: SkillRef, payload: bytes | zenoh.ZBytes, output: type[ModelT] | None,
                     timeout: float, encoding: Encoding, call_id: str,
                     on_progress: Callable[[ProgressEvent], Any] | None) -> Any:
         progress_sub = self._subscribe_progress(ref, call_id, on_progress) if on_progress else None
         try:
-            replies = await self._get(ref, f"{PARAM_CALL_ID}={call_id}", payload, encoding, timeout, by_ref)
+            replies = await self._get(ref, f"{PARAM_CALL_ID}={call_id}", payload, encoding, timeout)
         except asyncio.CancelledError:
             await self._cancel_quietly(ref, call_id)
             raise
@@ -192,16 +176,9 @@ class SkillClient:
         ref = self._resolve_sync(skill)
         message = encode_message(request if request is not None else {}, encoding)
         call_id = call_id or self._new_call_id()
-        by_ref = self._by_reference(ref, message)
-        if by_ref is not None:
-            try:
-                return self._call_sync(ref, by_ref, True, output, timeout, encoding, call_id, on_progress)
-            except SkillReplyError as exc:
-                if not self._reference_refused(ref, exc):
-                    raise
-        return self._call_sync(ref, outgoing(message), False, output, timeout, encoding, call_id, on_progress)
+        return self._call_sync(ref, outgoing(message), output, timeout, encoding, call_id, on_progress)
 
-    def _call_sync(self, ref: SkillRef, payload: bytes | zenoh.ZBytes, by_ref: bool, output: type[ModelT] | None,
+    def _call_sync(self, ref: SkillRef, payload: bytes | zenoh.ZBytes, output: type[ModelT] | None,
                    timeout: float, encoding: Encoding, call_id: str,
                    on_progress: Callable[[ProgressEvent], Any] | None) -> Any:
         progress_sub = None
@@ -213,7 +190,7 @@ class SkillClient:
 
             progress_sub = self.session.declare_subscriber(key, zenoh.handlers.Callback(deliver, indirect=True))
         try:
-            replies = self._get_sync(ref, f"{PARAM_CALL_ID}={call_id}", payload, encoding, timeout, by_ref)
+            replies = self._get_sync(ref, f"{PARAM_CALL_ID}={call_id}", payload, encoding, timeout)
         except BaseException:  # Ctrl-C in the middle: the skill must not go on for a caller that has gone
             self._cancel_sync_quietly(ref, call_id)
             raise
@@ -225,18 +202,6 @@ class SkillClient:
         except SkillTimeout:
             self._cancel_sync_quietly(ref, call_id)
             raise
-
-    def _reference_refused(self, ref: SkillRef, exc: SkillReplyError) -> bool:
-        """Whether the skill refused our reference before running: then forget its inbox and resend inline."""
-        if exc.code not in _REF_REFUSED:
-            return False
-        self._peers.pop(ref.key, None)
-        return True
-
-    def _by_reference(self, ref: SkillRef, message: Packed | bytes) -> bytes | None:
-        """The request written into the skill's inbox, when its last reply came from this host."""
-        peer = self._peers.get(ref.key)
-        return local_payloads.put(peer, message) if peer is not None and peer.inbox is not None else None
 
     async def cancel(self, skill: str, call_id: str | None = None, timeout: float = 2.0) -> list[str]:
         """Cancel one in-flight call of a skill (or all of them); returns the call ids cancelled."""
@@ -306,17 +271,17 @@ class SkillClient:
     # -- plumbing ----------------------------------------------------------------------------
 
     async def _get(self, ref: SkillRef, parameters: str, payload: bytes | zenoh.ZBytes | None, encoding: Encoding,
-                   timeout: float, by_ref: bool = False) -> list[zenoh.Reply]:
-        kwargs: dict[str, Any] = {"timeout": timeout, "attachment": local_payloads.attachment(ref=by_ref)}
+                   timeout: float) -> list[zenoh.Reply]:
+        kwargs: dict[str, Any] = {"timeout": timeout}
         if payload is not None:
             kwargs.update(payload=payload, encoding=_ZENOH_ENCODING[encoding])
         selector = f"{ref.key}?{parameters}" if parameters else ref.key
         return await gather_replies(lambda h: self.session.get(selector, h, **kwargs), timeout)
 
     def _get_sync(self, ref: SkillRef, parameters: str, payload: bytes | zenoh.ZBytes | None, encoding: Encoding,
-                  timeout: float, by_ref: bool = False) -> list[zenoh.Reply]:
+                  timeout: float) -> list[zenoh.Reply]:
         """Blocking get: zenoh's own timeout finalises the query, so the iteration always ends."""
-        kwargs: dict[str, Any] = {"timeout": timeout, "attachment": local_payloads.attachment(ref=by_ref)}
+        kwargs: dict[str, Any] = {"timeout": timeout}
         if payload is not None:
             kwargs.update(payload=payload, encoding=_ZENOH_ENCODING[encoding])
         selector = f"{ref.key}?{parameters}" if parameters else ref.key
@@ -337,20 +302,8 @@ class SkillClient:
             raise _error_from(name, reply.err, timeout)
         sample = reply.ok
         assert sample is not None  # a reply is either an error or a sample
-        attachment = sample.attachment
-        peer = parse_attachment(attachment.to_bytes() if attachment is not None else None)
-        known = PeerInfo(peer.host, peer.inbox)
-        if self._peers.get(ref.key) != known and (ref.key in self._peers or len(self._peers) < _MAX_PEERS):
-            self._peers[ref.key] = known
-        raw = sample.payload.to_bytes()
-        if peer.ref:
-            try:
-                raw = local_payloads.take(raw, 1 << 34)
-            except PayloadRefError as exc:
-                self._peers.pop(ref.key, None)
-                raise SkillBadReply(name, f"the reply's payload could not be read ({exc.code}): {exc.detail}") from None
         try:
-            value = decode(raw, parse_encoding(str(sample.encoding)), max_bytes=1 << 34)
+            value = decode(sample.payload.to_bytes(), parse_encoding(str(sample.encoding)), max_bytes=1 << 34)
             return output.model_validate(value) if output is not None else value
         except (CodecError, ValidationError) as exc:
             raise SkillBadReply(name, f"unexpected reply: {exc}") from None

@@ -46,8 +46,6 @@ class ErrorCode(str, Enum):
     CANCELLED = "cancelled"
     SHUTTING_DOWN = "shutting_down"
     INVALID_OUTPUT = "invalid_output"
-    PAYLOAD_UNREACHABLE = "payload_unreachable"  # a by-reference payload this host cannot open
-    PAYLOAD_EXPIRED = "payload_expired"  # a by-reference payload overwritten before it was read
 
 
 class SkillErrorBody(BaseModel):

@@ -8,8 +8,7 @@ thread, which decodes, validates, runs the handler, encodes and replies with no 
 between. Either way a call costs one thread hand-over, and no handler, slow or blocking, ever runs
 on zenoh's own thread (that would stall the whole session). Every query is answered
 exactly once - a reply or a JSON ``reply_err`` - and then finalised, so a caller never waits for a
-reply that is not coming. Large payloads between processes on one host go by reference
-(``local_payloads``); large replies to anyone else are staged in zenoh's shared memory
+reply that is not coming. Large replies are staged in zenoh's shared memory when it is on
 (``zenoh_session.outgoing``).
 """
 
@@ -37,7 +36,6 @@ from agentvln.shared.codec import (
     parse_encoding,
 )
 from agentvln.shared.keys import Keys, check_segment
-from agentvln.shared.local_payloads import PayloadRefError, PeerInfo, local_payloads, parse_attachment
 from agentvln.shared.skills.declare import Skill, SkillContext
 from agentvln.shared.skills.errors import SkillError
 from agentvln.shared.skills.protocol import (
@@ -72,10 +70,10 @@ class _Reply:
             self._done = True
             return True
 
-    def ok(self, payload: bytes | zenoh.ZBytes, encoding: Encoding, attachment: bytes | None = None) -> None:
+    def ok(self, payload: bytes | zenoh.ZBytes, encoding: Encoding) -> None:
         if self._claim():
             try:
-                self.query.reply(self.key, payload, encoding=_ZENOH_ENCODING[encoding], attachment=attachment)
+                self.query.reply(self.key, payload, encoding=_ZENOH_ENCODING[encoding])
             finally:
                 self.query.drop()
 
@@ -272,14 +270,14 @@ class SkillServer:
     def _answer_sync(self, skill: Skill[Any, Any], query: zenoh.Query, reply: _Reply) -> None:
         """On a worker thread: a def handler's whole call, with no event loop in between."""
         try:
-            encoding, request, ctx, peer = self._prepare(skill, query)
+            encoding, request, ctx = self._prepare(skill, query)
             try:
                 started = time.perf_counter()
                 result = skill.call(request, ctx)
                 log.debug("%s %s took %.1f ms", skill.qualified_name, ctx.call_id, (time.perf_counter() - started) * 1e3)
             finally:
                 self._inflight.pop(ctx.call_id, None)
-            self._send(skill, result, encoding, reply, peer)
+            self._send(skill, result, encoding, reply)
         except Exception as exc:
             self._fail(skill, reply, exc)
         finally:
@@ -305,34 +303,24 @@ class SkillServer:
         return CancelReply(cancelled=hits)
 
     def _prepare(self, skill: Skill[Any, Any], query: zenoh.Query
-                 ) -> tuple[Encoding, BaseModel, SkillContext, PeerInfo]:
+                 ) -> tuple[Encoding, BaseModel, SkillContext]:
         """Decode and validate the request, and register the call (thread-safe)."""
         call_id = _call_id(query.parameters.get(PARAM_CALL_ID))
         encoding = parse_encoding(str(query.encoding) if query.encoding is not None else None)
-        attachment = query.attachment
-        peer = parse_attachment(attachment.to_bytes() if attachment is not None else None)
         payload = query.payload
         raw = payload.to_bytes() if payload is not None else b""
-        if peer.ref:  # the caller shares our host and left the payload in its ring
-            try:
-                raw = local_payloads.take(raw, self.max_payload_bytes)
-            except PayloadRefError as exc:
-                raise SkillError(exc.code, exc.detail) from None
         request = self._validate_input(skill, decode(raw, encoding, max_bytes=self.max_payload_bytes))
         ctx = SkillContext(skill, call_id, self.state, self._publisher(skill, call_id))
         if self._inflight.setdefault(call_id, ctx) is not ctx:  # setdefault: one atomic step under the GIL
             raise SkillError(ErrorCode.BAD_PARAMETERS.value, f"call_id {call_id!r} is already in flight")
-        return encoding, request, ctx, peer
+        return encoding, request, ctx
 
-    def _send(self, skill: Skill[Any, Any], result: Any, encoding: Encoding, reply: _Reply, peer: PeerInfo) -> None:
+    def _send(self, skill: Skill[Any, Any], result: Any, encoding: Encoding, reply: _Reply) -> None:
         message = encode_message(self._validate_output(skill, result), encoding)
-        if peer.inbox is not None and (ref := local_payloads.put(peer, message)) is not None:
-            reply.ok(ref, encoding, local_payloads.attachment(ref=True))
-        else:
-            reply.ok(outgoing(message), encoding, local_payloads.attachment())
+        reply.ok(outgoing(message), encoding)
 
     async def _run(self, skill: Skill[Any, Any], query: zenoh.Query, reply: _Reply) -> None:
-        encoding, request, ctx, peer = self._prepare(skill, query)
+        encoding, request, ctx = self._prepare(skill, query)
         try:
             async with self._slots:
                 started = time.perf_counter()
@@ -340,7 +328,7 @@ class SkillServer:
                 log.debug("%s %s took %.1f ms", skill.qualified_name, ctx.call_id, (time.perf_counter() - started) * 1e3)
         finally:
             self._inflight.pop(ctx.call_id, None)
-        self._send(skill, result, encoding, reply, peer)
+        self._send(skill, result, encoding, reply)
 
     async def _run_blocking(self, fn: Callable[[], Any]) -> Any:
         return await asyncio.get_running_loop().run_in_executor(self._executor, fn)

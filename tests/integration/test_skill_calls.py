@@ -69,21 +69,6 @@ def echo_frame(request: RGBDFrame) -> RGBDFrame:
     return request
 
 
-class FrameOrigin(BaseModel):
-    by_reference: bool
-    writeable: bool
-    checksum: int
-
-
-@sync_skills.skill(tau=Tau.PERCEPTION)
-def frame_origin(request: RGBDFrame) -> FrameOrigin:
-    """Say whether the frame's pixels arrived in this process's inbox (by reference) or inline."""
-    from agentvln.shared.local_payloads import local_payloads
-
-    return FrameOrigin(by_reference=local_payloads.holds(request.rgb), writeable=request.rgb.flags.writeable,
-                       checksum=int(request.rgb.sum(dtype=np.int64)))
-
-
 SYNC_SERVICE = Service(name="sync", skills=sync_skills)
 
 stopper_skills = SkillSet("stopper")
@@ -104,7 +89,7 @@ def sync_service(network, session: zenoh.Session, tmp_path_factory: pytest.TempP
     from tests.conftest import start_service
 
     log = tmp_path_factory.mktemp("sync") / "sync.log"
-    return start_service(network, session, f"{Path(__file__).resolve()}:SYNC_SERVICE", "sync", 3, log,
+    return start_service(network, session, f"{Path(__file__).resolve()}:SYNC_SERVICE", "sync", 2, log,
                          env={"PYTHONPATH": str(REPO), "AGENTVLN_WORKER_THREADS": "4"})
 
 
@@ -347,103 +332,20 @@ async def test_a_frame_crosses_intact_both_ways(client: SkillClient, sync_servic
         assert back.seq == 3 and back.intrinsics == frame.intrinsics
 
 
-async def test_frames_between_processes_on_one_host_go_by_reference(client: SkillClient, sync_service: Proc) -> None:
-    from agentvln.shared.local_payloads import local_payloads
-
-    frame = big_frame()
-    checksum = int(frame.rgb.sum(dtype=np.int64))
-    first = await client.call("sync/frame_origin", frame, output=FrameOrigin)
-    assert not first.by_reference and first.checksum == checksum  # the first call learns where the skill is
-    for _ in range(3):
-        origin = await client.call("sync/frame_origin", frame, output=FrameOrigin)
-        assert origin.by_reference and not origin.writeable and origin.checksum == checksum
-    gc.collect()
-    held = local_payloads.held_blocks()
-    back = await client.call("sync/echo_frame", frame, output=RGBDFrame)
-    back = await client.call("sync/echo_frame", frame, output=RGBDFrame)
-    assert local_payloads.holds(back.rgb) and local_payloads.holds(back.depth)  # the reply is in our inbox
-    assert not back.rgb.flags.writeable
-    assert np.array_equal(back.rgb, frame.rgb) and np.array_equal(back.depth, frame.depth)
-    assert local_payloads.held_blocks() == held + 1
-    del back
-    gc.collect()
-    assert local_payloads.held_blocks() == held  # freed with its arrays
-
-
-async def test_concurrent_frames_overflowing_the_inboxes_all_arrive_intact(client: SkillClient,
+async def test_forty_concurrent_frames_all_arrive_intact(client: SkillClient,
                                                                             sync_service: Proc) -> None:
     frames = []
-    for k in range(40):  # 86 MB each way at once: more than either inbox holds, so some go inline
+    for k in range(40):  # 86 MB each way at once, through the router
         frame = big_frame()
         frame.rgb[0, 0, 0] = k
         frame.seq = k
         frames.append(frame)
-    await client.call("sync/echo_frame", frames[0], output=RGBDFrame)  # learn the skill's inbox
     backs = await asyncio.gather(*(client.call("sync/echo_frame", f, output=RGBDFrame, timeout=60) for f in frames))
     for k, back in enumerate(backs):
         assert back.seq == k and back.rgb[0, 0, 0] == k
         assert np.array_equal(back.depth, frames[k].depth)
     del backs
     gc.collect()
-
-
-async def test_a_refused_reference_is_resent_inline(client: SkillClient, sync_service: Proc) -> None:
-    from agentvln.shared.local_payloads import PeerInfo, local_payloads
-
-    frame = big_frame()
-    await client.call("sync/frame_origin", frame, output=FrameOrigin)
-    key = client.keys.skill("sync", "frame_origin")
-    learnt = client._peers[key]
-    client._peers[key] = PeerInfo(learnt.host, local_payloads.inbox_name)  # the wrong inbox: our own
-    origin = await client.call("sync/frame_origin", frame, output=FrameOrigin)
-    assert not origin.by_reference and origin.checksum == int(frame.rgb.sum(dtype=np.int64))
-    assert (await client.call("sync/frame_origin", frame, output=FrameOrigin)).by_reference  # relearnt
-
-
-async def test_lying_attachments_and_junk_references_are_refused_or_ignored(
-        client: SkillClient, session: zenoh.Session, sync_service: Proc) -> None:
-    from agentvln.shared.codec import encode
-    from agentvln.shared.local_payloads import local_payloads
-
-    key = client.keys.skill("sync", "echo_frame")
-    frame_bytes = encode(big_frame(), Encoding.MSGPACK)
-    host = local_payloads.host_key
-    no_inbox = f"avln1 host={host} inbox=agentvln-1-0123456789abcdef".encode()
-    replies = list(session.get(key, payload=frame_bytes, encoding="application/msgpack", attachment=no_inbox,
-                               timeout=5.0))
-    assert replies[0].ok is not None and replies[0].ok.payload.to_bytes() == frame_bytes  # sent inline instead
-    for junk, code in ((b"not a reference", "malformed_payload"),
-                       (msgpack.packb(["agentvln-1-0123456789abcdef", 1, 0, 1, 4096, 10]), "payload_unreachable")):
-        replies = list(session.get(key, payload=junk, encoding="application/msgpack",
-                                   attachment=no_inbox + b" ref", timeout=5.0))
-        assert error_body(replies[0])["error"] == code
-    back = await client.call("sync/echo_frame", big_frame(), output=RGBDFrame)  # still serving
-    assert back.seq == 3
-
-
-async def test_a_service_with_references_off_still_exchanges_frames(network, session: zenoh.Session,
-                                                                    tmp_path: Path) -> None:
-    from tests.conftest import start_service
-
-    robot = f"{network.robot}-inline"
-    proc = start_service(network, session, f"{Path(__file__).resolve()}:SYNC_SERVICE", "sync", 0, tmp_path / "s.log",
-                         env={"PYTHONPATH": str(REPO), "AGENTVLN_ROBOT": robot, "AGENTVLN_LOCAL_PAYLOADS": "false"})
-    try:
-        from tests.conftest import live_skill_count
-        from tests.support import wait_for
-
-        wait_for(lambda: live_skill_count(session, Keys(robot=robot), "sync") == 3, 30, "the inline sync service")
-        inline = SkillClient(session, Keys(robot=robot))
-        frame = big_frame()
-        for _ in range(3):
-            origin = await inline.call("sync/frame_origin", frame, output=FrameOrigin, timeout=20)
-            assert not origin.by_reference and origin.checksum == int(frame.rgb.sum(dtype=np.int64))
-        from agentvln.shared.local_payloads import local_payloads
-
-        back = await inline.call("sync/echo_frame", frame, output=RGBDFrame)
-        assert not local_payloads.holds(back.rgb) and np.array_equal(back.depth, frame.depth)
-    finally:
-        proc.stop()
 
 
 async def test_sigterm_answers_a_running_def_handler(client: SkillClient, network, session: zenoh.Session,
