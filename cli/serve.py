@@ -1,65 +1,41 @@
 """``agentvln serve SERVICE``: run one service in the foreground.
 
-SERVICE is a name from ``SERVICES`` (what each container of docker-compose.yml runs), or a
-``path/to/file.py:NAME`` / ``package.module:NAME`` reference to a ``Service`` of your own.
+SERVICE is a name from the ``services`` registry (what each container of docker-compose.yml runs), or
+a ``path/to/file.py:NAME`` / ``package.module:NAME`` reference to a ``Service`` of your own.
 """
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
-import sys
-from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
 from agentvln.cli.common import fail, setup_logging
+from agentvln.shared.registry import Registry
 from agentvln.shared.service import Service, StartupError, run_service
 
-# name -> module whose SERVICE attribute is the service: what docker-compose.yml's containers run.
-# A name whose module is missing is reported as not implemented instead of starting something hollow.
-SERVICES: dict[str, str] = {
-    "sim": "agentvln.services.sim.main",
-    "perception": "agentvln.services.perception.main",
-    "planner": "agentvln.services.planner.main",
-    "brain": "agentvln.services.brain.main",
-    "robot": "agentvln.services.robot.main",
-    "replay": "agentvln.services.robot.replay",
-}
+
+def _service(obj: Any) -> Service:
+    if not isinstance(obj, Service):
+        raise TypeError("is not an agentvln Service")
+    return obj
 
 
-def _load_module(ref: str) -> object:
-    path = Path(ref)
-    if ref.endswith(".py"):
-        if not path.is_file():
-            raise LookupError(f"no such file: {ref}")
-        spec = importlib.util.spec_from_file_location(f"agentvln_user_service_{path.stem}", path)
-        assert spec is not None and spec.loader is not None
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[spec.name] = module
-        spec.loader.exec_module(module)
-        return module
-    try:
-        return importlib.import_module(ref)
-    except ModuleNotFoundError as exc:
-        raise LookupError(f"cannot import {ref}: {exc}") from None
+services: Registry[Service] = Registry("service", _service, group="agentvln.services",
+                                       reference="path/file.py:NAME")
+"""What ``serve NAME`` runs; an installed package adds a service with an entry point of ``agentvln.services``."""
+# what docker-compose.yml's containers run, imported only when served
+services.lazy("sim", "agentvln.services.sim.main:SERVICE")
+services.lazy("perception", "agentvln.services.perception.main:SERVICE")
+services.lazy("planner", "agentvln.services.planner.main:SERVICE")
+services.lazy("brain", "agentvln.services.brain.main:SERVICE")
+services.lazy("robot", "agentvln.services.robot.main:SERVICE")
+services.lazy("replay", "agentvln.services.robot.replay:SERVICE")
 
 
 def load_service(target: str) -> Service:
-    """Resolve SERVICE (a registered name or a module/file reference) to a ``Service``."""
-    if target in SERVICES:
-        module_name, attr = SERVICES[target], "SERVICE"
-        if importlib.util.find_spec(module_name) is None:
-            raise LookupError(f"service {target!r} is not implemented yet (see services/{target}/README.md)")
-    elif ":" in target:
-        module_name, _, attr = target.rpartition(":")
-    else:
-        raise LookupError(f"unknown service {target!r}; known: {', '.join(SERVICES)}, or give path/file.py:NAME")
-    service = getattr(_load_module(module_name), attr, None)
-    if not isinstance(service, Service):
-        raise LookupError(f"{module_name}:{attr} is not an agentvln Service")
-    return service
+    """Resolve SERVICE (a registered name, ``path/file.py:NAME`` or ``package.module:NAME``) to a ``Service``."""
+    return services.resolve(target)
 
 
 def serve(

@@ -293,8 +293,10 @@ class TaskOptions(BaseModel):
     max_seconds: float | None = Field(default=None, gt=0, le=86_400)
     replay: list[str] | None = Field(default=None, max_length=1000, description="scripted outputs (replay backend)")
     dialect: Literal["agentvln", "tools"] | None = Field(default=None, description="override the service's dialect")
-    backend: Literal["rules", "oracle", "random", "replay", "openai", "transformers"] | None = Field(
-        default=None, description="override the service's backend (evaluation compares brains this way)")
+    backend: str | None = Field(
+        default=None, min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$",
+        description="override the service's backend (evaluation compares brains this way): a name the brain's "
+                    "backend registry knows (rules, oracle, random, replay, openai, transformers, ...)")
     map_source: Literal["depth", "truth"] | None = Field(
         default=None, description="candidates from the depth-built map (default) or the simulator's privileged one")
     ablations: list[Literal["self_correction", "queries"]] | None = Field(

@@ -17,7 +17,7 @@ import agentvln.evaluation
 import agentvln.services
 import agentvln.shared
 import agentvln.training
-from agentvln.cli.serve import SERVICES, load_service
+from agentvln.cli.serve import load_service, services
 from tests.support import REPO
 
 COMPOSE = REPO / "docker-compose.yml"
@@ -66,7 +66,7 @@ def test_compose_commands_are_runnable_here() -> None:
         else:
             assert command[0] == "router", f"{name}: unexpected command {command}"
     for target in compose["services"]:
-        if target in SERVICES:
+        if target in services:
             assert compose["services"][target]["command"] == ["serve", target]
 
 

@@ -20,23 +20,22 @@ import numpy as np
 
 from pydantic import BaseModel
 
-from agentvln.services.brain.backends.base import DecisionInput, Outcome, Policy
+from agentvln.services.brain.backends.base import DecisionInput, Outcome, Policy, PolicyReply
 from agentvln.services.brain.dialects import agentvln
-from agentvln.services.brain.dialects import tools as tools_dialect
+from agentvln.services.brain.dialects.base import Dialect, Plan, Question, View
+from agentvln.services.brain.dialects.tools import ToolsDialect
 from agentvln.services.brain.settings import BrainSettings
 from agentvln.services.brain.tasks import EventPublisher, Task
 from agentvln.shared.contracts.body import BodyError, Observation, ObserveRequest
 from agentvln.shared.contracts.perception import PerceiveRequest, PerceiveResult
 from agentvln.shared.contracts.planner import (MoveRequest, MoveResult, NavigateRequest, NavigateResult, StopRequest,
                                                StopResult)
-from agentvln.shared.messages import DEFAULT_GEOMETRY, CandidateWaypoint, RGBDFrame, SkillCall, TaskState
+from agentvln.shared.messages import DEFAULT_GEOMETRY, CandidateWaypoint, RGBDFrame, TaskState
 from agentvln.shared.skills import SkillCallError, SkillClient, SkillReplyError, SkillTimeout, SkillUnavailable
-from agentvln.shared.visual_prompt import MarkerStyle, draw_candidates, encode_image
+from agentvln.shared.visual_prompt import encode_image
 
 log = logging.getLogger(__name__)
 ResultT = TypeVar("ResultT", bound=BaseModel)
-STAGES = {"waypoint": "global", "unknown": "global", "target": "local", "actions": "correction",
-          "fail": "correction", "stop": "stop"}
 
 
 class TaskEnded(Exception):
@@ -57,8 +56,12 @@ class Runner:
         self.results: list[Outcome] = []
         self.max_steps = task.options.max_steps or settings.max_steps
         self.max_seconds = task.options.max_seconds or settings.max_seconds
-        self.dialect = task.options.dialect or settings.dialect
+        dialect = task.options.dialect or settings.dialect
+        self.dialect: Dialect[Any] = (agentvln.AgentVLNDialect(builder) if dialect == "agentvln"
+                                      else ToolsDialect(settings.qd_rounds))
         self.tools: list[dict[str, Any]] | None = None
+        self.described = False  # the offered skills' descriptions were asked for (once per task)
+        self.policy_call: dict[str, Any] | None = None  # the latest reply's, for the decision event
         self.last_dispatch_s = self.skill_s = self.policy_s = 0.0
         self.geometry = DEFAULT_GEOMETRY  # the body's, from each observation
 
@@ -116,19 +119,15 @@ class Runner:
         history = [self.history[i] for i in shown]
         self.skill_s = tc - t0
         self.policy_s = 0.0
-        if self.dialect == "agentvln":
-            record = await self._agentvln_decision(frame, candidates, history)
-        else:
-            record = await self._tools_decision(frame, candidates, history)
+        record = await self._decision(frame, candidates, history)
         self.history.append(frame.rgb)  # after the call, as the official evaluation does
         self.task.decisions += 1
         total = time.perf_counter() - t0
         skill_s = self.skill_s + self.last_dispatch_s
         record["latency"] = {"observe_s": ta - t0, "perceive_s": tc - ta, "policy_s": self.policy_s,
                              "skill_s": self.last_dispatch_s, "brain_s": total - skill_s - self.policy_s}
-        policy_call = getattr(self.policy, "last_call", None)  # the VLM's images encoded, cache hits, phases
-        if policy_call:
-            record["policy_call"] = dict(policy_call)
+        if self.policy_call:  # the VLM's images encoded, cache hits, phases
+            record["policy_call"] = dict(self.policy_call)
         self.events.publish(self.task, "decision", record["stage"], decision=self.task.decisions,
                             frame_seq=frame.seq, candidates=[list(c.pixel) for c in candidates], steps=self.task.steps,
                             pose=_planar_pose(frame), image_size=[frame.intrinsics.width, frame.intrinsics.height],
@@ -139,9 +138,11 @@ class Runner:
     async def _ask(self, inp: DecisionInput) -> str:
         started = time.perf_counter()
         try:
-            return await self.policy.decide(inp)
+            reply: PolicyReply = await self.policy.decide(inp)
         finally:
             self.policy_s += time.perf_counter() - started
+        self.policy_call = reply.call_info
+        return reply.text
 
     def _input(self, frame: RGBDFrame, candidates: list[CandidateWaypoint], prompt: str, images: list[Any],
                **extra: Any) -> DecisionInput:
@@ -149,114 +150,70 @@ class Runner:
                              candidates=candidates, decision=self.task.decisions, client=self.client,
                              body=self.settings.body, results=list(self.results), geometry=self.geometry, **extra)
 
-    async def _agentvln_decision(self, frame: RGBDFrame, candidates: list[CandidateWaypoint],
-                                 history: list[Any]) -> dict[str, Any]:
-        prompt = self.builder.build(self.task.instruction, [c.pixel for c in candidates], len(history))
-        raw = await self._ask(self._input(frame, candidates, prompt, [*history, frame.rgb]))
-        parsed = agentvln.parse(raw)
-        call, result = await self._dispatch(parsed, candidates, frame)
-        return {"stage": STAGES[parsed.kind], "prompt": prompt[:300], "raw": raw,
-                "parsed": {"kind": parsed.kind, "pixel": parsed.pixel, "actions": list(parsed.actions)},
-                "call": call, "result": result}
+    async def _decision(self, frame: RGBDFrame, candidates: list[CandidateWaypoint],
+                        history: list[Any]) -> dict[str, Any]:
+        """Ask the policy (and answer its perception questions, up to the dialect's rounds), then move.
 
-    async def _tools_decision(self, frame: RGBDFrame, candidates: list[CandidateWaypoint],
-                              history: list[Any]) -> dict[str, Any]:
-        """Tool calls, with up to ``qd_rounds`` perception questions answered before the motion (QD-PCoT)."""
-        tools = await self._tool_list()
-        images = [*history, draw_candidates(frame.rgb, candidates, MarkerStyle())]
-        head = (f"These are your historical observations: {'<image>' * len(history)}. " if history else "")
+        The dialect says what to ask and which planner request follows; this makes the calls.
+        """
+        d = self.dialect
+        view = View(instruction=self.task.instruction, rgb=frame.rgb, frame_seq=frame.seq, candidates=candidates,
+                    history=history, remaining_steps=max(1, self.max_steps - self.task.steps))
+        tools, images = await self._tool_list(), d.images(view)
         answers: list[str] = []
         queries: list[dict[str, Any]] = []
-        call: SkillCall | None = None
-        raw = ""
-        for round_ in range(self.settings.qd_rounds + 1):
-            text = tools_dialect.user_text(self.task.instruction, [(c.id, *c.pixel) for c in candidates], answers)
-            prompt = f"{head}Current view: <image>.\n{text}"
-            raw = await self._ask(self._input(frame, candidates, prompt, images, system=tools_dialect.SYSTEM,
-                                              tools=tools))
-            try:
-                call = tools_dialect.parse_tool_call(raw)
-            except tools_dialect.ToolParseError:
-                call = None
+        for round_ in range(d.rounds + 1):
+            prompt = d.prompt(view, answers)
+            raw = await self._ask(self._input(frame, candidates, prompt, images, system=d.system, tools=tools))
+            parsed = d.parse(raw)
+            question = d.question(parsed, frame.seq) if round_ < d.rounds else None
+            if question is None:
                 break
-            if not call.skill.startswith("perception/") or round_ == self.settings.qd_rounds:
-                break
-            answer = await self._perception_answer(call, frame)
+            answer = await self._answer(question)
             answers.append(answer)
-            queries.append({"call": call.model_dump(), "answer": answer})
-        stage, dispatched, result = await self._dispatch_tool(call, candidates, frame)
-        return {"stage": stage, "prompt": prompt[:300], "raw": raw, "queries": queries,
-                "parsed": call.model_dump() if call else None, "call": dispatched, "result": result}
+            queries.append({"call": question.asked, "answer": answer})
+        plan = d.plan(parsed, view)
+        call, result = await self._follow(plan)
+        record: dict[str, Any] = {"stage": plan.stage, "prompt": prompt[:300], "raw": raw}
+        if d.asks_questions:
+            record["queries"] = queries
+        return {**record, "parsed": d.described(parsed), "call": call, "result": result}
 
-    async def _perception_answer(self, call: SkillCall, frame: RGBDFrame) -> str:
+    async def _answer(self, question: Question) -> str:
         """A QD-PCoT question answered in words; a pixel in it refers to this decision's frame."""
+        if question.error is not None:
+            return f"error: bad arguments: {question.error}"
+        assert question.request is not None and question.output is not None
         started = time.perf_counter()
         try:
-            request, output = tools_dialect.perception_request(call, frame.seq)
-            result = await self._call(call.skill, request, output)
-        except tools_dialect.ToolArgumentError as exc:
-            return f"error: bad arguments: {exc}"
+            result = await self._call(question.skill, question.request, question.output)
         except SkillReplyError as exc:
             return f"error: {exc.code}: {exc.detail}"
         finally:
             self.skill_s += time.perf_counter() - started
-        return tools_dialect.answer_text(result)
+        return self.dialect.answer(result)
 
-    async def _tool_list(self) -> list[dict[str, Any]]:
-        if self.tools is None:
+    async def _tool_list(self) -> list[dict[str, Any]] | None:
+        """The dialect's tools from the live skills' descriptions, asked for once per task."""
+        if not self.described:
             found = []
-            for qualified in tools_dialect.OFFERED:
+            for qualified in self.dialect.offered:
                 with contextlib.suppress(SkillCallError):
                     found.append(await self.client.describe(qualified))
-            self.tools = tools_dialect.openai_tools(found)
+            self.tools, self.described = self.dialect.tools(found), True
         return self.tools
 
-    async def _dispatch_tool(self, call: SkillCall | None, candidates: list[CandidateWaypoint],
-                             frame: RGBDFrame) -> tuple[str, dict[str, Any] | None, Any]:
+    async def _follow(self, plan: Plan) -> tuple[dict[str, Any] | None, Any]:
+        """The planner call a plan names (none for STOP), as the decision event records it, and its result."""
         self.last_dispatch_s = 0.0
-        if call is not None and call.skill == "done":
-            return "stop", None, None
-        if call is not None and call.skill == "planner/stop":  # halt: the e-stop is not the model's to latch
-            skill = f"{self.settings.planner}/stop"
-            return "correction", {"skill": skill, "arguments": {}}, await self._run_skill(skill, StopRequest())
-        remaining = max(1, self.max_steps - self.task.steps)
-        request: NavigateRequest | MoveRequest
-        try:
-            if call is None or call.skill.startswith("perception/"):
-                raise tools_dialect.ToolArgumentError("no motion")
-            request = tools_dialect.motion_request(call, candidates, frame.seq, remaining)
-        except tools_dialect.ToolArgumentError as exc:
-            if call is not None and not call.skill.startswith("perception/"):
-                self.results.append(Outcome(skill=call.skill, error="bad_arguments"))
-                log.info("task %s: %s %s: %s; moving forward", self.task.task_id, call.skill, call.arguments, exc)
-            # unparseable, unusable, or still asking after the last round: the official fallback, one FORWARD
-            request = MoveRequest(action="forward", count=1)
-        skill = f"{self.settings.planner}/{'navigate' if isinstance(request, NavigateRequest) else 'move'}"
-        stage = "correction" if isinstance(request, MoveRequest) else "global" if request.waypoint else "local"
-        result = await self._run_skill(skill, request)
-        return stage, {"skill": skill, "arguments": request.model_dump(mode="json", exclude_none=True)}, result
-
-    async def _dispatch(self, parsed: agentvln.Parsed, candidates: list[CandidateWaypoint],
-                        frame: RGBDFrame) -> tuple[dict[str, Any] | None, Any]:
-        s, remaining = self.settings, max(1, self.max_steps - self.task.steps)
-        self.last_dispatch_s = 0.0
-        if parsed.kind == "stop":
+        if plan.refused is not None:
+            self.results.append(plan.refused)
+            log.info("task %s: %s; moving forward", self.task.task_id, plan.note)
+        if plan.request is None:
             return None, None
-        request: NavigateRequest | MoveRequest
-        if parsed.kind in ("waypoint", "unknown", "target"):
-            assert parsed.pixel is not None
-            index = agentvln.snap(parsed.pixel, [c.pixel for c in candidates]) if parsed.kind != "target" else None
-            if index is not None:  # the waypoint as perceive offered it: the planner needs no copy of that reply
-                request = NavigateRequest(waypoint=candidates[index], max_steps=remaining)
-            else:  # a target pixel, resolved in the frame it was picked in
-                request = NavigateRequest(pixel=parsed.pixel, frame_seq=frame.seq, max_steps=remaining)
-            skill = f"{s.planner}/navigate"
-        else:
-            actions = list(parsed.actions) if parsed.kind == "actions" else ["forward"]  # the official fallback
-            request = MoveRequest(action=actions[0], count=_run_length(actions))
-            skill = f"{s.planner}/move"
-        call = {"skill": skill, "arguments": request.model_dump(mode="json", exclude_none=True)}
-        return call, await self._run_skill(skill, request)
+        skill = f"{self.settings.planner}/{_SKILLS[type(plan.request)]}"
+        call = {"skill": skill, "arguments": plan.request.model_dump(mode="json", exclude_none=True)}
+        return call, await self._run_skill(skill, plan.request)
 
     async def _run_skill(self, skill: str, request: NavigateRequest | MoveRequest | StopRequest) -> dict[str, Any]:
         """One motion skill call: steps counted, e-stop ends the task, refusals recorded and survived."""
@@ -285,6 +242,8 @@ class Runner:
 _RESULTS: dict[type[BaseModel], type[BaseModel]] = {NavigateRequest: NavigateResult, MoveRequest: MoveResult,
                                                      StopRequest: StopResult}
 """The result model of each planner request the loop sends."""
+_SKILLS: dict[type[BaseModel], str] = {NavigateRequest: "navigate", MoveRequest: "move", StopRequest: "stop"}
+"""The planner skill each request goes to."""
 
 
 def _planar_pose(frame: RGBDFrame) -> dict[str, float]:
@@ -300,11 +259,3 @@ def _thumbnail(rgb: np.ndarray, width: int) -> str | None:
     height = max(1, round(rgb.shape[0] * width / rgb.shape[1]))
     small = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
     return base64.b64encode(encode_image(small, "jpeg", quality=75)).decode("ascii")
-
-
-def _run_length(actions: list[str]) -> int:
-    """Consecutive identical primitives from the start (the official chunks are 1-4 of one action)."""
-    n = 1
-    while n < len(actions) and actions[n] == actions[0]:
-        n += 1
-    return min(n, 20)

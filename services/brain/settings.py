@@ -5,17 +5,19 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import SettingsConfigDict
 
+from agentvln.services.brain.backends.base import backends
 from agentvln.shared.config import ServiceSettings
+from agentvln.shared.registry import RegistryError
 
 
 class BrainSettings(ServiceSettings):
     model_config = SettingsConfigDict(env_prefix="AGENTVLN_BRAIN_", extra="ignore", populate_by_name=True)
 
-    backend: Literal["rules", "oracle", "random", "replay", "openai", "transformers"] = Field(default="oracle",
-                                                                                     description="the policy")
+    backend: str = Field(default="oracle", description="the policy: a registered backend (rules, oracle, random, "
+                                                        "replay, openai, transformers, ...) or module:Name")
     dialect: Literal["agentvln", "tools"] = Field(default="agentvln", description="prompt and output grammar")
     qd_rounds: int = Field(default=2, ge=0, le=8, description="tools dialect: perception questions per decision")
     openai_base_url: str = Field(default="http://127.0.0.1:8000/v1", description="OpenAI-compatible server")
@@ -41,3 +43,14 @@ class BrainSettings(ServiceSettings):
     keep_event_tasks: int = Field(default=64, ge=1, le=10_000, description="tasks whose events `events` can replay")
     event_frame_width: int = Field(default=320, ge=0, le=1920,
                                    description="decision events carry the frame as a JPEG this wide (0: none)")
+
+    @field_validator("backend")
+    @classmethod
+    def _known_backend(cls, value: str) -> str:
+        """Checked (and a module:Name imported) at start-up, not when the first task asks for it."""
+        value = value.strip()
+        try:
+            backends.resolve(value)
+        except RegistryError as exc:
+            raise ValueError(str(exc)) from None
+        return value

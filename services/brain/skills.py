@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from agentvln.services.brain.backends.base import backends
 from agentvln.services.brain.state import BrainState
 from agentvln.shared.contracts.brain import (BrainError, EventList, EventsRequest, ListRequest, SubmitRequest, TaskList,
                                              TaskRef)
@@ -21,6 +22,9 @@ async def submit(request: SubmitRequest, ctx: SkillContext) -> Task:
     state = _state(ctx)
     if state.settings.backend == "replay" and request.options.replay is None:
         raise SkillError(BrainError.BAD_OPTIONS, "the replay backend needs options.replay (the scripted outputs)")
+    if request.options.backend is not None and request.options.backend not in backends:
+        raise SkillError(BrainError.BAD_OPTIONS, f"unknown backend {request.options.backend!r}; known: "
+                                                 f"{', '.join(backends.names())}")
     try:
         return state.queue.new(request.instruction.strip(), request.options, request.episode_id)
     except OverflowError as exc:

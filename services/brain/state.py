@@ -5,18 +5,11 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import time
-import zlib
 from collections.abc import AsyncIterator
 
 import zenoh
 
-from agentvln.services.brain.backends.base import Policy
-from agentvln.services.brain.backends.openai import OpenAIPolicy
-from agentvln.services.brain.backends.oracle import OraclePolicy
-from agentvln.services.brain.backends.random import RandomPolicy
-from agentvln.services.brain.backends.replay import ReplayPolicy
-from agentvln.services.brain.backends.rules import RulesPolicy
+from agentvln.services.brain.backends.base import Policy, backends
 from agentvln.services.brain.dialects.agentvln import PromptBuilder
 from agentvln.services.brain.loop import Runner
 from agentvln.services.brain.settings import BrainSettings
@@ -34,48 +27,38 @@ class BrainState:
         self.queue = TaskQueue(settings.max_queued, settings.keep_finished)
         self.events = EventPublisher(session, settings.keys, settings.keep_event_tasks)
         self.builder = PromptBuilder()  # one per service: its conjunction draws continue across tasks
-        self._vlm: asyncio.Task[Policy] | None = None
+        self._models: dict[str, asyncio.Task[Policy]] = {}  # backend name -> its load
 
-    def load_vlm(self) -> asyncio.Task[Policy]:
-        """The model, loaded once on a worker thread and kept for every task.
+    def load_vlm(self, name: str | None = None) -> asyncio.Task[Policy]:
+        """The model of a backend that ``load``s one (default: the configured backend), loaded once on a
+        worker thread and kept for every task.
 
         Importing transformers and reading the weights take seconds (tens on a busy CPU); on the event
         loop they would stall every skill call, ``get`` and ``cancel`` included, for that long. A load that
         failed is retried by the next task that needs it.
         """
-        if self._vlm is None or (self._vlm.done() and self._vlm.exception() is not None):
-            self._vlm = asyncio.create_task(asyncio.to_thread(self._build_vlm), name="brain-load-model")
-            self._vlm.add_done_callback(_log_load_failure)
-        return self._vlm
+        name = name or self.settings.backend
+        load = self._models.get(name)
+        if load is None or (load.done() and load.exception() is not None):
+            load = self._models[name] = asyncio.create_task(asyncio.to_thread(self._build_vlm, name),
+                                                            name="brain-load-model")
+            load.add_done_callback(_log_load_failure)
+        return load
 
-    def _build_vlm(self) -> Policy:
-        from agentvln.services.brain.backends.transformers_vlm import TransformersPolicy
-
-        s = self.settings
-        if s.model_path is None:
-            raise ValueError("the transformers backend needs AGENTVLN_BRAIN_MODEL_PATH")
-        started = time.perf_counter()
-        policy = TransformersPolicy(s.model_path, s.device, history_max_pixels=s.history_max_pixels,
-                                    vision_cache_frames=s.vision_cache_frames)
-        log.info("model %s loaded on %s in %.1f s", s.model_path, policy.device, time.perf_counter() - started)
-        return policy
+    def _build_vlm(self, name: str) -> Policy:
+        loader = backends.resolve(name).load
+        if loader is None:
+            raise ValueError(f"backend {name!r} builds a policy per task: it has no model to load")
+        return loader(self.settings)
 
     async def policy_for(self, task: Task) -> Policy:
-        """A task with scripted outputs replays them, whatever the configured backend."""
-        s = self.settings
-        backend = task.options.backend or s.backend
-        if task.options.replay is not None or backend == "replay":
-            return ReplayPolicy(task.options.replay or [])
-        if backend == "transformers":
-            return await asyncio.shield(self.load_vlm())  # a cancelled task leaves the load running for the next
-        if backend == "openai":
-            key = s.openai_api_key.get_secret_value() if s.openai_api_key else None
-            return OpenAIPolicy(s.openai_base_url, s.openai_model, key, s.openai_timeout_s, s.openai_retries)
-        if backend == "rules":
-            return RulesPolicy(perception=s.perception, ablations=frozenset(task.options.ablations or ()))
-        if backend == "random":
-            return RandomPolicy(task.options.seed if task.options.seed is not None else zlib.crc32(task.task_id.encode()))
-        return OraclePolicy()
+        """The task's backend (its option, else the configured one); scripted outputs replay, whatever it names."""
+        name = "replay" if task.options.replay is not None else task.options.backend or self.settings.backend
+        backend = backends.resolve(name)
+        if backend.load is not None:
+            return await asyncio.shield(self.load_vlm(name))  # a cancelled task leaves the load running for the next
+        assert backend.build is not None
+        return backend.build(self.settings, task)
 
     async def cancel(self, task: Task) -> None:
         self.queue.cancelled.add(task.task_id)
@@ -116,7 +99,7 @@ def _log_load_failure(load: asyncio.Task[Policy]) -> None:
 @contextlib.asynccontextmanager
 async def brain_lifespan(settings: BrainSettings, session: zenoh.Session) -> AsyncIterator[BrainState]:
     state = BrainState(settings, session)
-    if settings.backend == "transformers":
+    if backends.resolve(settings.backend).load is not None:
         state.load_vlm()  # the first task should not wait for the weights; a failure is logged when a task asks
     worker = asyncio.create_task(state.worker())
     try:

@@ -14,7 +14,9 @@ from __future__ import annotations
 import functools
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
@@ -24,6 +26,7 @@ from agentvln.shared.contracts.vocabulary import (COLOUR_NAMES, COLOUR_WORDS, ST
                                                    known_labels, label_matches)
 from agentvln.shared.geometry import backproject_to_world, floor_distance_and_bearing
 from agentvln.shared.messages import RGBDFrame
+from agentvln.shared.registry import Registry
 
 MIN_COLOUR_FRACTION = 0.05  # names covering less of the mask are left out of ``colours``
 
@@ -48,8 +51,9 @@ class Detector(ABC):
     """What a detector backend provides: labelled masks of the objects in a frame.
 
     The slot for a real (open-vocabulary) detector: subclass this, or provide the same attributes, and
-    name the class as ``module:Class`` in the perception ``detector`` setting. The service creates it
-    once, with no arguments (load weights in ``__init__``), and calls ``detect`` from a worker thread.
+    name the class as ``module:Class`` in the perception ``detector`` setting (or give it a name: an
+    entry point of the ``agentvln.detectors`` group, see ``detectors``). The service creates it once,
+    with no arguments (load weights in ``__init__``), and calls ``detect`` from a worker thread.
 
     - ``name``: what ``detect`` replies report as the detector.
     - ``needs_instances``: True only for the simulator stand-in, which reads the renderer's instance ids
@@ -201,3 +205,20 @@ def bearing_words(bearing: float) -> str:
     if a <= 110:
         return f"on your {side}"
     return f"behind you to the {side}"
+
+
+DetectorFactory = Callable[[], "Detector | None"]
+"""A detector class, or any callable that makes one with no arguments (None: no detector)."""
+
+
+def _factory(obj: Any) -> DetectorFactory:
+    if not callable(obj):
+        raise TypeError("is not a detector class or factory (called with no arguments)")
+    return obj
+
+
+detectors: Registry[DetectorFactory] = Registry("detector", _factory, group="agentvln.detectors",
+                                                 reference="module:Class")
+"""The detectors the ``detector`` setting can name; ``module:Class`` and installed entry points add others."""
+detectors.add("sim-instances", lambda: SimInstanceDetector(min_pixels=1))  # the skills filter by each request's min_pixels
+detectors.add("none", lambda: None)  # detect replies no_detector, measure by label is not answered

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import re
-
 from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
+from agentvln.services.perception.detect import detectors
 from agentvln.shared.config import ServiceSettings
+from agentvln.shared.registry import RegistryError
 
 
 class PerceptionSettings(ServiceSettings):
@@ -39,7 +39,8 @@ class PerceptionSettings(ServiceSettings):
     @field_validator("detector")
     @classmethod
     def _detector_spec(cls, value: str) -> str:
-        value = value.strip()
-        if value not in ("sim-instances", "none") and not re.fullmatch(r"[A-Za-z_][\w.]*:[A-Za-z_]\w*", value):
-            raise ValueError(f"detector must be sim-instances, none or module:Class, got {value!r}")
-        return value
+        """A registered name or the form of module:Class (imported when the service starts)."""
+        try:
+            return detectors.check(value.strip())
+        except RegistryError as exc:
+            raise ValueError(str(exc)) from None

@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import contextlib
-import importlib
 import logging
 import math
 import time
@@ -17,7 +16,7 @@ import zenoh
 from pydantic import ValidationError
 
 from agentvln.services.perception.candidates import CandidateConfig
-from agentvln.services.perception.detect import Detector, SimInstanceDetector
+from agentvln.services.perception.detect import Detector, detectors
 from agentvln.services.perception.occupancy import MapConfig, OccupancyMap
 from agentvln.services.perception.settings import PerceptionSettings
 from agentvln.services.perception.truthmap import TruthMap
@@ -26,6 +25,7 @@ from agentvln.shared.contracts.body import BodyError, Observation, ObserveReques
 from agentvln.shared.contracts.perception import PerceptionError
 from agentvln.shared.contracts.sim import Truth, TruthRequest
 from agentvln.shared.messages import DEFAULT_GEOMETRY, BodyGeometry, BodyState, RGBDFrame
+from agentvln.shared.registry import RegistryError
 from agentvln.shared.skills import SkillCallError, SkillClient, SkillError, SkillReplyError
 
 log = logging.getLogger(__name__)
@@ -218,24 +218,21 @@ def check_frame(frame: RGBDFrame) -> None:
 
 
 def load_detector(spec: str) -> Detector | None:
-    """The detector the ``detector`` setting names: sim-instances, none (None), or module:Class.
+    """The detector the ``detector`` setting names (a registered name or module:Class), created now.
 
     A ``module:Class`` is imported and created once with no arguments; what it is missing is said at
     start-up, not at the first detect call.
     """
-    if spec == "none":
-        return None
-    if spec == "sim-instances":
-        return SimInstanceDetector(min_pixels=1)  # the skills filter by each request's min_pixels
-    module, _, name = spec.partition(":")
     try:
-        cls = getattr(importlib.import_module(module), name)
-    except (ImportError, AttributeError) as exc:
-        raise ValueError(f"detector {spec!r} cannot be imported: {exc}") from None
-    detector = cls()
+        factory = detectors.resolve(spec)
+    except RegistryError as exc:
+        raise ValueError(str(exc)) from None
+    detector = factory()
+    if detector is None:
+        return None
     if not callable(getattr(detector, "detect", None)) or not isinstance(getattr(detector, "name", None), str):
         raise ValueError(f"detector {spec!r} does not implement detect.Detector (a name and a detect method)")
-    return detector  # type: ignore[no-any-return]
+    return detector
 
 
 @contextlib.asynccontextmanager

@@ -34,7 +34,7 @@ async def test_the_loop_keeps_running_while_the_model_loads(lone_session, tmp_pa
     loaded = ReplayPolicy(["STOP"])
     loader_threads: list[int] = []
 
-    def slow_build(self: BrainState) -> ReplayPolicy:
+    def slow_build(self: BrainState, name: str) -> ReplayPolicy:
         loader_threads.append(threading.get_ident())
         time.sleep(1.0)  # what importing transformers and reading weights cost, or more on a busy CPU
         return loaded
@@ -55,7 +55,7 @@ async def test_the_loop_keeps_running_while_the_model_loads(lone_session, tmp_pa
 async def test_a_failed_load_fails_the_task_and_the_next_task_retries(lone_session, tmp_path, monkeypatch) -> None:
     attempts: list[int] = []
 
-    def failing_build(self: BrainState) -> ReplayPolicy:
+    def failing_build(self: BrainState, name: str) -> ReplayPolicy:
         attempts.append(1)
         raise OSError("no config.json in the model folder")
 

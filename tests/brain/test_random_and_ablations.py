@@ -36,9 +36,9 @@ def decision(candidates: int, client: object = None) -> DecisionInput:
 async def test_random_picks_every_valid_output_and_repeats_with_its_seed() -> None:
     inp = decision(3)
     first, second, other = RandomPolicy(11), RandomPolicy(11), RandomPolicy(12)
-    seq = [await first.decide(inp) for _ in range(200)]
-    assert seq == [await second.decide(inp) for _ in range(200)]
-    assert seq != [await other.decide(inp) for _ in range(200)]
+    seq = [(await first.decide(inp)).text for _ in range(200)]
+    assert seq == [(await second.decide(inp)).text for _ in range(200)]
+    assert seq != [(await other.decide(inp)).text for _ in range(200)]
     assert len(set(seq)) == 7  # STOP, 3 waypoints, FORWARD, TURN_LEFT, TURN_RIGHT
     assert all(parse(text).kind in ("stop", "waypoint", "actions") for text in seq)
 
@@ -46,10 +46,10 @@ async def test_random_picks_every_valid_output_and_repeats_with_its_seed() -> No
 async def test_rules_without_self_correction_never_emits_actions() -> None:
     client = Detections()
     full, ablated = RulesPolicy(), RulesPolicy(ablations=frozenset({"self_correction"}))
-    assert (await full.decide(decision(2, client))).startswith("<action>")  # the look-around at a new place
-    outs = [await ablated.decide(decision(2, client)) for _ in range(5)]
+    assert (await full.decide(decision(2, client))).text.startswith("<action>")  # the look-around at a new place
+    outs = [(await ablated.decide(decision(2, client))).text for _ in range(5)]
     assert all(parse(o).kind == "waypoint" for o in outs), outs
-    assert await RulesPolicy(ablations=frozenset({"self_correction"})).decide(decision(0, client)) == "STOP"
+    assert (await RulesPolicy(ablations=frozenset({"self_correction"})).decide(decision(0, client))).text == "STOP"
 
 
 async def test_rules_without_queries_asks_perception_nothing() -> None:

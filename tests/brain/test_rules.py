@@ -121,14 +121,14 @@ GREEN_FAR = seen("armchair", 2.5, -1.2, {"green": 0.85, "black": 0.15})  # 2.8 m
 
 async def test_the_colour_named_picks_the_goal_over_a_nearer_one_of_its_kind() -> None:
     """The old policy stopped at the first armchair within reach; the green one is the goal."""
-    out = await RulesPolicy().decide(view("Pass the table and stop next to the green armchair.", [BLUE_NEAR, GREEN_FAR]))
+    out = (await RulesPolicy().decide(view("Pass the table and stop next to the green armchair.", [BLUE_NEAR, GREEN_FAR]))).text
     assert out != "STOP" and side(out) == "right"
-    out = await RulesPolicy().decide(view("Pass the table and stop next to the blue armchair.", [BLUE_NEAR, GREEN_FAR]))
+    out = (await RulesPolicy().decide(view("Pass the table and stop next to the blue armchair.", [BLUE_NEAR, GREEN_FAR]))).text
     assert out == "STOP"
 
 
 async def test_no_object_of_the_colour_named_is_not_the_goal() -> None:
-    out = await RulesPolicy().decide(view("Stop by the red armchair.", [BLUE_NEAR, GREEN_FAR]))
+    out = (await RulesPolicy().decide(view("Stop by the red armchair.", [BLUE_NEAR, GREEN_FAR]))).text
     assert parse(out).kind == "actions"  # looks around for it instead of approaching either
 
 
@@ -138,6 +138,6 @@ async def test_the_room_named_picks_the_goal_by_what_stands_near_it() -> None:
     living = [seen("bookshelf", 3.0, -1.5, {"black": 0.8, "blue": 0.2}), seen("sofa", 2.6, -2.6, {"grey": 1.0}),
               seen("tv", 3.6, -2.8, {"black": 1.0})]
     instruction = "Walk into the office and stop in front of the black bookshelf in the office."
-    assert side(await RulesPolicy().decide(view(instruction, living + office))) == "left"
+    assert side((await RulesPolicy().decide(view(instruction, living + office))).text) == "left"
     instruction = "Walk into the living room and stop in front of the black bookshelf in the living room."
-    assert side(await RulesPolicy().decide(view(instruction, office + living))) == "right"
+    assert side((await RulesPolicy().decide(view(instruction, office + living))).text) == "right"

@@ -1,14 +1,24 @@
-"""What every policy backend sees at a decision, and returns: text in the dialect's grammar."""
+"""What every policy backend sees at a decision, and returns: text in the dialect's grammar.
+
+Backends register themselves in ``backends`` where they are defined (``@backends.register("name")``
+on a factory), so a new backend is one new file in this folder; an installed package adds one with
+an entry point of the ``agentvln.backends`` group, a setting with ``module:Name``.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from agentvln.shared.messages import DEFAULT_GEOMETRY, BodyGeometry, CandidateWaypoint, RGBDFrame
+from agentvln.shared.messages import DEFAULT_GEOMETRY, BodyGeometry, CandidateWaypoint, RGBDFrame, Task
+from agentvln.shared.registry import Registry
 from agentvln.shared.skills import SkillClient
+
+if TYPE_CHECKING:
+    from agentvln.services.brain.settings import BrainSettings
 
 
 @dataclass(frozen=True)
@@ -44,9 +54,50 @@ class DecisionInput:
     geometry: BodyGeometry = DEFAULT_GEOMETRY  # the body's camera height, radius and steps (its state says)
 
 
+@dataclass(frozen=True)
+class PolicyReply:
+    """One decision's answer: the raw output, exactly as a model would produce it, and what producing it
+    took (a VLM's images encoded, cache hits, phase times), which the decision event carries as ``policy_call``."""
+
+    text: str
+    call_info: dict[str, Any] | None = None
+
+
 class Policy(Protocol):
     name: str
 
-    async def decide(self, inp: DecisionInput) -> str:
-        """The raw output, exactly as a model would produce it."""
+    async def decide(self, inp: DecisionInput) -> PolicyReply:
+        """The raw output for this decision, and what producing it took."""
         ...
+
+
+TaskFactory = Callable[["BrainSettings", Task], Policy]
+"""A policy for one task, from the brain's settings and the task (its options: seed, ablations, ...)."""
+ModelLoader = Callable[["BrainSettings"], Policy]
+"""A policy loaded once per service and kept for every task (a model's weights); it runs on a worker thread."""
+
+
+@dataclass(frozen=True)
+class Backend:
+    """How the brain gets a backend's policy: built for each task, or loaded once (exactly one of the two)."""
+
+    build: TaskFactory | None = None
+    load: ModelLoader | None = None
+
+    def __post_init__(self) -> None:
+        if (self.build is None) == (self.load is None):
+            raise ValueError("a backend has exactly one of build (per task) and load (once per service)")
+
+
+def _backend(obj: Any) -> Backend:
+    """A registered ``Backend`` as it is; a bare callable is a per-task factory."""
+    if isinstance(obj, Backend):
+        return obj
+    if callable(obj):
+        return Backend(build=obj)
+    raise TypeError("is not a brain backend (a Backend, or a factory (settings, task) -> Policy)")
+
+
+backends: Registry[Backend] = Registry("backend", _backend, group="agentvln.backends",
+                                       package="agentvln.services.brain.backends")
+"""Every policy backend by name: the modules of this folder register theirs when a name is first looked up."""

@@ -12,13 +12,17 @@ import asyncio
 import base64
 import json
 import logging
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import httpx
 import numpy as np
 
-from agentvln.services.brain.backends.base import DecisionInput
+from agentvln.services.brain.backends.base import DecisionInput, PolicyReply, backends
+
+if TYPE_CHECKING:
+    from agentvln.services.brain.settings import BrainSettings
+    from agentvln.shared.messages import Task
 
 log = logging.getLogger(__name__)
 
@@ -68,7 +72,7 @@ class OpenAIPolicy:
             body["tool_choice"] = "auto"
         return body
 
-    async def decide(self, inp: DecisionInput) -> str:
+    async def decide(self, inp: DecisionInput) -> PolicyReply:
         body = self.request(inp)
         delay = 0.5
         async with httpx.AsyncClient(timeout=self.timeout, headers=self.headers) as http:
@@ -79,7 +83,7 @@ class OpenAIPolicy:
                     error: str = f"{type(exc).__name__}: {exc}"
                 else:
                     if response.status_code == 200:
-                        return self._text(response.json())
+                        return PolicyReply(self._text(response.json()))
                     error = f"HTTP {response.status_code}: {response.text[:200]}"
                     if response.status_code != 429 and response.status_code < 500:
                         raise RuntimeError(f"model server refused the request: {error}")
@@ -102,3 +106,10 @@ class OpenAIPolicy:
             args = json.loads(args) if isinstance(args, str) and args.strip() else (args or {})
             return "<tool_call>" + json.dumps({"name": fn.get("name"), "arguments": args}) + "</tool_call>"
         return str(message.get("content") or "")
+
+
+@backends.register("openai")
+def _openai(settings: BrainSettings, task: Task) -> OpenAIPolicy:
+    key = settings.openai_api_key.get_secret_value() if settings.openai_api_key else None
+    return OpenAIPolicy(settings.openai_base_url, settings.openai_model, key, settings.openai_timeout_s,
+                        settings.openai_retries)

@@ -9,13 +9,18 @@ skill layer and the dataset labeller - never a deployable policy.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from agentvln.services.brain.backends.base import DecisionInput
+from agentvln.services.brain.backends.base import DecisionInput, PolicyReply, backends
 from agentvln.services.brain.dialects.agentvln import actions_text, target_text, waypoint_text
 from agentvln.shared.contracts.sim import Truth, TruthRequest
 from agentvln.shared.geometry import project_to_image
+
+if TYPE_CHECKING:
+    from agentvln.services.brain.settings import BrainSettings
+    from agentvln.shared.messages import Task
 
 
 class OraclePolicy:
@@ -26,7 +31,10 @@ class OraclePolicy:
         self.target_range = target_range
         self.occlusion = occlusion
 
-    async def decide(self, inp: DecisionInput) -> str:
+    async def decide(self, inp: DecisionInput) -> PolicyReply:
+        return PolicyReply(await self._text(inp))
+
+    async def _text(self, inp: DecisionInput) -> str:
         points = [(c.world[0], c.world[1]) for c in inp.candidates]
         truth = await inp.client.call(f"{inp.body}/truth", TruthRequest(points=points, path=True), output=Truth,
                                       timeout=20)
@@ -72,3 +80,8 @@ class OraclePolicy:
             return actions_text(["left" if error > 0 else "right"] * turns)
         steps = min(4, max(1, int(math.dist(target, (x, y)) / 0.25)))
         return actions_text(["forward"] * steps)
+
+
+@backends.register("oracle")
+def _oracle(settings: BrainSettings, task: Task) -> OraclePolicy:
+    return OraclePolicy()

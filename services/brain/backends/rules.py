@@ -26,16 +26,20 @@ import logging
 import math
 import re
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
-from agentvln.services.brain.backends.base import DecisionInput, Outcome
+from agentvln.services.brain.backends.base import DecisionInput, Outcome, PolicyReply, backends
 from agentvln.services.brain.dialects.agentvln import actions_text, target_text, waypoint_text
 from agentvln.shared.contracts.perception import DetectedObject, DetectRequest, DetectResult
 from agentvln.shared.contracts.vocabulary import COLOUR_WORDS, colour_score, known_labels
 from agentvln.shared.geometry import project_to_image
 from agentvln.shared.messages import DEFAULT_GEOMETRY
+
+if TYPE_CHECKING:
+    from agentvln.services.brain.settings import BrainSettings
+    from agentvln.shared.messages import Task
 
 STOP_WITHIN = 1.0  # metres from the goal object's visible middle: near its centre, so whichever side
 # of it "next to" means is not far round
@@ -243,7 +247,7 @@ class RulesPolicy:
         self.failed: list[tuple[tuple[float, float], tuple[float, float]]] = []  # moves that ended blocked
         self.failures = 0  # moves in a row that failed
 
-    async def decide(self, inp: DecisionInput) -> str:
+    async def decide(self, inp: DecisionInput) -> PolicyReply:
         text = await self._decide(inp)
         if not self.self_correction and text.startswith("<action>"):
             text = self._explore(inp, *self._pose(inp)) if inp.candidates else "STOP"
@@ -258,7 +262,7 @@ class RulesPolicy:
         if log.isEnabledFor(logging.DEBUG):
             log.debug("decision %d at %s: %s | %s", inp.decision, tuple(round(v, 2) for v in self._pose(inp)), text,
                       self._summary())
-        return text
+        return PolicyReply(text)
 
     def _summary(self) -> str:
         goal = self.route.goal if self.route else None
@@ -621,3 +625,9 @@ def _open_floor(inp: DecisionInput) -> tuple[tuple[float, float], tuple[float, f
 
 def _wrap(a: float) -> float:
     return math.atan2(math.sin(a), math.cos(a))
+
+
+@backends.register("rules")
+def _rules(settings: BrainSettings, task: Task) -> RulesPolicy:
+    """A fresh memory per task; the task's ablations switch off fine-grained actions or perception queries."""
+    return RulesPolicy(perception=settings.perception, ablations=frozenset(task.options.ablations or ()))

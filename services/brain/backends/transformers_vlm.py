@@ -19,11 +19,14 @@ import math
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from agentvln.services.brain.backends.base import DecisionInput
+from agentvln.services.brain.backends.base import Backend, DecisionInput, PolicyReply, backends
+
+if TYPE_CHECKING:
+    from agentvln.services.brain.settings import BrainSettings
 
 log = logging.getLogger(__name__)
 TEXT_KEYS = ("input_ids", "attention_mask", "mm_token_type_ids", "image_grid_thw")
@@ -82,8 +85,9 @@ class TransformersPolicy:
         self._checked = False
         self.last_call: dict[str, Any] = {}  # the latest call's images, cache hits and phase times
 
-    async def decide(self, inp: DecisionInput) -> str:
-        return await asyncio.to_thread(self.generate, inp)
+    async def decide(self, inp: DecisionInput) -> PolicyReply:
+        text = await asyncio.to_thread(self.generate, inp)
+        return PolicyReply(text, dict(self.last_call))
 
     def budgets(self, inp: DecisionInput) -> list[int]:
         """Pixel budget per image: the current frame (last) at full budget, history frames smaller."""
@@ -190,3 +194,18 @@ class TransformersPolicy:
             inputs = {k: full[k] for k in TEXT_KEYS}
         self.last_call.update(images=len(frames), encoded=len(missing))
         return {**inputs, "mm_encoder_outputs": self.vision.outputs(features)}
+
+
+def load(settings: BrainSettings) -> TransformersPolicy:
+    """The model the settings name, for every task (the brain calls this on a worker thread, once)."""
+    if settings.model_path is None:
+        raise ValueError("the transformers backend needs AGENTVLN_BRAIN_MODEL_PATH")
+    started = time.perf_counter()
+    policy = TransformersPolicy(settings.model_path, settings.device, history_max_pixels=settings.history_max_pixels,
+                                vision_cache_frames=settings.vision_cache_frames)
+    log.info("model %s loaded on %s in %.1f s", settings.model_path, policy.device, time.perf_counter() - started)
+    return policy
+
+
+# torch and transformers are imported by the load, not by this module: the brain starts without them
+backends.add("transformers", Backend(load=load))

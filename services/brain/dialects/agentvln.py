@@ -11,7 +11,14 @@ from __future__ import annotations
 import random
 import re
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel
+
+from agentvln.services.brain.dialects.base import Plan, Question, View
+from agentvln.shared.contracts.planner import MoveRequest, NavigateRequest
+from agentvln.shared.skills import SkillDescription
 
 IMAGE = "<image>"
 CONJUNCTIONS = ("Now observe: ", "Current view: ", "Looking ahead: ", "What you see now: ", "Your current observation: ")
@@ -75,8 +82,6 @@ def sample_history(n: int, keep: int = 8) -> list[int]:
     """Indices of the past frames shown: all of them, or ``keep`` spread with first and latest kept."""
     if n <= keep:
         return list(range(n))
-    import numpy as np
-
     return [int(i) for i in np.linspace(0, n - 1, keep, dtype=int)]
 
 
@@ -156,3 +161,65 @@ def target_text(pixel: tuple[float, float]) -> str:
 def actions_text(actions: list[str]) -> str:
     names = {"forward": "FORWARD", "left": "TURN_LEFT", "right": "TURN_RIGHT"}
     return "<action> " + " ".join(names[a] for a in actions)
+
+
+STAGES = {"waypoint": "global", "unknown": "global", "target": "local", "actions": "correction",
+          "fail": "correction", "stop": "stop"}
+"""The paper's stage of each parsed kind (an unparseable output's FORWARD is a correction)."""
+
+
+class AgentVLNDialect:
+    """The official grammar as a ``Dialect``: one prompt, one answer, no tools and no questions."""
+
+    rounds = 0
+    offered: tuple[str, ...] = ()
+    asks_questions = False
+    system = None
+
+    def __init__(self, builder: PromptBuilder) -> None:
+        self.builder = builder  # the service's: its conjunction draws continue across tasks
+
+    def tools(self, described: list[SkillDescription]) -> list[dict[str, Any]] | None:
+        return None
+
+    def images(self, view: View) -> list[np.ndarray]:
+        return [*view.history, view.rgb]
+
+    def prompt(self, view: View, answers: list[str]) -> str:
+        return self.builder.build(view.instruction, [c.pixel for c in view.candidates], len(view.history))
+
+    def parse(self, raw: str) -> Parsed:
+        return parse(raw)
+
+    def question(self, parsed: Parsed, frame_seq: int) -> Question | None:
+        return None
+
+    def answer(self, result: BaseModel) -> str:
+        raise NotImplementedError("the official grammar asks no questions")
+
+    def plan(self, parsed: Parsed, view: View) -> Plan:
+        """A waypoint snapped to its candidate, a target pixel in its frame, the actions' first run, or STOP."""
+        stage = STAGES[parsed.kind]
+        if parsed.kind == "stop":
+            return Plan(stage, None)
+        if parsed.kind in ("waypoint", "unknown", "target"):
+            assert parsed.pixel is not None
+            index = snap(parsed.pixel, [c.pixel for c in view.candidates]) if parsed.kind != "target" else None
+            if index is not None:  # the waypoint as perceive offered it: the planner needs no copy of that reply
+                return Plan(stage, NavigateRequest(waypoint=view.candidates[index], max_steps=view.remaining_steps))
+            # a target pixel, resolved in the frame it was picked in
+            return Plan(stage, NavigateRequest(pixel=parsed.pixel, frame_seq=view.frame_seq,
+                                               max_steps=view.remaining_steps))
+        actions = list(parsed.actions) if parsed.kind == "actions" else ["forward"]  # the official fallback
+        return Plan(stage, MoveRequest(action=actions[0], count=run_length(actions)))
+
+    def described(self, parsed: Parsed) -> dict[str, Any]:
+        return {"kind": parsed.kind, "pixel": parsed.pixel, "actions": list(parsed.actions)}
+
+
+def run_length(actions: list[str]) -> int:
+    """Consecutive identical primitives from the start (the official chunks are 1-4 of one action)."""
+    n = 1
+    while n < len(actions) and actions[n] == actions[0]:
+        n += 1
+    return min(n, 20)

@@ -13,12 +13,16 @@ import json
 import re
 from typing import Any
 
+import numpy as np
 from pydantic import BaseModel, Field, ValidationError, model_validator
 
+from agentvln.services.brain.backends.base import Outcome
+from agentvln.services.brain.dialects.base import Plan, Question, View
 from agentvln.shared.contracts.perception import Answer, MeasureRequest, PixelRequest, PixelResult
-from agentvln.shared.contracts.planner import MoveRequest, NavigateRequest
+from agentvln.shared.contracts.planner import MoveRequest, NavigateRequest, StopRequest
 from agentvln.shared.messages import CandidateWaypoint, SkillCall
 from agentvln.shared.skills import SkillDescription
+from agentvln.shared.visual_prompt import MarkerStyle, draw_candidates
 
 # The skills a navigating VLM may call, by their tool names (perception first: "perceive before act").
 OFFERED = ("perception/measure", "perception/pixel_to_world", "planner/navigate", "planner/move", "planner/stop")
@@ -181,3 +185,67 @@ def answer_text(result: BaseModel) -> str:
         return (f"that pixel is at world ({result.world[0]:.2f}, {result.world[1]:.2f}), {result.distance:.2f} m "
                 f"away, bearing {result.bearing:.2f} rad")
     return result.model_dump_json()[:400]
+
+
+class ToolsDialect:
+    """Skills as function tools, with up to ``rounds`` perception questions answered before the motion (QD-PCoT)."""
+
+    offered = OFFERED
+    asks_questions = True
+    system = SYSTEM
+
+    def __init__(self, rounds: int) -> None:
+        self.rounds = rounds
+
+    def tools(self, described: list[SkillDescription]) -> list[dict[str, Any]] | None:
+        return openai_tools(described)
+
+    def images(self, view: View) -> list[np.ndarray]:
+        """History as it was seen; the current frame with its candidates drawn and numbered."""
+        return [*view.history, draw_candidates(view.rgb, view.candidates, MarkerStyle())]
+
+    def prompt(self, view: View, answers: list[str]) -> str:
+        head = f"These are your historical observations: {'<image>' * len(view.history)}. " if view.history else ""
+        text = user_text(view.instruction, [(c.id, *c.pixel) for c in view.candidates], answers)
+        return f"{head}Current view: <image>.\n{text}"
+
+    def parse(self, raw: str) -> SkillCall | None:
+        """The tool call, or None for an output that is not one (it falls back to one FORWARD)."""
+        try:
+            return parse_tool_call(raw)
+        except ToolParseError:
+            return None
+
+    def question(self, parsed: SkillCall | None, frame_seq: int) -> Question | None:
+        if parsed is None or not parsed.skill.startswith("perception/"):
+            return None
+        try:
+            request, output = perception_request(parsed, frame_seq)
+        except ToolArgumentError as exc:
+            return Question(parsed.skill, parsed.model_dump(), error=str(exc))
+        return Question(parsed.skill, parsed.model_dump(), request, output)
+
+    def answer(self, result: BaseModel) -> str:
+        return answer_text(result)
+
+    def plan(self, parsed: SkillCall | None, view: View) -> Plan:
+        """``done`` stops; planner/stop halts (the e-stop is not the model's to latch); a motion call becomes
+        its request; anything else (unparseable, unusable, still asking after the last round) one FORWARD."""
+        if parsed is not None and parsed.skill == "done":
+            return Plan("stop", None)
+        if parsed is not None and parsed.skill == "planner/stop":
+            return Plan("correction", StopRequest())
+        forward = MoveRequest(action="forward", count=1)
+        if parsed is None or parsed.skill.startswith("perception/"):
+            return Plan("correction", forward)
+        try:
+            request = motion_request(parsed, view.candidates, view.frame_seq, view.remaining_steps)
+        except ToolArgumentError as exc:
+            return Plan("correction", forward, refused=Outcome(skill=parsed.skill, error="bad_arguments"),
+                        note=f"{parsed.skill} {parsed.arguments}: {exc}")
+        if isinstance(request, MoveRequest):
+            return Plan("correction", request)
+        return Plan("global" if request.waypoint else "local", request)
+
+    def described(self, parsed: SkillCall | None) -> dict[str, Any] | None:
+        return parsed.model_dump() if parsed else None
