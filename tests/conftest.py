@@ -99,3 +99,20 @@ def demo(network: Network, session: zenoh.Session, tmp_path_factory: pytest.Temp
 @pytest.fixture
 def client(session: zenoh.Session, network: Network) -> SkillClient:
     return SkillClient(session, network.keys)
+
+
+@pytest.hookimpl(trylast=True)  # after pytest-randomly's shuffle
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Tests marked ``last`` run after the rest of their module, in file order, whatever the shuffle.
+
+    Only checks of what the whole module did (every container's log, ``docker-compose down``) carry
+    the mark; every other test runs in any order.
+    """
+    order = {id(item): n for n, item in enumerate(items)}
+    modules: dict[str, list[pytest.Item]] = {}
+    for item in items:
+        modules.setdefault(item.nodeid.split("::")[0], []).append(item)
+    items[:] = [item for group in modules.values() for item in (
+        [i for i in group if i.get_closest_marker("last") is None] +
+        sorted((i for i in group if i.get_closest_marker("last") is not None),
+               key=lambda i: (i.location[1] or 0, order[id(i)])))]

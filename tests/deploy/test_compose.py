@@ -192,6 +192,7 @@ async def test_a_gateway_restart_mid_task_loses_no_event(compose: Compose, http:
     assert [e["event"] for e in streamed] == [e["kind"] for e in brain["events"]]
 
 
+@pytest.mark.last
 def test_no_container_logged_an_error(compose: Compose) -> None:
     """Last in the module: every container's whole log, after the tasks above ran."""
     bad = {service: [line for line in text.splitlines() if BAD_LINE.search(line)][:5]
@@ -202,6 +203,7 @@ def test_no_container_logged_an_error(compose: Compose) -> None:
     assert not bad, bad
 
 
+@pytest.mark.last
 def test_down_leaves_no_container_network_or_volume(compose: Compose) -> None:
     compose.run("down", "-v", "--remove-orphans", timeout=300)
     label = f"label=com.docker.compose.project={compose.project}"

@@ -91,6 +91,7 @@ def test_up_refuses_a_public_bind_without_a_token(tmp_path: Path) -> None:
     assert served.returncode == 2 and "AGENTVLN_GATEWAY_TOKEN" in served.stderr
 
 
+@pytest.mark.last
 def test_ctrl_c_stops_every_process(up: Up) -> None:
     """Last in the module: it takes the system down."""
     up.proc.popen.send_signal(signal.SIGINT)

@@ -115,14 +115,25 @@ async def test_bad_requests(client: SkillClient, skill: str, request_: dict, cod
     assert exc.value.code == code
 
 
-async def test_a_skill_dying_mid_task_ends_it_and_the_brain_serves_on(client: SkillClient, stack: dict) -> None:
+async def test_a_skill_dying_mid_task_ends_it_and_the_brain_serves_on(client: SkillClient, stack: dict,
+                                                                     network: Network, session: zenoh.Session,
+                                                                     tmp_path: Path) -> None:
     await client.call("sim/reset", {"scene_id": "apt1-000002"}, timeout=20)
     task = await client.call("brain/submit", {"instruction": "spin", "options": {"replay": ["<action> TURN_LEFT"] * 300}},
                              timeout=10)
-    await asyncio.sleep(1.5)
+    while (await client.call("brain/get", {"task_id": task["task_id"]}, timeout=10))["decisions"] < 2:
+        await asyncio.sleep(0.1)  # killed mid-task: after the brain has moved the body through the planner
     stack["planner"].popen.send_signal(signal.SIGKILL)
-    done = await wait_task(client, task["task_id"], timeout=60)
-    assert done["state"] == "failed" and "planner/move" in done["reason"] and "did not answer" in done["reason"]
-    after = await client.call("brain/submit", {"instruction": "stop", "options": {"replay": ["STOP"]}}, timeout=10)
-    assert (await wait_task(client, after["task_id"]))["state"] == "succeeded"
-    assert stack["brain"].alive()
+    try:
+        done = await wait_task(client, task["task_id"], timeout=60)
+        assert done["state"] == "failed" and "planner/move" in done["reason"] and "did not answer" in done["reason"]
+        after = await client.call("brain/submit", {"instruction": "stop", "options": {"replay": ["STOP"]}}, timeout=10)
+        assert (await wait_task(client, after["task_id"]))["state"] == "succeeded"
+        assert stack["brain"].alive()
+    finally:  # a planner again for the module's other tests, whichever run after this one
+        from tests.conftest import live_skill_count
+        from tests.support import wait_for
+
+        stack["planner"].stop()
+        wait_for(lambda: live_skill_count(session, network.keys, "planner") == 0, 20, "the killed planner to leave")
+        stack["planner"] = start_service(network, session, "planner", "planner", 3, tmp_path / "planner.log")

@@ -303,7 +303,13 @@ async def test_keepout_zones_are_never_entered(client: SkillClient, services: li
     zone, goal = zone_across_a_route(grid, (pose["x"], pose["y"]), goals)
     services[2] = restart_planner(network, session, services[2], tmp_path / "planner-keepout.log",
                                   {"AGENTVLN_PLANNER_KEEPOUT": json.dumps([zone])})
+    try:
+        await _keep_out(client, pose, zone, goal)
+    finally:  # the module's other tests, in whatever order they run, get a planner without the zone
+        services[2] = restart_planner(network, session, services[2], tmp_path / "planner.log", {})
 
+
+async def _keep_out(client: SkillClient, pose: dict, zone: list[tuple[float, float]], goal: tuple) -> None:
     await client.call("sim/reset", {"scene_id": "apt1-000002", "pose": pose}, timeout=20)
     await client.call("perception/perceive", {"reset_map": True}, timeout=30)
     events: list = []

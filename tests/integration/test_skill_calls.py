@@ -114,7 +114,8 @@ def error_body(reply: zenoh.Reply) -> dict:
 
 
 async def test_discovery_lists_every_demo_skill(client: SkillClient) -> None:
-    names = [ref.qualified_name for ref in await client.list_skills()]
+    # only demo's: the module's other services (sync, stopper) are live too once a test has started them
+    names = [ref.qualified_name for ref in await client.list_skills() if ref.service == "demo"]
     assert names == ["demo/add", "demo/echo", "demo/fail", "demo/frame", "demo/wait"]
 
 
@@ -148,7 +149,8 @@ async def test_describe_gives_schemas_and_tau(client: SkillClient, session: zeno
     assert "reason" in description.output_schema["properties"]
     raw = raw_get(session, network.keys.skill("demo", "add") + "?describe")
     assert SkillDescription.model_validate_json(raw.ok.payload.to_bytes()).tau is Tau.PERCEPTION
-    assert len(await client.describe_all()) == 5
+    assert sorted(d.name for d in await client.describe_all() if d.service == "demo") == \
+        ["add", "echo", "fail", "frame", "wait"]
 
 
 @pytest.mark.parametrize("encoding", [Encoding.JSON, Encoding.MSGPACK])
