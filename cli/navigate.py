@@ -100,6 +100,10 @@ def _detail(reply: httpx.Response) -> str:
 
 def _follow(http: httpx.Client, task_id: str, timeout: float) -> dict[str, Any]:
     """Print decisions as they come, with a live status line; return the terminal state event."""
+    from pydantic import ValidationError
+
+    from agentvln.shared.contracts.brain import DecisionRecord
+
     deadline = time.monotonic() + timeout
     last_id: str | None = None
     status = Spinner("dots", text=Text("queued"))
@@ -108,13 +112,15 @@ def _follow(http: httpx.Client, task_id: str, timeout: float) -> dict[str, Any]:
             try:
                 for event in _sse(http, task_id, last_id):
                     last_id = str(event["seq"])
-                    data = event.get("data", {})
                     if event["kind"] == "decision":
-                        raw = str(data.get("raw", "")).replace("\n", " ")[:80]
-                        err_console.print(f"  #{data.get('decision')} {event.get('message')}: {raw}", highlight=False,
+                        try:
+                            d = DecisionRecord.model_validate(event.get("data", {}))
+                        except ValidationError:
+                            continue  # a brain of another version: the status line waits for the next one
+                        raw = d.raw.replace("\n", " ")[:80]
+                        err_console.print(f"  #{d.decision} {event.get('message')}: {raw}", highlight=False,
                                           markup=False)
-                        status.update(text=Text(f"running · {data.get('decision')} decisions · "
-                                                f"{data.get('steps')} steps"))
+                        status.update(text=Text(f"running · {d.decision} decisions · {d.steps} steps"))
                     elif event.get("state") in TERMINAL and event["kind"] == "state":
                         return event
                     else:

@@ -19,10 +19,11 @@ from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, ValidationError
 
 from agentvln.evaluation.metrics import EpisodeMetrics, episode_metrics
 from agentvln.services.sim.episodes import Episode
+from agentvln.shared.contracts.brain import DecisionRecord
 from agentvln.shared.skills import SkillCallError, SkillClient
 
 log = logging.getLogger(__name__)
@@ -155,13 +156,16 @@ async def _decisions(client: SkillClient, task_id: str, record: EpisodeRecord) -
             after = event["seq"]
             if event["kind"] != "decision":
                 continue
-            d = event["data"]
-            parsed = d.get("parsed") or {}
-            record.vlm_calls += 1 + len(d.get("queries") or [])
-            record.parse_failures += int(d.get("parsed") is None or parsed.get("kind") == "fail")
-            record.decision_log.append({k: d.get(k) for k in ("decision", "stage", "raw", "parsed", "call", "queries",
-                                                              "latency", "pose", "steps")}
-                                       | {"result": _short(d.get("result"))})
+            try:
+                d = DecisionRecord.model_validate(event["data"])
+            except ValidationError as exc:
+                log.warning("task %s: decision event %s is not a DecisionRecord: %s", task_id, after, exc)
+                continue
+            record.vlm_calls += 1 + len(d.queries or [])
+            record.parse_failures += int(d.parsed is None or d.parsed.get("kind") == "fail")
+            record.decision_log.append(d.model_dump(mode="json", include={
+                "decision", "stage", "raw", "parsed", "call", "queries", "latency", "pose", "steps"}) |
+                {"result": _short(d.result)})
         if not reply.get("more"):
             return
 

@@ -301,7 +301,8 @@ class TaskEvent(BaseModel):
     kind: str = Field(min_length=1, max_length=64, description="e.g. state, decision, skill_call, skill_result")
     state: TaskState | None = None
     message: str = ""
-    data: dict[str, Any] = Field(default_factory=dict)
+    data: dict[str, Any] = Field(default_factory=dict, description="the kind's record as JSON: a decision event's is "
+                                 "a DecisionRecord, a state event's a StateRecord (shared/contracts/brain.py)")
 
 
 class TaskOptions(BaseModel):

@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from pydantic import BaseModel
+from pydantic_core import to_jsonable_python
 
 from agentvln.services.brain.backends.base import DecisionInput, Outcome, Policy, PolicyReply
 from agentvln.services.brain.dialects import agentvln
@@ -27,6 +28,8 @@ from agentvln.services.brain.dialects.tools import ToolsDialect
 from agentvln.services.brain.settings import BrainSettings
 from agentvln.services.brain.tasks import EventPublisher, Task
 from agentvln.shared.contracts.body import BodyError, Observation, ObserveRequest
+from agentvln.shared.contracts.brain import (DecisionLatency, DecisionRecord, PerceptionQuery, PlanarPose, PlannerCall,
+                                             StateRecord)
 from agentvln.shared.contracts.perception import PerceiveRequest, PerceiveResult
 from agentvln.shared.contracts.planner import (MoveRequest, MoveResult, NavigateRequest, NavigateResult, StopRequest,
                                                StopResult)
@@ -68,7 +71,7 @@ class Runner:
     async def run(self) -> None:
         task = self.task
         task.state, task.started = TaskState.RUNNING, time.time()
-        self.events.publish(task, "state", "started", backend=self.policy.name)
+        self.events.publish(task, "state", "started", StateRecord(backend=self.policy.name))
         try:
             while True:
                 self._check_budgets()
@@ -81,8 +84,8 @@ class Runner:
             log.exception("task %s failed", task.task_id)
             task.state, task.reason = TaskState.FAILED, f"error: {type(exc).__name__}: {exc}"
         task.finished = time.time()
-        self.events.publish(task, "state", task.reason or "", steps=task.steps, decisions=task.decisions,
-                            seconds=task.finished - (task.started or task.finished))
+        self.events.publish(task, "state", task.reason or "", StateRecord(
+            steps=task.steps, decisions=task.decisions, seconds=task.finished - (task.started or task.finished)))
 
     def _check_budgets(self) -> None:
         t = self.task
@@ -127,15 +130,16 @@ class Runner:
         self.task.decisions += 1
         total = time.perf_counter() - t0
         skill_s = self.skill_s + self.last_dispatch_s
-        record["latency"] = {"observe_s": ta - t0, "perceive_s": tc - ta, "policy_s": self.policy_s,
-                             "skill_s": self.last_dispatch_s, "brain_s": total - skill_s - self.policy_s}
+        record.latency = DecisionLatency(observe_s=ta - t0, perceive_s=tc - ta, policy_s=self.policy_s,
+                                         skill_s=self.last_dispatch_s, brain_s=total - skill_s - self.policy_s)
         if self.policy_call:  # the VLM's images encoded, cache hits, phases
-            record["policy_call"] = dict(self.policy_call)
-        self.events.publish(self.task, "decision", record["stage"], decision=self.task.decisions,
-                            frame_seq=frame.seq, candidates=[list(c.pixel) for c in candidates], steps=self.task.steps,
-                            pose=_planar_pose(frame), image_size=[frame.intrinsics.width, frame.intrinsics.height],
-                            frame_jpeg=_thumbnail(frame.rgb, s.event_frame_width), **record)
-        if record["stage"] == "stop":
+            record.policy_call = to_jsonable_python(self.policy_call)
+        record.decision, record.frame_seq, record.steps = self.task.decisions, frame.seq, self.task.steps
+        record.candidates = [c.pixel for c in candidates]
+        record.pose, record.image_size = _planar_pose(frame), (frame.intrinsics.width, frame.intrinsics.height)
+        record.frame_jpeg = _thumbnail(frame.rgb, s.event_frame_width)
+        self.events.publish(self.task, "decision", record.stage, record)
+        if record.stage == "stop":
             raise TaskEnded(TaskState.SUCCEEDED, "stop")
 
     async def _ask(self, inp: DecisionInput) -> str:
@@ -154,7 +158,7 @@ class Runner:
                              body=self.settings.body, results=list(self.results), geometry=self.geometry, **extra)
 
     async def _decision(self, frame: CameraView, candidates: list[CandidateWaypoint],
-                        history: list[Any]) -> dict[str, Any]:
+                        history: list[Any]) -> DecisionRecord:
         """Ask the policy (and answer its perception questions, up to the dialect's rounds), then move.
 
         The dialect says what to ask and which planner request follows; this makes the calls.
@@ -177,10 +181,11 @@ class Runner:
             queries.append({"call": question.asked, "answer": answer})
         plan = d.plan(parsed, view)
         call, result = await self._follow(plan)
-        record: dict[str, Any] = {"stage": plan.stage, "prompt": prompt[:300], "raw": raw}
+        record = DecisionRecord(decision=self.task.decisions, stage=plan.stage, prompt=prompt[:300], raw=raw)
         if d.asks_questions:
-            record["queries"] = queries
-        return {**record, "parsed": d.described(parsed), "call": call, "result": result}
+            record.queries = [PerceptionQuery.model_validate(q) for q in queries]
+        record.parsed, record.call, record.result = to_jsonable_python(d.described(parsed)), call, result
+        return record
 
     async def _answer(self, question: Question) -> str:
         """A QD-PCoT question answered in words; a pixel in it refers to this decision's frame."""
@@ -206,7 +211,7 @@ class Runner:
             self.tools, self.described = self.dialect.tools(found), True
         return self.tools
 
-    async def _follow(self, plan: Plan) -> tuple[dict[str, Any] | None, Any]:
+    async def _follow(self, plan: Plan) -> tuple[PlannerCall | None, dict[str, Any] | None]:
         """The planner call a plan names (none for STOP), as the decision event records it, and its result."""
         self.last_dispatch_s = 0.0
         if plan.refused is not None:
@@ -215,7 +220,7 @@ class Runner:
         if plan.request is None:
             return None, None
         skill = f"{self.settings.planner}/{_SKILLS[type(plan.request)]}"
-        call = {"skill": skill, "arguments": plan.request.model_dump(mode="json", exclude_none=True)}
+        call = PlannerCall(skill=skill, arguments=plan.request.model_dump(mode="json", exclude_none=True))
         return call, await self._run_skill(skill, plan.request)
 
     async def _run_skill(self, skill: str, request: NavigateRequest | MoveRequest | StopRequest) -> dict[str, Any]:
@@ -249,10 +254,10 @@ _SKILLS: dict[type[BaseModel], str] = {NavigateRequest: "navigate", MoveRequest:
 """The planner skill each request goes to."""
 
 
-def _planar_pose(frame: CameraView) -> dict[str, float]:
+def _planar_pose(frame: CameraView) -> PlanarPose:
     """Where the camera stood, as a person reads a map: x, y and heading of the optical axis."""
     rotation, t = frame.pose.rotation, frame.pose.translation
-    return {"x": float(t[0]), "y": float(t[1]), "yaw": math.atan2(float(rotation[1, 2]), float(rotation[0, 2]))}
+    return PlanarPose(x=float(t[0]), y=float(t[1]), yaw=math.atan2(float(rotation[1, 2]), float(rotation[0, 2])))
 
 
 def _thumbnail(rgb: np.ndarray, width: int) -> str | None:

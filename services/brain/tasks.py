@@ -9,10 +9,10 @@ from __future__ import annotations
 import asyncio
 import uuid
 from collections import OrderedDict
-from typing import Any
 
 import zenoh
 
+from agentvln.shared.contracts.brain import DecisionRecord, StateRecord
 from agentvln.shared.keys import Keys
 from agentvln.shared.messages import Task, TaskEvent, TaskOptions, TaskState
 
@@ -32,7 +32,10 @@ class EventPublisher:
         self.keep_tasks = keep_tasks
         self.log: OrderedDict[str, list[TaskEvent]] = OrderedDict()
 
-    def publish(self, task: Task, kind: str, message: str = "", **data: Any) -> TaskEvent:
+    def publish(self, task: Task, kind: str, message: str = "", record: DecisionRecord | StateRecord | None = None
+                ) -> TaskEvent:
+        """One event; its data is the kind's record (fields left unset are left out, as before records were typed)."""
+        data = record.model_dump(mode="json", exclude_unset=True) if record is not None else {}
         events = self.log.get(task.task_id)
         if events is None:
             events = self.log[task.task_id] = []

@@ -11,6 +11,9 @@ from collections.abc import Callable
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, disable_created_metrics
 
+from pydantic import ValidationError
+
+from agentvln.shared.contracts.brain import DecisionRecord
 from agentvln.shared.messages import TaskEvent
 
 LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120)
@@ -44,9 +47,14 @@ class Metrics:
             self.event_lag.observe(max(0.0, time.time() - event.stamp))
         if event.kind == "state" and event.state is not None and event.state.terminal:
             self.finished.labels(robot, event.state.value).inc()
-        latency = event.data.get("latency")
-        if event.kind == "decision" and isinstance(latency, dict):
-            for field, phase in PHASES.items():
-                value = latency.get(field)
-                if isinstance(value, (int, float)) and value >= 0:
-                    self.skill_latency.labels(robot, phase).observe(float(value))
+        if event.kind != "decision":
+            return
+        try:
+            latency = DecisionRecord.model_validate(event.data).latency
+        except ValidationError:
+            self.bad_events.inc()
+            return
+        for field, phase in PHASES.items():
+            value = getattr(latency, field) if latency is not None else -1.0
+            if value >= 0:
+                self.skill_latency.labels(robot, phase).observe(value)

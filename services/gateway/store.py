@@ -9,13 +9,19 @@ from __future__ import annotations
 import base64
 import binascii
 import json
+import logging
 import sqlite3
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from pydantic import ValidationError
+
+from agentvln.shared.contracts.brain import DecisionRecord, StateRecord
 from agentvln.shared.messages import Task, TaskEvent, TaskOptions, TaskState
+
+log = logging.getLogger(__name__)
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS tasks (
@@ -171,7 +177,6 @@ class TaskStore:
 
     def _fold(self, event: TaskEvent) -> None:
         sets, args = ["last_seq = MAX(last_seq, ?)", "updated = ?"], [event.seq, time.time()]
-        data = event.data
         if event.state is not None:
             row = self.get(event.task_id)
             if row is not None and not row.task.state.terminal and row.last_seq < event.seq:
@@ -183,9 +188,8 @@ class TaskStore:
             if event.kind == "state" and event.message == "started":
                 sets.append("started = COALESCE(started, ?)")
                 args.append(event.stamp)
-        for field in ("steps", "decisions"):
-            value = data.get(field, data.get("decision") if field == "decisions" else None)
-            if isinstance(value, int):
+        for field, value in _counts(event).items():
+            if value is not None:
                 sets.append(f"{field} = MAX({field}, ?)")
                 args.append(value)
         self.db.execute(f"UPDATE tasks SET {', '.join(sets)} WHERE task_id = ?", (*args, event.task_id))
@@ -240,3 +244,17 @@ def _task_row(r: sqlite3.Row) -> TaskRow:
                 decisions=r["decisions"], options=TaskOptions.model_validate_json(r["options"]),
                 episode_id=r["episode_id"])
     return TaskRow(task=task, robot=r["robot"], last_seq=r["last_seq"], updated=r["updated"])
+
+
+def _counts(event: TaskEvent) -> dict[str, int | None]:
+    """The steps and decisions an event tells of: a decision's, or a finished task's totals (state)."""
+    try:
+        if event.kind == "decision":
+            decision = DecisionRecord.model_validate(event.data)
+            return {"steps": decision.steps, "decisions": decision.decision}
+        if event.kind == "state":
+            state = StateRecord.model_validate(event.data)
+            return {"steps": state.steps, "decisions": state.decisions}
+    except ValidationError:
+        log.warning("task %s event %d: its data is not a %s record", event.task_id, event.seq, event.kind)
+    return {}

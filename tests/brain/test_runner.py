@@ -16,6 +16,7 @@ from agentvln.services.brain.loop import Runner
 from agentvln.services.brain.settings import BrainSettings
 from agentvln.services.brain.tasks import EventPublisher
 from agentvln.shared.contracts.body import ObserveRequest, observation
+from agentvln.shared.contracts.brain import DecisionRecord, StateRecord
 from agentvln.shared.contracts.perception import PerceiveRequest, PerceiveResult
 from agentvln.shared.contracts.perception import Answer, MeasureRequest
 from agentvln.shared.contracts.planner import (MoveRequest, MoveResult, NavigateRequest, NavigateResult, StopRequest,
@@ -176,3 +177,18 @@ async def test_the_policy_is_shown_colour_only_unless_it_reads_depth(needs_depth
     assert observe == ObserveRequest(depth=needs_depth)
     (frame,) = policy.frames
     assert isinstance(frame, RGBDFrame) is needs_depth and frame.seq == 100
+
+
+async def test_every_event_is_its_kinds_record() -> None:
+    services = FakeServices()
+    _, events = await run([waypoint_text(CANDIDATES[1].pixel), "STOP"], services)
+    started, navigate, stop, ended = events
+    assert StateRecord.model_validate(started.data) == StateRecord(backend="replay")
+    assert StateRecord.model_validate(ended.data).decisions == 2
+    first = DecisionRecord.model_validate(navigate.data)
+    assert (first.decision, first.stage, first.frame_seq, first.steps) == (1, "global", 100, 4)  # navigate took 4
+    assert first.call is not None and first.call.skill == "planner/navigate" and first.result["reason"] == "reached"
+    assert first.latency is not None and first.parsed == {"kind": "waypoint", "pixel": [30.0, 40.0], "actions": []}
+    assert first.queries is None and "queries" not in navigate.data  # the official dialect asks none
+    last = DecisionRecord.model_validate(stop.data)
+    assert last.stage == "stop" and last.call is None and last.result is None

@@ -23,22 +23,23 @@ def test_events_fold_into_the_record_and_duplicates_are_ignored(tmp_path: Path) 
     store.upsert_task(Task(task_id="t1", instruction="go to the sofa"), "r0")
     assert store.add_event(event(0, "state", message="started"), "r0")
     jpeg = base64.b64encode(b"\xff\xd8fake").decode()
-    assert store.add_event(event(1, decision=1, steps=4, frame_jpeg=jpeg), "r0")
-    assert not store.add_event(event(1, decision=1, steps=4), "r0")  # a replayed duplicate
+    assert store.add_event(event(1, decision=1, stage="global", steps=4, frame_jpeg=jpeg), "r0")
+    assert not store.add_event(event(1, decision=1, stage="global", steps=4), "r0")  # a replayed duplicate
+    assert store.add_event(event(2, decision=10**6, steps="many"), "r0")  # not a DecisionRecord: stored, not counted
     row = store.get("t1")
     assert row is not None and row.task.state is TaskState.RUNNING and row.task.started is not None
-    assert (row.task.decisions, row.task.steps, row.last_seq) == (1, 4, 1)
+    assert (row.task.decisions, row.task.steps, row.last_seq) == (1, 4, 2)
     stored = store.events_after("t1", -1)
-    assert [e.seq for e in stored] == [0, 1] and stored[1].data["frame_url"] == "/v1/tasks/t1/frames/1.jpg"
+    assert [e.seq for e in stored] == [0, 1, 2] and stored[1].data["frame_url"] == "/v1/tasks/t1/frames/1.jpg"
     assert "frame_jpeg" not in stored[1].data and store.frame("t1", 1) == b"\xff\xd8fake"
-    store.add_event(event(2, "state", TaskState.SUCCEEDED, "stop", steps=4, decisions=1), "r0")
+    store.add_event(event(3, "state", TaskState.SUCCEEDED, "stop", steps=4, decisions=1), "r0")
     # a late snapshot from the brain does not move the task back
     store.upsert_task(Task(task_id="t1", instruction="go to the sofa", state=TaskState.RUNNING), "r0")
     row = store.get("t1")
     assert row is not None and (row.task.state, row.task.reason) == (TaskState.SUCCEEDED, "stop")
     store.close()
     reopened = TaskStore(tmp_path / "db.sqlite3")  # it is all on disk
-    assert reopened.event_seqs("t1") == [0, 1, 2] and reopened.counts() == {"succeeded": 1}
+    assert reopened.event_seqs("t1") == [0, 1, 2, 3] and reopened.counts() == {"succeeded": 1}
 
 
 def test_an_event_for_an_unknown_task_makes_a_placeholder(tmp_path: Path) -> None:

@@ -4,6 +4,7 @@ the loss falls, only language-model weights change, it resumes, and the checkpoi
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -61,11 +62,13 @@ def test_the_loss_falls_and_only_the_language_model_changes(trained: Path, tiny:
     assert sum(not before[k].equal(after[k]) for k in language) > len(language) // 2
 
 
-def test_training_resumes_from_its_state(trained: Path, chat: Path, tiny: Path) -> None:
-    done = run_cli("train", "--model", str(tiny), "--data", str(chat), "--out", str(trained), "--lr", "2e-3",
+def test_training_resumes_from_its_state(trained: Path, chat: Path, tiny: Path, tmp_path: Path) -> None:
+    resumed = tmp_path / "resumed"  # a copy: the module's other tests read the 30-step run, in any order
+    shutil.copytree(trained, resumed)
+    done = run_cli("train", "--model", str(tiny), "--data", str(chat), "--out", str(resumed), "--lr", "2e-3",
                    "--batch-size", "2", "--max-steps", "33", timeout=300)
     assert done.returncode == 0, done.stderr
-    progress = json.loads((trained / "trainer-state" / "progress.json").read_text())
+    progress = json.loads((resumed / "trainer-state" / "progress.json").read_text())
     assert progress["step"] == 33 and len(progress["losses"]) == 33
 
 
