@@ -186,10 +186,10 @@ class PerceptionState:
     # -- the map ------------------------------------------------------------------------------
 
     def integrate(self, frame: RGBDFrame) -> None:
+        check_frame(frame)  # first: a bad frame is refused even when it claims a mapped frame's number and stamp
         key = (frame.seq, frame.stamp)
         if key in self.integrated:
             return
-        check_frame(frame)
         self.map.integrate(frame)
         self.integrated.add(key)
         if len(self.integrated) > 4096:  # only recent frames can come again

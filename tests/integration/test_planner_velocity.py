@@ -119,6 +119,7 @@ async def test_estop_halts_velocity_navigation_and_latches(client: SkillClient, 
     assert (await client.call("sim/drive", {"v": 0.0, "omega": 0.0}, timeout=10))["v"] == 0.0
 
 
+@pytest.mark.last
 async def test_velocity_navigation_keeps_out_of_keepout_zones(client: SkillClient, services, network: Network,
                                                               session: zenoh.Session, tmp_path) -> None:  # noqa: ANN001
     """Last: restarts the planner with a zone across its route; pure pursuit cuts corners, and the

@@ -152,14 +152,14 @@ async def test_velocity_mode_clamps_and_the_deadman_stops_it(client: SkillClient
 
 
 async def test_frames_and_state_are_published(client: SkillClient, session: zenoh.Session, network: Network) -> None:
+    await client.call("sim/reset", {"scene_id": "apt1-000003"}, timeout=20)  # whichever scene a test left
     frames, states = [], []
     subs = [session.declare_subscriber(network.keys.rgbd, lambda s: frames.append(s.payload.to_bytes())),
             session.declare_subscriber(network.keys.body_state, lambda s: states.append(s.payload.to_bytes()))]
     try:
-        await asyncio.sleep(0.3)
-        await client.call("sim/act", {"action": "right"}, timeout=20)
-        deadline = time.monotonic() + 5
-        while (not frames or not states) and time.monotonic() < deadline:
+        deadline = time.monotonic() + 10
+        while (not frames or not states) and time.monotonic() < deadline:  # until the subscriptions are live
+            await client.call("sim/act", {"action": "right"}, timeout=20)  # each motion publishes both
             await asyncio.sleep(0.05)
     finally:
         for sub in subs:
