@@ -178,9 +178,10 @@ def test_malformed_requests_and_unknown_things_are_4xx(http: httpx.Client) -> No
     assert http.get("/v1/tasks", params={"limit": 0}).status_code == 422
     assert http.get("/v1/tasks", params={"state": "dancing"}).status_code == 422
     assert http.get("/v1/robots/nobody/map.png").status_code == 404
-    tasks = http.get("/v1/tasks", params={"limit": 1}).json()["data"]
-    bad_resume = http.get(f"/v1/tasks/{tasks[0]['task_id']}/events", headers={"Last-Event-ID": "x"})
+    task = submit(http, "stop", options={"backend": "replay", "replay": ["STOP"]})  # its own: it may run first
+    bad_resume = http.get(f"/v1/tasks/{task['task_id']}/events", headers={"Last-Event-ID": "x"})
     assert bad_resume.status_code == 422
+    wait_terminal(http, task["task_id"])
 
 
 def test_skills_readiness_metrics_and_map(http: httpx.Client, network: Network) -> None:
