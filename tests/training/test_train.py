@@ -19,6 +19,11 @@ from tests.conftest import Network, start_service  # noqa: E402
 from tests.support import run_cli, wait_task  # noqa: E402
 
 
+# pytest-timeout counts fixture setup: whichever test the shuffle puts first also pays for building the
+# tiny model and the 30-step training run (minutes on a loaded 2-core machine), not only the default 120 s
+pytestmark = pytest.mark.timeout(600)
+
+
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from agentvln.services.brain.vlm.tiny import build_tiny_qwen
