@@ -58,14 +58,6 @@ def echo_backend(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[st
     sys.modules.pop("echo_backend_plugin", None)
 
 
-@pytest.fixture
-def lone_session() -> Iterator[zenoh.Session]:
-    config = zenoh.Config.from_json5('{mode: "peer", listen: {endpoints: []}, scouting: {multicast: {enabled: false}}}')
-    session = zenoh.open(config)
-    yield session
-    session.close()
-
-
 def settings(**values: object) -> BrainSettings:
     return BrainSettings(_env_file=None, robot="unit", event_frame_width=0, **values)  # type: ignore[arg-type]
 

@@ -5,25 +5,14 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
-import pytest
 import zenoh
 
 from agentvln.services.brain.backends.replay import ReplayPolicy
 from agentvln.services.brain.settings import BrainSettings
 from agentvln.services.brain.state import BrainState
 from agentvln.shared.messages import Task, TaskOptions, TaskState
-
-
-@pytest.fixture
-def lone_session() -> Iterator[zenoh.Session]:
-    """A zenoh peer that neither listens nor scouts: the brain's publishers need a session, no peer."""
-    config = zenoh.Config.from_json5('{mode: "peer", listen: {endpoints: []}, scouting: {multicast: {enabled: false}}}')
-    session = zenoh.open(config)
-    yield session
-    session.close()
 
 
 def brain(session: zenoh.Session, tmp_path: Path) -> BrainState:
