@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from agentvln.services.sim.episodes import generate_split, save_episodes  # noqa: E402
 from agentvln.shared.config import ZenohSettings  # noqa: E402
 from agentvln.shared.contracts.brain import DecisionRecord  # noqa: E402
-from agentvln.shared.messages import TaskEvent  # noqa: E402
+from agentvln.shared.contracts.brain import TaskEvent  # noqa: E402
 from agentvln.shared.skills import SkillClient  # noqa: E402
 from agentvln.shared.zenoh_session import open_session  # noqa: E402
 
@@ -49,7 +49,7 @@ async def run(endpoint: str, episodes: list) -> tuple[list[dict], list[float]]:
 
     def on_event(sample) -> None:  # noqa: ANN001
         event = TaskEvent.model_validate_json(sample.payload.to_bytes())
-        if event.kind == "decision" and (latency := DecisionRecord.model_validate(event.data).latency):
+        if isinstance(event.data, DecisionRecord) and (latency := event.data.latency):
             overhead.append(latency.brain_s)
 
     sub = session.declare_subscriber(settings.keys.all_task_events, on_event)

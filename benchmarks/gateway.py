@@ -31,7 +31,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from agentvln.shared.config import ZenohSettings  # noqa: E402
-from agentvln.shared.messages import BodyState, TaskEvent, estop_payload  # noqa: E402
+from agentvln.shared.contracts.brain import TaskEvent  # noqa: E402
+from agentvln.shared.messages import BodyState, estop_payload  # noqa: E402
 from agentvln.shared.zenoh_session import open_session  # noqa: E402
 
 BIN = Path(sys.executable).parent / "agentvln"

@@ -32,7 +32,7 @@ sys.path.insert(0, str(REPO))
 
 from agentvln.shared.config import ZenohSettings  # noqa: E402
 from agentvln.shared.keys import Keys  # noqa: E402
-from agentvln.shared.messages import BodyCommand  # noqa: E402
+from agentvln.shared.contracts.body import BodyCommand  # noqa: E402
 from agentvln.shared.skills import SkillClient  # noqa: E402
 from agentvln.shared.zenoh_session import open_session  # noqa: E402
 

@@ -7,22 +7,26 @@ Exits 0 when the task succeeds, 1 when it fails or is cancelled, 2 on a usage or
 
 from __future__ import annotations
 
-import json
+import logging
 import os
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import httpx
 import typer
 from rich.live import Live
 from rich.spinner import Spinner
+from pydantic import ValidationError
 from rich.text import Text
 
 from agentvln.cli.common import ConnectOpt, NamespaceOpt, RobotOpt, err_console, fail, out_console
+from agentvln.services.gateway.models import TaskCreate, TaskPublic
+from agentvln.shared.contracts.brain import DecisionRecord, StateRecord, TaskEvent
+from agentvln.shared.messages import TaskOptions, TaskState
 
-TERMINAL = {"succeeded", "failed", "cancelled"}
+log = logging.getLogger(__name__)
 
 
 def find_token(explicit: str | None) -> str | None:
@@ -62,33 +66,42 @@ def navigate(
         instruction = _reset_episode(episode, episodes_file, instruction, connect, robot, namespace)
     if not instruction or not instruction.strip():
         fail("give an instruction (or --episode ID to use an episode's)", code=2)
-    options: dict[str, Any] = {k: v for k, v in {"backend": backend, "max_steps": max_steps}.items() if v is not None}
-    body: dict[str, Any] = {"instruction": instruction, "options": options}
-    if robot:
-        body["robot"] = robot
-    if episode is not None:
-        body["episode_id"] = episode
+    try:
+        body = TaskCreate(instruction=instruction, robot=robot or None, episode_id=episode,
+                          options=TaskOptions(backend=backend, max_steps=max_steps))
+    except ValidationError as exc:
+        fail(f"cannot submit this task: {exc.errors()[0]['loc']}: {exc.errors()[0]['msg']}", code=2)
     base = gateway.rstrip("/")
     with httpx.Client(base_url=base, headers=headers, timeout=httpx.Timeout(15.0, read=30.0)) as http:
         try:
-            reply = http.post("/v1/tasks", json=body)
+            reply = http.post("/v1/tasks", content=body.model_dump_json(exclude_none=True),
+                              headers={"Content-Type": "application/json"})
         except httpx.HTTPError as exc:
             fail(f"cannot reach the gateway at {base} ({exc}); start it with `agentvln up`", code=2)
         if reply.status_code != 202:
             fail(f"the gateway refused the task ({reply.status_code}): {_detail(reply)}", code=2)
-        task = reply.json()
-        err_console.print(f"task {task['task_id']} on {task['robot']}: {instruction}", highlight=False)
         try:
-            final = _follow(http, task["task_id"], timeout)
+            task = TaskPublic.model_validate_json(reply.content)
+        except ValidationError as exc:
+            fail(f"the gateway's reply is not a task ({exc.error_count()} errors): is {base} an AgentVLN gateway?",
+                 code=2)
+        err_console.print(f"task {task.task_id} on {task.robot}: {instruction}", highlight=False)
+        try:
+            final = _follow(http, task.task_id, timeout)
         except KeyboardInterrupt:
-            http.delete(f"/v1/tasks/{task['task_id']}")
-            err_console.print(f"cancelled task {task['task_id']}")
+            http.delete(f"/v1/tasks/{task.task_id}")
+            err_console.print(f"cancelled task {task.task_id}")
             raise typer.Exit(130) from None
-    state, reason = final.get("state"), final.get("message", "")
-    colour = "green" if state == "succeeded" else "red"
-    out_console.print(f"[bold {colour}]{state}[/]: {reason} ({final.get('data', {}).get('steps', '?')} steps, "
-                      f"{final.get('data', {}).get('decisions', '?')} decisions)", highlight=False)
-    raise typer.Exit(0 if state == "succeeded" else 1)
+    state = final.state.value if final.state else "?"
+    totals = final.data if isinstance(final.data, StateRecord) else StateRecord()
+    colour = "green" if final.state is TaskState.SUCCEEDED else "red"
+    out_console.print(f"[bold {colour}]{state}[/]: {final.message} ({_count(totals.steps)} steps, "
+                      f"{_count(totals.decisions)} decisions)", highlight=False)
+    raise typer.Exit(0 if final.state is TaskState.SUCCEEDED else 1)
+
+
+def _count(value: int | None) -> str:
+    return "?" if value is None else str(value)
 
 
 def _detail(reply: httpx.Response) -> str:
@@ -98,12 +111,8 @@ def _detail(reply: httpx.Response) -> str:
         return reply.text[:300]
 
 
-def _follow(http: httpx.Client, task_id: str, timeout: float) -> dict[str, Any]:
+def _follow(http: httpx.Client, task_id: str, timeout: float) -> TaskEvent:
     """Print decisions as they come, with a live status line; return the terminal state event."""
-    from pydantic import ValidationError
-
-    from agentvln.shared.contracts.brain import DecisionRecord
-
     deadline = time.monotonic() + timeout
     last_id: str | None = None
     status = Spinner("dots", text=Text("queued"))
@@ -111,20 +120,15 @@ def _follow(http: httpx.Client, task_id: str, timeout: float) -> dict[str, Any]:
         while time.monotonic() < deadline:
             try:
                 for event in _sse(http, task_id, last_id):
-                    last_id = str(event["seq"])
-                    if event["kind"] == "decision":
-                        try:
-                            d = DecisionRecord.model_validate(event.get("data", {}))
-                        except ValidationError:
-                            continue  # a brain of another version: the status line waits for the next one
+                    last_id = str(event.seq)
+                    if isinstance(d := event.data, DecisionRecord):
                         raw = d.raw.replace("\n", " ")[:80]
-                        err_console.print(f"  #{d.decision} {event.get('message')}: {raw}", highlight=False,
-                                          markup=False)
+                        err_console.print(f"  #{d.decision} {event.message}: {raw}", highlight=False, markup=False)
                         status.update(text=Text(f"running · {d.decision} decisions · {d.steps} steps"))
-                    elif event.get("state") in TERMINAL and event["kind"] == "state":
+                    elif event.state is not None and event.state.terminal:
                         return event
                     else:
-                        status.update(text=Text(f"{event.get('state')} · {event.get('message')}"))
+                        status.update(text=Text(f"{event.state.value if event.state else ''} · {event.message}"))
             except httpx.HTTPError as exc:  # the stream broke: resume after the last event seen
                 status.update(text=Text(f"reconnecting ({type(exc).__name__})"))
                 time.sleep(1.0)
@@ -132,7 +136,8 @@ def _follow(http: httpx.Client, task_id: str, timeout: float) -> dict[str, Any]:
     raise AssertionError  # unreachable
 
 
-def _sse(http: httpx.Client, task_id: str, last_id: str | None) -> Iterator[dict[str, Any]]:
+def _sse(http: httpx.Client, task_id: str, last_id: str | None) -> Iterator[TaskEvent]:
+    """The task's events; one that does not read as an event (a gateway of another version) is skipped."""
     headers = {"Accept": "text/event-stream"}
     if last_id is not None:
         headers["Last-Event-ID"] = last_id
@@ -145,7 +150,10 @@ def _sse(http: httpx.Client, task_id: str, last_id: str | None) -> Iterator[dict
             if line.startswith("data:"):
                 data.append(line[5:].lstrip())
             elif not line and data:
-                yield json.loads("\n".join(data))
+                try:
+                    yield TaskEvent.model_validate_json("\n".join(data))
+                except ValidationError as exc:
+                    log.debug("skipped an event that does not read: %s", exc)
                 data = []
 
 
@@ -155,18 +163,20 @@ def _reset_episode(episode: str, episodes_file: str | None, instruction: str | N
     import asyncio
 
     from agentvln.cli.common import open_cli_session, zenoh_settings
+    from agentvln.shared.contracts.sim import ResetRequest, ResetResult
     from agentvln.shared.skills import SkillCallError, SkillClient
 
     settings = zenoh_settings(connect, robot, namespace)
     session = open_cli_session(settings)
-    request: dict[str, Any] = {"episode_id": int(episode) if episode.isdigit() else episode}
+    request = ResetRequest(episode_id=int(episode) if episode.isdigit() else episode)
     if episodes_file:  # a file here is sent as an absolute path: the sim's working directory differs
-        request["episodes_file"] = str(Path(episodes_file).resolve()) if Path(episodes_file).exists() else episodes_file
+        request.episodes_file = str(Path(episodes_file).resolve()) if Path(episodes_file).exists() else episodes_file
     try:
-        result = asyncio.run(SkillClient(session, settings.keys).call("sim/reset", request, timeout=60))
+        result = asyncio.run(SkillClient(session, settings.keys).call("sim/reset", request, output=ResetResult,
+                                                                      timeout=60))
     except SkillCallError as exc:
         fail(f"cannot reset the simulator to episode {episode}: {exc}", code=2)
     finally:
         session.close()
-    err_console.print(f"sim: episode {result.get('episode_id')} in {result.get('scene_id')}", highlight=False)
-    return instruction or result.get("instruction")
+    err_console.print(f"sim: episode {result.episode_id} in {result.scene_id}", highlight=False)
+    return instruction or result.instruction

@@ -9,7 +9,6 @@ top-down picture. Whatever goes wrong ends that episode with a recorded reason; 
 from __future__ import annotations
 
 import asyncio
-import base64
 import json
 import logging
 import math
@@ -19,15 +18,17 @@ from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field, ValidationError
+from pydantic import BaseModel, Field
 
 from agentvln.evaluation.metrics import EpisodeMetrics, episode_metrics
 from agentvln.services.sim.episodes import Episode
-from agentvln.shared.contracts.brain import DecisionRecord
+from agentvln.shared.contracts.brain import (DecisionRecord, EventList, EventsRequest, OfficialOutput, PlannerOutcome,
+                                             SubmitRequest, TaskRef)
+from agentvln.shared.contracts.sim import ResetRequest, ResetResult, TopdownRequest, TopdownResult, Truth, TruthRequest
+from agentvln.shared.messages import Task, TaskOptions
 from agentvln.shared.skills import SkillCallError, SkillClient
 
 log = logging.getLogger(__name__)
-TERMINAL = ("succeeded", "failed", "cancelled")
 
 
 class RunConfig(BaseModel):
@@ -95,54 +96,54 @@ async def run_episode(client: SkillClient, robot: str, episode: Episode, config:
 async def _run(client: SkillClient, episode: Episode, config: RunConfig, episodes_file: Path,
                plot_dir: Path | None, record: EpisodeRecord) -> None:
     try:
-        await client.call("sim/reset", {"episode_id": episode.episode_id, "episodes_file": str(episodes_file)},
-                          timeout=120)
+        await client.call("sim/reset", ResetRequest(episode_id=episode.episode_id, episodes_file=str(episodes_file)),
+                          output=ResetResult, timeout=120)
     except SkillCallError as exc:
         record.outcome = f"reset failed: {exc}"
         return
-    before = await client.call("sim/truth", {}, timeout=60)
-    shortest = before.get("geodesic_to_goal")
+    before = await client.call("sim/truth", TruthRequest(), output=Truth, timeout=60)
+    shortest = before.geodesic_to_goal
     record.shortest = shortest
-    options: dict[str, Any] = {"backend": config.brain, "max_steps": config.max_steps,
-                               "max_seconds": config.episode_timeout_s}
+    options = TaskOptions(backend=config.brain, max_steps=config.max_steps, max_seconds=config.episode_timeout_s)
     if config.map_source != "depth":
-        options["map_source"] = config.map_source
+        options.map_source = config.map_source
     if config.ablations:
-        options["ablations"] = config.ablations
+        options.ablations = config.ablations
     if config.brain == "random":
-        options["seed"] = (config.seed * 1_000_003 + zlib.crc32(record.episode_id.encode())) % (2**31 - 1)
-    task = await client.call("brain/submit", {"instruction": record.instruction, "episode_id": record.episode_id,
-                                              "options": options}, timeout=30)
-    task = await _wait(client, task["task_id"], config.episode_timeout_s + 60)
-    record.task_state, record.steps, record.decisions = task["state"], task["steps"], task["decisions"]
-    record.outcome = task["reason"] or task["state"]
-    await _decisions(client, task["task_id"], record)
-    truth = await client.call("sim/truth", {"trajectory": True}, timeout=60)
-    trajectory = [tuple(p) for p in truth.get("trajectory") or []] or [tuple(truth["position"])]
+        options.seed = (config.seed * 1_000_003 + zlib.crc32(record.episode_id.encode())) % (2**31 - 1)
+    submitted = await client.call("brain/submit", SubmitRequest(instruction=record.instruction,
+                                                                episode_id=record.episode_id, options=options),
+                                  output=Task, timeout=30)
+    task = await _wait(client, submitted.task_id, config.episode_timeout_s + 60)
+    record.task_state, record.steps, record.decisions = task.state.value, task.steps, task.decisions
+    record.outcome = task.reason or task.state.value
+    await _decisions(client, task.task_id, record)
+    truth = await client.call("sim/truth", TruthRequest(trajectory=True), output=Truth, timeout=60)
+    trajectory = list(truth.trajectory or []) or [truth.position]
     geodesics = await _geodesics(client, trajectory)
-    record.trajectory = trajectory  # type: ignore[assignment]
-    record.reference = [tuple(p) for p in truth.get("reference_path") or []]  # type: ignore[misc]
-    record.goal = tuple(truth["goal"]) if truth.get("goal") else None  # type: ignore[assignment]
-    record.collisions = int(truth.get("collisions", 0))
-    final = truth.get("geodesic_to_goal")
+    record.trajectory = trajectory
+    record.reference = list(truth.reference_path)
+    record.goal = truth.goal
+    record.collisions = truth.collisions
+    final = truth.geodesic_to_goal
     if final is None or not math.isfinite(final):
-        final = truth.get("euclidean_to_goal") or math.inf
+        final = truth.euclidean_to_goal or math.inf
     if record.goal is not None and shortest is not None:
         record.metrics = episode_metrics(trajectory=trajectory, geodesics=geodesics, goal=record.goal,
                                          reference=record.reference, shortest=float(shortest),
-                                         stopped=task["reason"] == "stop", final_geodesic=float(final))
+                                         stopped=task.reason == "stop", final_geodesic=float(final))
     if plot_dir is not None:
         record.plot = await _plot(client, plot_dir, record.episode_id)
 
 
-async def _wait(client: SkillClient, task_id: str, timeout: float) -> dict[str, Any]:
+async def _wait(client: SkillClient, task_id: str, timeout: float) -> Task:
     deadline = time.monotonic() + timeout
     while True:
-        task = await client.call("brain/get", {"task_id": task_id}, timeout=30)
-        if task["state"] in TERMINAL:
+        task = await client.call("brain/get", TaskRef(task_id=task_id), output=Task, timeout=30)
+        if task.state.terminal:
             return task
         if time.monotonic() > deadline:
-            await client.call("brain/cancel", {"task_id": task_id}, timeout=30)
+            await client.call("brain/cancel", TaskRef(task_id=task_id), output=Task, timeout=30)
             continue
         await asyncio.sleep(0.25)
 
@@ -151,50 +152,47 @@ async def _decisions(client: SkillClient, task_id: str, record: EpisodeRecord) -
     """Every decision, without the frames (results.json stays readable)."""
     after = -1
     while True:
-        reply = await client.call("brain/events", {"task_id": task_id, "after": after, "limit": 500}, timeout=60)
-        for event in reply["events"]:
-            after = event["seq"]
-            if event["kind"] != "decision":
-                continue
-            try:
-                d = DecisionRecord.model_validate(event["data"])
-            except ValidationError as exc:
-                log.warning("task %s: decision event %s is not a DecisionRecord: %s", task_id, after, exc)
+        reply = await client.call("brain/events", EventsRequest(task_id=task_id, after=after, limit=500),
+                                  output=EventList, timeout=60)
+        for event in reply.events:
+            after = event.seq
+            if not isinstance(d := event.data, DecisionRecord):
                 continue
             record.vlm_calls += 1 + len(d.queries or [])
-            record.parse_failures += int(d.parsed is None or d.parsed.get("kind") == "fail")
+            record.parse_failures += int(d.parsed is None or (isinstance(d.parsed, OfficialOutput)
+                                                              and d.parsed.kind == "fail"))
             record.decision_log.append(d.model_dump(mode="json", include={
                 "decision", "stage", "raw", "parsed", "call", "queries", "latency", "pose", "steps"}) |
                 {"result": _short(d.result)})
-        if not reply.get("more"):
+        if not reply.more:
             return
 
 
-def _short(result: Any) -> Any:
-    if isinstance(result, dict):
-        return {k: v for k, v in result.items() if k in ("reason", "steps", "error", "detail", "final_distance",
-                                                         "executed", "collisions")}
-    return result
+def _short(result: PlannerOutcome | None) -> dict[str, Any] | None:
+    """A result's outcome without its plan and state (results.json stays readable)."""
+    if result is None:
+        return None
+    return result.model_dump(mode="json", exclude_none=True, include={
+        "reason", "steps", "error", "detail", "final_distance", "executed", "collisions"})
 
 
 async def _geodesics(client: SkillClient, points: list[tuple[float, float]]) -> list[float | None]:
     out: list[float | None] = []
     for i in range(0, len(points), 1000):
-        reply = await client.call("sim/truth", {"points": [list(p) for p in points[i:i + 1000]]}, timeout=120)
-        out += reply.get("point_geodesics") or [None] * len(points[i:i + 1000])
+        chunk = points[i:i + 1000]
+        reply = await client.call("sim/truth", TruthRequest(points=chunk), output=Truth, timeout=120)
+        out += reply.point_geodesics or [None] * len(chunk)
     return out
 
 
 async def _plot(client: SkillClient, plot_dir: Path, episode_id: str) -> str | None:
     try:
-        reply = await client.call("sim/topdown", {"reference": True, "trajectory": True, "pixels_per_metre": 40},
-                                  timeout=60)
+        reply = await client.call("sim/topdown", TopdownRequest(reference=True, trajectory=True, pixels_per_metre=40),
+                                  output=TopdownResult, timeout=60)
     except SkillCallError:
         return None
-    png = reply["png"]
-    data = base64.b64decode(png) if isinstance(png, str) else bytes(png)
     path = plot_dir / f"episode-{episode_id}.png"
-    path.write_bytes(data)
+    path.write_bytes(reply.png)
     return path.name
 
 

@@ -75,6 +75,10 @@ class WaitRequest(BaseModel):
     tick: float = Field(default=0.1, gt=0, le=10)
 
 
+class WaitProgress(BaseModel):
+    elapsed: float = Field(description="seconds waited so far")
+
+
 class WaitResult(BaseModel):
     reason: str = Field(description="reached | cancelled")
     waited: float
@@ -85,7 +89,7 @@ async def wait(request: WaitRequest, ctx: SkillContext) -> WaitResult:
     """Wait for a while, publishing progress each tick; cancellable (the shape of a planning skill)."""
     start = time.monotonic()
     while (elapsed := time.monotonic() - start) < request.seconds:
-        ctx.progress({"elapsed": elapsed})
+        ctx.progress(WaitProgress(elapsed=elapsed))
         if await ctx.wait_cancelled(min(request.tick, request.seconds - elapsed)):
             return WaitResult(reason="cancelled", waited=time.monotonic() - start)
     return WaitResult(reason="reached", waited=time.monotonic() - start)

@@ -13,7 +13,7 @@ from enum import Enum
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, JsonValue, field_validator, model_validator
 
 from agentvln.shared.arrays import NDArray
 
@@ -247,21 +247,6 @@ class BodyState(BaseModel):
     geometry: BodyGeometry | None = Field(default=None, description="the body's camera height, radius and steps")
 
 
-class BodyCommand(BaseModel):
-    """A motion command a body executed, published on ``<ns>/<robot>/body/command``.
-
-    Queries to a body's skills are invisible to other processes; this topic makes them recordable
-    (``agentvln record``) and lets a replayed body answer with what the recorded body reported.
-    """
-
-    seq: int = Field(ge=0, description="counter of the body that executed it")
-    stamp: float = Field(default_factory=time.time)
-    kind: Literal["act", "drive", "stop"]
-    request: dict[str, Any] = Field(default_factory=dict, description="the skill request as the body received it")
-    result: dict[str, Any] = Field(default_factory=dict, description="act: moved, turned, collided; "
-                                                                     "drive: the clamped v, omega")
-
-
 def estop_payload(engaged: bool) -> str:
     """The JSON published on ``<ns>/<robot>/safety/estop`` (latched: it holds until the opposite is sent)."""
     return json.dumps({"engaged": engaged})
@@ -290,19 +275,6 @@ class TaskState(str, Enum):
     @property
     def terminal(self) -> bool:
         return self in (TaskState.SUCCEEDED, TaskState.FAILED, TaskState.CANCELLED)
-
-
-class TaskEvent(BaseModel):
-    """One status event of a navigation task, published by the brain on ``task/<id>/event``."""
-
-    task_id: str = Field(min_length=1, max_length=128)
-    seq: int = Field(ge=0, description="per-task sequence number; consumers resume from it")
-    stamp: float = Field(default_factory=time.time)
-    kind: str = Field(min_length=1, max_length=64, description="e.g. state, decision, skill_call, skill_result")
-    state: TaskState | None = None
-    message: str = ""
-    data: dict[str, Any] = Field(default_factory=dict, description="the kind's record as JSON: a decision event's is "
-                                 "a DecisionRecord, a state event's a StateRecord (shared/contracts/brain.py)")
 
 
 class TaskOptions(BaseModel):
@@ -343,4 +315,5 @@ class SkillCall(BaseModel):
     """A skill invocation as the policy emits it: the request envelope of the brain's loop."""
 
     skill: str = Field(min_length=1, max_length=128, description="'<service>/<skill>' or a unique skill name")
-    arguments: dict[str, Any] = Field(default_factory=dict)
+    arguments: dict[str, JsonValue] = Field(default_factory=dict, description="as the model wrote them: the skill's "
+                                            "request model validates them when the call is translated")

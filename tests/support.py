@@ -99,7 +99,7 @@ class TaskEvents:
         self.events: list = []
 
     def __enter__(self) -> list:
-        from agentvln.shared.messages import TaskEvent
+        from agentvln.shared.contracts.brain import TaskEvent
 
         self._sub = self.session.declare_subscriber(
             self.keys.all_task_events, lambda s: self.events.append(TaskEvent.model_validate_json(s.payload.to_bytes())))

@@ -19,7 +19,6 @@ import cv2
 import numpy as np
 
 from pydantic import BaseModel
-from pydantic_core import to_jsonable_python
 
 from agentvln.services.brain.backends.base import DecisionInput, Outcome, Policy, PolicyReply
 from agentvln.services.brain.dialects import agentvln
@@ -28,8 +27,9 @@ from agentvln.services.brain.dialects.tools import ToolsDialect
 from agentvln.services.brain.settings import BrainSettings
 from agentvln.services.brain.tasks import EventPublisher, Task
 from agentvln.shared.contracts.body import BodyError, Observation, ObserveRequest
-from agentvln.shared.contracts.brain import (DecisionLatency, DecisionRecord, PerceptionQuery, PlanarPose, PlannerCall,
-                                             StateRecord)
+from agentvln.shared.contracts.brain import (DecisionLatency, DecisionRecord, MoveCall, NavigateCall, PerceptionQuery,
+                                             PlanarPose, PlannerCall, PlannerOutcome, PolicyCallInfo, Refusal,
+                                             StateRecord, StopCall)
 from agentvln.shared.contracts.perception import PerceiveRequest, PerceiveResult
 from agentvln.shared.contracts.planner import (MoveRequest, MoveResult, NavigateRequest, NavigateResult, StopRequest,
                                                StopResult)
@@ -64,7 +64,7 @@ class Runner:
                                       else ToolsDialect(settings.qd_rounds))
         self.tools: list[dict[str, Any]] | None = None
         self.described = False  # the offered skills' descriptions were asked for (once per task)
-        self.policy_call: dict[str, Any] | None = None  # the latest reply's, for the decision event
+        self.policy_call: PolicyCallInfo | None = None  # the latest reply's, for the decision event
         self.last_dispatch_s = self.skill_s = self.policy_s = 0.0
         self.geometry = DEFAULT_GEOMETRY  # the body's, from each observation
 
@@ -132,8 +132,7 @@ class Runner:
         skill_s = self.skill_s + self.last_dispatch_s
         record.latency = DecisionLatency(observe_s=ta - t0, perceive_s=tc - ta, policy_s=self.policy_s,
                                          skill_s=self.last_dispatch_s, brain_s=total - skill_s - self.policy_s)
-        if self.policy_call:  # the VLM's images encoded, cache hits, phases
-            record.policy_call = to_jsonable_python(self.policy_call)
+        record.policy_call = self.policy_call  # a VLM's images encoded, cache hits, phases
         record.decision, record.frame_seq, record.steps = self.task.decisions, frame.seq, self.task.steps
         record.candidates = [c.pixel for c in candidates]
         record.pose, record.image_size = _planar_pose(frame), (frame.intrinsics.width, frame.intrinsics.height)
@@ -168,7 +167,7 @@ class Runner:
                     history=history, remaining_steps=max(1, self.max_steps - self.task.steps))
         tools, images = await self._tool_list(), d.images(view)
         answers: list[str] = []
-        queries: list[dict[str, Any]] = []
+        queries: list[PerceptionQuery] = []
         for round_ in range(d.rounds + 1):
             prompt = d.prompt(view, answers)
             raw = await self._ask(self._input(frame, candidates, prompt, images, system=d.system, tools=tools))
@@ -178,13 +177,13 @@ class Runner:
                 break
             answer = await self._answer(question)
             answers.append(answer)
-            queries.append({"call": question.asked, "answer": answer})
+            queries.append(PerceptionQuery(call=question.asked, answer=answer))
         plan = d.plan(parsed, view)
         call, result = await self._follow(plan)
         record = DecisionRecord(decision=self.task.decisions, stage=plan.stage, prompt=prompt[:300], raw=raw)
         if d.asks_questions:
-            record.queries = [PerceptionQuery.model_validate(q) for q in queries]
-        record.parsed, record.call, record.result = to_jsonable_python(d.described(parsed)), call, result
+            record.queries = queries
+        record.parsed, record.call, record.result = d.described(parsed), call, result
         return record
 
     async def _answer(self, question: Question) -> str:
@@ -211,7 +210,7 @@ class Runner:
             self.tools, self.described = self.dialect.tools(found), True
         return self.tools
 
-    async def _follow(self, plan: Plan) -> tuple[PlannerCall | None, dict[str, Any] | None]:
+    async def _follow(self, plan: Plan) -> tuple[PlannerCall | None, PlannerOutcome | None]:
         """The planner call a plan names (none for STOP), as the decision event records it, and its result."""
         self.last_dispatch_s = 0.0
         if plan.refused is not None:
@@ -219,11 +218,14 @@ class Runner:
             log.info("task %s: %s; moving forward", self.task.task_id, plan.note)
         if plan.request is None:
             return None, None
-        skill = f"{self.settings.planner}/{_SKILLS[type(plan.request)]}"
-        call = PlannerCall(skill=skill, arguments=plan.request.model_dump(mode="json", exclude_none=True))
-        return call, await self._run_skill(skill, plan.request)
+        request = plan.request
+        skill = f"{self.settings.planner}/{_SKILLS[type(request)]}"
+        call: PlannerCall = (NavigateCall(skill=skill, arguments=request) if isinstance(request, NavigateRequest) else
+                             MoveCall(skill=skill, arguments=request) if isinstance(request, MoveRequest) else
+                             StopCall(skill=skill, arguments=request))
+        return call, await self._run_skill(skill, request)
 
-    async def _run_skill(self, skill: str, request: NavigateRequest | MoveRequest | StopRequest) -> dict[str, Any]:
+    async def _run_skill(self, skill: str, request: NavigateRequest | MoveRequest | StopRequest) -> PlannerOutcome:
         """One motion skill call: steps counted, e-stop ends the task, refusals recorded and survived."""
         started = time.perf_counter()
         output = _RESULTS[type(request)]
@@ -234,7 +236,7 @@ class Runner:
             if exc.code == BodyError.ESTOP:
                 raise TaskEnded(TaskState.CANCELLED, "estop") from None
             self.results.append(Outcome(skill=skill, error=exc.code))
-            return {"error": exc.code, "detail": exc.detail}
+            return Refusal(error=exc.code, detail=exc.detail)
         self.last_dispatch_s = time.perf_counter() - started
         if isinstance(result, StopResult):
             steps, reason = 0, "stopped"
@@ -244,7 +246,7 @@ class Runner:
         if reason == "estop":
             raise TaskEnded(TaskState.CANCELLED, "estop")
         self.results.append(Outcome(skill=skill, reason=reason, steps=steps))
-        return result.model_dump(mode="json", exclude_none=True)
+        return result
 
 
 _RESULTS: dict[type[BaseModel], type[BaseModel]] = {NavigateRequest: NavigateResult, MoveRequest: MoveResult,

@@ -14,6 +14,7 @@ from agentvln.services.brain.dialects.agentvln import PromptBuilder
 from agentvln.services.brain.loop import Runner
 from agentvln.services.brain.settings import BrainSettings
 from agentvln.services.brain.tasks import EventPublisher, Task, TaskQueue
+from agentvln.shared.contracts.planner import StopRequest, StopResult
 from agentvln.shared.messages import TaskState
 from agentvln.shared.skills import SkillCallError, SkillClient
 
@@ -67,7 +68,7 @@ class BrainState:
             self.events.publish(task, "state", "cancelled")
         elif self.queue.running == task.task_id:
             with contextlib.suppress(SkillCallError):  # stop the motion now, the loop ends at its check
-                await self.client.call(f"{self.settings.planner}/stop", {}, timeout=5)
+                await self.client.call(f"{self.settings.planner}/stop", StopRequest(), output=StopResult, timeout=5)
 
     async def worker(self) -> None:
         while True:

@@ -12,9 +12,9 @@ from collections import OrderedDict
 
 import zenoh
 
-from agentvln.shared.contracts.brain import DecisionRecord, StateRecord
+from agentvln.shared.contracts.brain import DecisionRecord, EventKind, StateRecord, TaskEvent
 from agentvln.shared.keys import Keys
-from agentvln.shared.messages import Task, TaskEvent, TaskOptions, TaskState
+from agentvln.shared.messages import Task, TaskOptions, TaskState
 
 __all__ = ["EventPublisher", "Task", "TaskOptions", "TaskQueue"]
 
@@ -32,10 +32,10 @@ class EventPublisher:
         self.keep_tasks = keep_tasks
         self.log: OrderedDict[str, list[TaskEvent]] = OrderedDict()
 
-    def publish(self, task: Task, kind: str, message: str = "", record: DecisionRecord | StateRecord | None = None
-                ) -> TaskEvent:
-        """One event; its data is the kind's record (fields left unset are left out, as before records were typed)."""
-        data = record.model_dump(mode="json", exclude_unset=True) if record is not None else {}
+    def publish(self, task: Task, kind: EventKind, message: str = "",
+                record: DecisionRecord | StateRecord | None = None) -> TaskEvent:
+        """One event; its data is the kind's record (a state event's may be left out: an empty StateRecord)."""
+        data = record if record is not None else StateRecord()
         events = self.log.get(task.task_id)
         if events is None:
             events = self.log[task.task_id] = []
@@ -45,7 +45,7 @@ class EventPublisher:
                           data=data)
         events.append(event)
         if self.session is not None:
-            self.session.put(self.keys.task_event(task.task_id), event.model_dump_json(), encoding="application/json")
+            self.session.put(self.keys.task_event(task.task_id), event.wire(), encoding="application/json")
         return event
 
     def since(self, task_id: str, after: int) -> list[TaskEvent] | None:

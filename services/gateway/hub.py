@@ -23,7 +23,8 @@ from agentvln.services.gateway.metrics import Metrics
 from agentvln.services.gateway.settings import GatewaySettings
 from agentvln.services.gateway.store import TaskStore
 from agentvln.shared.keys import Keys
-from agentvln.shared.messages import BodyState, Task, TaskEvent, TaskState, estop_payload
+from agentvln.shared.contracts.brain import DecisionRecord, StateRecord, TaskEvent
+from agentvln.shared.messages import BodyState, Task, TaskState, estop_payload
 from agentvln.shared.skills import SkillCallError, SkillClient, SkillReplyError
 
 log = logging.getLogger(__name__)
@@ -120,8 +121,8 @@ class EventHub:
 
     def ingest(self, event: TaskEvent, robot: str, live: bool = False) -> bool:
         row = self.store.get(event.task_id)
-        if not self.settings.keep_frames:
-            event.data.pop("frame_jpeg", None)
+        if not self.settings.keep_frames and isinstance(event.data, DecisionRecord):
+            event.data.frame_jpeg = None
         if not self.store.add_event(event, robot):
             return False
         self.metrics.observe_event(event, robot, live)
@@ -182,7 +183,7 @@ class EventHub:
         if row is None or row.task.state.terminal:
             return
         event = TaskEvent(task_id=task_id, seq=row.last_seq + 1, kind="state", state=TaskState.FAILED,
-                          message=reason, data={"source": "gateway"})
+                          message=reason, data=StateRecord(source="gateway"))
         self.ingest(event, robot)
         log.warning("task %s failed: %s", task_id, reason)
 

@@ -11,10 +11,8 @@ from collections.abc import Callable
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, disable_created_metrics
 
-from pydantic import ValidationError
 
-from agentvln.shared.contracts.brain import DecisionRecord
-from agentvln.shared.messages import TaskEvent
+from agentvln.shared.contracts.brain import DecisionRecord, TaskEvent
 
 LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120)
 disable_created_metrics()  # the *_created series double the output and nobody graphs them
@@ -47,13 +45,9 @@ class Metrics:
             self.event_lag.observe(max(0.0, time.time() - event.stamp))
         if event.kind == "state" and event.state is not None and event.state.terminal:
             self.finished.labels(robot, event.state.value).inc()
-        if event.kind != "decision":
+        if not isinstance(event.data, DecisionRecord):
             return
-        try:
-            latency = DecisionRecord.model_validate(event.data).latency
-        except ValidationError:
-            self.bad_events.inc()
-            return
+        latency = event.data.latency
         for field, phase in PHASES.items():
             value = getattr(latency, field) if latency is not None else -1.0
             if value >= 0:

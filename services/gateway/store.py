@@ -18,8 +18,8 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from agentvln.shared.contracts.brain import DecisionRecord, StateRecord
-from agentvln.shared.messages import Task, TaskEvent, TaskOptions, TaskState
+from agentvln.shared.contracts.brain import DecisionRecord, TaskEvent
+from agentvln.shared.messages import Task, TaskOptions, TaskState
 
 log = logging.getLogger(__name__)
 
@@ -156,22 +156,22 @@ class TaskStore:
 
     def add_event(self, event: TaskEvent, robot: str) -> bool:
         """Store an event once (a replayed duplicate is ignored) and fold it into the task record."""
-        data = dict(event.data)
-        jpeg = data.pop("frame_jpeg", None)
-        if jpeg:
-            data["frame_url"] = f"/v1/tasks/{event.task_id}/frames/{event.seq}.jpg"
+        record, image = event.data, None
+        if isinstance(record, DecisionRecord) and record.frame_jpeg:  # stored apart; the event row keeps its URL
+            image = _b64(record.frame_jpeg)
+            url = f"/v1/tasks/{event.task_id}/frames/{event.seq}.jpg" if image else None
+            record = record.model_copy(update={"frame_jpeg": None, "frame_url": url})
         self.placeholder(event.task_id, robot, event.stamp)
         cur = self.db.execute(
             "INSERT OR IGNORE INTO events (task_id, seq, stamp, received, kind, state, message, data)"
             " VALUES (?,?,?,?,?,?,?,?)",
             (event.task_id, event.seq, event.stamp, time.time(), event.kind,
-             event.state.value if event.state else None, event.message, json.dumps(data)))
+             event.state.value if event.state else None, event.message,
+             record.model_dump_json(exclude_none=True)))
         if cur.rowcount == 0:
             return False
-        if isinstance(jpeg, str):
-            jpeg = _b64(jpeg)
-        if jpeg:
-            self.db.execute("INSERT OR IGNORE INTO frames VALUES (?,?,?)", (event.task_id, event.seq, jpeg))
+        if image:
+            self.db.execute("INSERT OR IGNORE INTO frames VALUES (?,?,?)", (event.task_id, event.seq, image))
         self._fold(event)
         return True
 
@@ -197,9 +197,7 @@ class TaskStore:
     def events_after(self, task_id: str, after: int, limit: int = 500) -> list[TaskEvent]:
         rows = self.db.execute("SELECT * FROM events WHERE task_id=? AND seq>? ORDER BY seq LIMIT ?",
                                (task_id, after, limit)).fetchall()
-        return [TaskEvent(task_id=r["task_id"], seq=r["seq"], stamp=r["stamp"], kind=r["kind"],
-                          state=TaskState(r["state"]) if r["state"] else None, message=r["message"],
-                          data=json.loads(r["data"])) for r in rows]
+        return [event for r in rows if (event := _event(r)) is not None]
 
     def event_seqs(self, task_id: str) -> list[int]:
         return [r[0] for r in self.db.execute("SELECT seq FROM events WHERE task_id=? ORDER BY seq", (task_id,))]
@@ -218,6 +216,18 @@ class TaskStore:
     def estops(self) -> list[EstopRow]:
         return [EstopRow(r["robot"], bool(r["engaged"]), r["changed"], r["reason"])
                 for r in self.db.execute("SELECT * FROM estop ORDER BY robot")]
+
+
+def _event(r: sqlite3.Row) -> TaskEvent | None:
+    """A stored event; a row this version cannot read (written by an incompatible release) is skipped, not fatal."""
+    try:
+        return TaskEvent(task_id=r["task_id"], seq=r["seq"], stamp=r["stamp"], kind=r["kind"],
+                         state=TaskState(r["state"]) if r["state"] else None, message=r["message"],
+                         data=json.loads(r["data"]))
+    except (ValidationError, ValueError) as exc:
+        log.warning("task %s: stored event %d is skipped, it does not read as a %s event: %s", r["task_id"],
+                    r["seq"], r["kind"], exc)
+        return None
 
 
 def _b64(text: str) -> bytes | None:
@@ -248,13 +258,6 @@ def _task_row(r: sqlite3.Row) -> TaskRow:
 
 def _counts(event: TaskEvent) -> dict[str, int | None]:
     """The steps and decisions an event tells of: a decision's, or a finished task's totals (state)."""
-    try:
-        if event.kind == "decision":
-            decision = DecisionRecord.model_validate(event.data)
-            return {"steps": decision.steps, "decisions": decision.decision}
-        if event.kind == "state":
-            state = StateRecord.model_validate(event.data)
-            return {"steps": state.steps, "decisions": state.decisions}
-    except ValidationError:
-        log.warning("task %s event %d: its data is not a %s record", event.task_id, event.seq, event.kind)
-    return {}
+    if isinstance(event.data, DecisionRecord):
+        return {"steps": event.data.steps, "decisions": event.data.decision}
+    return {"steps": event.data.steps, "decisions": event.data.decisions}

@@ -7,7 +7,7 @@ import contextlib
 import logging
 import math
 import time
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 
@@ -24,8 +24,8 @@ from agentvln.services.planner.search import (
 from agentvln.services.planner.state import PlannerState
 from agentvln.shared.contracts.body import ActRequest, ActResult, DriveRequest, DriveResult
 from agentvln.shared.contracts.perception import MapRequest, MapResult, PixelRequest, PixelResult
-from agentvln.shared.contracts.planner import (MoveRequest, MoveResult, NavigateRequest, NavigateResult, PlannerError,
-                                               Reason, StopRequest, StopResult)
+from agentvln.shared.contracts.planner import (MoveRequest, MoveResult, NavigateProgress, NavigateRequest, NavigateResult,
+                                               PlannerError, Reason, StopRequest, StopResult)
 from agentvln.shared.contracts.vocabulary import Cost
 from agentvln.shared.messages import BodyState, estop_payload
 from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
@@ -282,12 +282,10 @@ class _Runner:
                 if exc.code != PlannerError.ESTOP:  # the body latched its e-stop before this loop saw it
                     raise
                 return "estop", "the body refused: e-stop engaged", pose
-            event: dict[str, Any] = {"step": self.steps, "distance": math.dist((pose.x, pose.y), self.goal),
-                                     "x": pose.x, "y": pose.y, "yaw": pose.yaw, "collisions": self.collisions}
-            if self.new_plan:
-                event["plan"] = [list(p) for p in self.path]
-                self.new_plan = False
-            self.ctx.progress(event)
+            self.ctx.progress(NavigateProgress(
+                step=self.steps, distance=math.dist((pose.x, pose.y), self.goal), x=pose.x, y=pose.y, yaw=pose.yaw,
+                collisions=self.collisions, plan=list(self.path) if self.new_plan else None))
+            self.new_plan = False
 
     # -- replanning -------------------------------------------------------------------------------
 

@@ -279,6 +279,7 @@ def read_mcap(path: str | os.PathLike[str], topics: Iterable[str] | None = None,
 
     The file's start and end (magic, footer, summary) are checked before this returns, so a file that
     is not MCAP or was truncated raises McapFileError here, not half-way through a replay.
+    A chunk whose CRC does not match its records raises McapFileError when it is reached.
     ``recover=True`` instead reads a truncated file front to back (file order) and stops quietly at the
     first incomplete record: the messages of every completely written chunk come back.
     """
@@ -288,7 +289,7 @@ def read_mcap(path: str | os.PathLike[str], topics: Iterable[str] | None = None,
     try:
         _check_magic(path, stream, recover)
         stream.seek(0)
-        reader = make_reader(stream)
+        reader = make_reader(stream, validate_crcs=True)  # a damaged chunk is an error, not silently wrong pixels
         if recover:
             reader.get_header()
             stream.seek(0)

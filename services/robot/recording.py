@@ -22,12 +22,12 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from agentvln.shared.contracts.body import Observation, ObserveRequest
+from agentvln.shared.contracts.body import BodyCommand, DriveOutcome, Observation, ObserveRequest
 from agentvln.services.robot import ros2
 from agentvln.services.robot.mcap_log import McapRecorder
 from agentvln.shared.codec import Encoding, decode
 from agentvln.shared.config import ZenohSettings
-from agentvln.shared.messages import BodyCommand, BodyState, Pose, RGBDFrame, parse_estop
+from agentvln.shared.messages import BodyState, Pose, RGBDFrame, parse_estop
 from agentvln.shared.skills.client import SkillClient
 from agentvln.shared.service import open_session_or_stop
 
@@ -99,9 +99,8 @@ def write_body_state(rec: McapRecorder, state: BodyState, log_time_ns: int) -> N
 
 def write_command(rec: McapRecorder, command: BodyCommand, log_time_ns: int) -> None:
     rec.write_json(Topics.BODY_COMMAND, log_time_ns, command, "agentvln.BodyCommand")
-    if command.kind == "drive":
-        rec.write_ros(Topics.CMD_VEL, ros2.TWIST, log_time_ns,
-                      ros2.twist_cdr(float(command.result.get("v", 0.0)), float(command.result.get("omega", 0.0))))
+    if isinstance(command.result, DriveOutcome):  # the velocity the body applied, as ROS tools show cmd_vel
+        rec.write_ros(Topics.CMD_VEL, ros2.TWIST, log_time_ns, ros2.twist_cdr(command.result.v, command.result.omega))
 
 
 class BodyRecorder:

@@ -33,11 +33,12 @@ from agentvln.shared.zenoh_session import subscribe_velocity
 from agentvln.services.robot import ros2
 from agentvln.services.robot.mcap_log import McapFileError, read_mcap
 from agentvln.services.robot.recording import Topics, pose_from_meta
-from agentvln.shared.contracts.body import (ActRequest, ActResult, BodyError, DriveRequest, DriveResult, Observation,
+from agentvln.shared.contracts.body import (ActMotion, ActRequest, ActResult, BodyCommand, BodyError, DriveRequest,
+                                            DriveResult, Observation,
                                             ObserveRequest, observation)
 from agentvln.shared.codec import Encoding, encode
 from agentvln.shared.config import ServiceSettings
-from agentvln.shared.messages import BodyCommand, BodyState, RGBDFrame
+from agentvln.shared.messages import BodyState, RGBDFrame
 from agentvln.shared.service import Service, StartupError
 from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
 
@@ -131,6 +132,14 @@ class Recording:
         return before[-1] if before else self.categories[0][1]
 
 
+class LoggedCommand(BaseModel):
+    """A motion request the replayed body received, and the frame it was showing then."""
+
+    kind: Literal["act", "drive"]
+    request: ActRequest | DriveRequest
+    at_frame: int
+
+
 class ReplayState:
     def __init__(self, settings: ReplaySettings, recording: Recording, session: zenoh.Session | None) -> None:
         self.settings = settings
@@ -140,7 +149,7 @@ class ReplayState:
         self.index = 0  # current frame
         self.next_command = 0
         self.divergences = 0
-        self.logged: list[dict[str, Any]] = []
+        self.logged: list[LoggedCommand] = []
         self._lock = asyncio.Lock()
 
     def state(self) -> BodyState:
@@ -151,8 +160,9 @@ class ReplayState:
         pose = pose_from_meta(frame.meta)
         return BodyState(seq=frame.seq, stamp=frame.stamp, x=pose.position[0], y=pose.position[1], yaw=0.0)
 
-    def log_command(self, kind: str, request: dict[str, Any]) -> None:
-        self.logged.append({"kind": kind, "request": request, "at_frame": self.index})
+    def log_command(self, request: ActRequest | DriveRequest) -> None:
+        self.logged.append(LoggedCommand(kind="act" if isinstance(request, ActRequest) else "drive", request=request,
+                                         at_frame=self.index))
         del self.logged[:-100]
 
     def publish(self) -> None:
@@ -162,7 +172,7 @@ class ReplayState:
         self.session.put(self.keys.rgbd, encode(self.recording.frame(self.index), Encoding.MSGPACK),
                          encoding="application/msgpack")
 
-    def step(self, kind: str, request: dict[str, Any]) -> BodyCommand:
+    def step(self, request: ActRequest) -> BodyCommand:
         """Consume the next recorded command and move to the first frame captured after it."""
         commands = self.recording.commands
         current = self.recording.frames[self.index].stamp
@@ -172,10 +182,11 @@ class ReplayState:
             raise SkillError(BodyError.END_OF_RECORDING, f"all {len(commands)} recorded commands have been replayed")
         recorded = commands[self.next_command]
         self.next_command += 1
-        if recorded.kind != kind or recorded.request != request:
+        if recorded.request != request:
             self.divergences += 1
-            log.warning("divergence at command %d: asked %s %s, recorded %s %s", self.next_command, kind, request,
-                        recorded.kind, recorded.request)
+            log.warning("divergence at command %d: asked act %s, recorded %s %s", self.next_command,
+                        request.model_dump(exclude_none=True), recorded.kind,
+                        recorded.request.model_dump(exclude_none=True))
         after = self.recording.first_frame_after(recorded.stamp)
         if after is not None:
             self.index = after
@@ -230,23 +241,22 @@ async def observe(request: ObserveRequest, ctx: SkillContext) -> Observation:
 async def act(request: ActRequest, ctx: SkillContext) -> ActResult:
     """Logged, not executed. Step mode: advance to the frame after the next recorded command."""
     state = _state(ctx)
-    asked = request.model_dump(exclude_none=True)
-    state.log_command("act", asked)
+    state.log_command(request)
     if state.settings.mode == "realtime":
         return ActResult(moved=0.0, turned=0.0, collided=False, state=state.state())
     async with state._lock:
-        recorded = state.step("act", asked)
+        recorded = state.step(request)
         await asyncio.to_thread(state.publish)
-    r = recorded.result
-    return ActResult(moved=float(r.get("moved", 0.0)), turned=float(r.get("turned", 0.0)),
-                     collided=bool(r.get("collided", False)), state=state.state())
+    if not isinstance(r := recorded.result, ActMotion):  # a drive was recorded where the brain now acts
+        return ActResult(moved=0.0, turned=0.0, collided=False, state=state.state())
+    return ActResult(moved=r.moved, turned=r.turned, collided=r.collided, state=state.state())
 
 
 @skills.skill(tau=Tau.PLANNING)
 async def drive(request: DriveRequest, ctx: SkillContext) -> DriveResult:
     """Logged, not executed: the recorded motion plays on regardless."""
     state = _state(ctx)
-    state.log_command("drive", request.model_dump())
+    state.log_command(request)
     return DriveResult(v=request.v, omega=request.omega, clamped=False, deadman_s=state.settings.deadman_s)
 
 
@@ -262,7 +272,7 @@ class ReplayStatus(BaseModel):
     commands_replayed: int
     commands_recorded: int
     divergences: int = Field(description="motion requests that differed from the recorded ones")
-    logged: list[dict[str, Any]] = Field(description="the latest motion requests received (not executed)")
+    logged: list[LoggedCommand] = Field(description="the latest motion requests received (not executed)")
 
 
 class StatusRequest(BaseModel):

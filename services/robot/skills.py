@@ -12,7 +12,8 @@ import math
 
 from agentvln.services.robot.motion import run_primitive
 from agentvln.services.robot.state import RobotState
-from agentvln.shared.contracts.body import (ActRequest, ActResult, BodyError, DriveRequest, DriveResult, Observation,
+from agentvln.shared.contracts.body import (ActMotion, ActRequest, ActResult, BodyError, DriveOutcome, DrivenVelocity,
+                                            DriveRequest, DriveResult, Observation,
                                             ObserveRequest, observation)
 from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
 
@@ -60,7 +61,7 @@ async def act(request: ActRequest, ctx: SkillContext) -> ActResult:
     state.collided = result.collided
     reply = ActResult(moved=result.moved, turned=math.degrees(result.turned), collided=result.collided,
                       state=state.body_state())
-    state.publish_command("act", request.model_dump(exclude_none=True), reply.model_dump(include={"moved", "turned", "collided"}))
+    state.publish_command(request, ActMotion(moved=reply.moved, turned=reply.turned, collided=reply.collided))
     state.publish_state(force=True)
     return reply
 
@@ -76,5 +77,5 @@ async def drive(request: DriveRequest, ctx: SkillContext) -> DriveResult:
         v, omega, clamped = state.gate.command(request.v, request.omega)
     except PermissionError:
         raise SkillError(BodyError.ESTOP, "the e-stop is engaged; release it before moving") from None
-    state.publish_command("drive", request.model_dump(), {"v": v, "omega": omega, "clamped": clamped})
+    state.publish_command(DrivenVelocity(v=request.v, omega=request.omega), DriveOutcome(v=v, omega=omega, clamped=clamped))
     return DriveResult(v=v, omega=omega, clamped=clamped, deadman_s=state.settings.deadman_s)

@@ -20,14 +20,15 @@ from typing import Any
 
 import numpy as np
 import zenoh
-from agentvln.shared.contracts.body import BodyError, VelocityCommand
+from agentvln.shared.contracts.body import (ActMotion, ActRequest, BodyCommand, BodyError, DriveOutcome, DrivenVelocity,
+                                            VelocityCommand)
 from agentvln.services.robot import ros2
 from agentvln.services.robot.camera import CameraFrame, FramePairer, RealSenseCamera
 from agentvln.services.robot.motion import Limits, VelocityGate
 from agentvln.services.robot.pose import PoseHistory, StampedPose, yaw_of
 from agentvln.services.robot.settings import RobotSettings
 from agentvln.shared.codec import Encoding, encode
-from agentvln.shared.messages import BodyCommand, BodyState, Pose, RGBDFrame
+from agentvln.shared.messages import BodyState, Pose, RGBDFrame
 from agentvln.shared.skills import SkillError
 from agentvln.shared.zenoh_session import subscribe_estop, subscribe_velocity
 
@@ -97,8 +98,8 @@ class RobotState:
             v, omega, clamped = self.gate.command(command.v, command.omega)
         except PermissionError:  # e-stopped
             return
-        self.publish_command("drive", {"v": command.v, "omega": command.omega, "seq": command.seq},
-                             {"v": v, "omega": omega, "clamped": clamped})
+        self.publish_command(DrivenVelocity(v=command.v, omega=command.omega, seq=command.seq),
+                             DriveOutcome(v=v, omega=omega, clamped=clamped))
 
     def body_state(self) -> BodyState:
         latest = self.poses.latest()
@@ -124,9 +125,11 @@ class RobotState:
         self._last_state_put = now
         self._put(self.keys.body_state, self.body_state().model_dump_json(), "application/json")
 
-    def publish_command(self, kind: str, request: dict, result: dict) -> None:
+    def publish_command(self, request: ActRequest | DrivenVelocity, result: ActMotion | DriveOutcome) -> None:
+        """What the body just executed, on ``body/command`` (recordings log it; a replayed body answers with it)."""
         self.command_seq += 1
-        command = BodyCommand(seq=self.command_seq, kind=kind, request=request, result=result)  # type: ignore[arg-type]
+        kind = "act" if isinstance(request, ActRequest) else "drive"
+        command = BodyCommand(seq=self.command_seq, kind=kind, request=request, result=result)
         self._put(self.keys.body_command, command.model_dump_json(), "application/json")
 
     # -- inputs ------------------------------------------------------------------------------------

@@ -10,7 +10,8 @@ import math
 from pathlib import Path
 
 from agentvln.services.sim.state import SimState
-from agentvln.shared.contracts.body import (ActRequest, ActResult, BodyError, DriveRequest, DriveResult, Observation,
+from agentvln.shared.contracts.body import (ActMotion, ActRequest, ActResult, BodyError, DriveOutcome, DrivenVelocity,
+                                            DriveRequest, DriveResult, Observation,
                                             ObserveRequest, observation)
 from agentvln.shared.contracts.sim import (ResetRequest, ResetResult, SimError, TopdownRequest, TopdownResult, Truth,
                                            TruthRequest)
@@ -65,8 +66,7 @@ async def act(request: ActRequest, ctx: SkillContext) -> ActResult:
                          state=state.body_state())
 
     result = await state.run(run)
-    state.publish_command("act", request.model_dump(exclude_none=True),
-                          result.model_dump(include={"moved", "turned", "collided"}))
+    state.publish_command(request, ActMotion(moved=result.moved, turned=result.turned, collided=result.collided))
     await state.publish_after_motion()
     return result
 
@@ -77,7 +77,7 @@ async def drive(request: DriveRequest, ctx: SkillContext) -> DriveResult:
     state = _state(ctx)
     state.refuse_if_estopped()
     v, omega, clamped = state.command_velocity(request.v, request.omega)
-    state.publish_command("drive", request.model_dump(), {"v": v, "omega": omega, "clamped": clamped})
+    state.publish_command(DrivenVelocity(v=request.v, omega=request.omega), DriveOutcome(v=v, omega=omega, clamped=clamped))
     return DriveResult(v=v, omega=omega, clamped=clamped, deadman_s=state.settings.deadman_s)
 
 

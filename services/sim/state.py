@@ -12,12 +12,13 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import TypeVar
 
 import zenoh
-from agentvln.shared.contracts.body import BodyError, VelocityCommand
+from agentvln.shared.contracts.body import (ActMotion, ActRequest, BodyCommand, BodyError, DriveOutcome, DrivenVelocity,
+                                            VelocityCommand)
 from agentvln.services.sim.mjcf import CameraSpec
 from agentvln.services.sim.settings import SimSettings
 from agentvln.services.sim.world import SimWorld
 from agentvln.shared.codec import Encoding, encode
-from agentvln.shared.messages import BodyCommand, BodyState
+from agentvln.shared.messages import BodyState
 from agentvln.shared.skills import SkillError
 from agentvln.shared.zenoh_session import subscribe_estop, subscribe_velocity
 
@@ -80,8 +81,8 @@ class SimState:
         if self.estop:
             return  # the sender sees the e-stop in the body state and on the e-stop topic
         v, omega, clamped = self.command_velocity(command.v, command.omega)
-        self.publish_command("drive", {"v": command.v, "omega": command.omega, "seq": command.seq},
-                             {"v": v, "omega": omega, "clamped": clamped})
+        self.publish_command(DrivenVelocity(v=command.v, omega=command.omega, seq=command.seq),
+                             DriveOutcome(v=v, omega=omega, clamped=clamped))
 
     async def control_loop(self) -> None:
         """Integrate velocity commands at ``control_hz``; the deadman zeroes them when they stop coming.
@@ -153,11 +154,12 @@ class SimState:
         if self.session is not None:
             self.session.put(self.keys.body_state, self.body_state().model_dump_json(), encoding="application/json")
 
-    def publish_command(self, kind: str, request: dict, result: dict) -> None:
+    def publish_command(self, request: ActRequest | DrivenVelocity, result: ActMotion | DriveOutcome) -> None:
         """What the body just executed, on ``body/command`` (recordings log it; nothing acts on it)."""
         self._command_seq += 1
         if self.session is not None:
-            command = BodyCommand(seq=self._command_seq, kind=kind, request=request, result=result)  # type: ignore[arg-type]
+            kind = "act" if isinstance(request, ActRequest) else "drive"
+            command = BodyCommand(seq=self._command_seq, kind=kind, request=request, result=result)
             self.session.put(self.keys.body_command, command.model_dump_json(), encoding="application/json")
 
     async def publish_after_motion(self) -> None:

@@ -9,17 +9,16 @@ from __future__ import annotations
 
 import time
 from enum import Enum
-from typing import Literal
+from typing import Annotated, Any, Literal
 
-from typing import Annotated, Any
-
-from pydantic import BaseModel, Discriminator, Field, Tag, model_validator
+from pydantic import BaseModel, Discriminator, Field, Tag, ValidationInfo, field_validator, model_validator
 
 from agentvln.shared.contracts.fields import FiniteFloat
 from agentvln.shared.messages import BodyGeometry, BodyState, CameraView, RGBDFrame
 
-__all__ = ["ActRequest", "ActResult", "BodyError", "BodyGeometry", "BodyState", "CameraView", "DriveRequest",
-           "DriveResult", "Observation", "ObserveRequest", "VelocityCommand", "observation"]
+__all__ = ["ActMotion", "ActRequest", "ActResult", "BodyCommand", "BodyError", "BodyGeometry", "BodyState", "CameraView",
+           "DriveOutcome", "DriveRequest", "DriveResult", "DrivenVelocity", "Observation", "ObserveRequest",
+           "VelocityCommand", "observation"]
 
 
 class BodyError(str, Enum):
@@ -115,3 +114,57 @@ class DriveResult(BaseModel):
     omega: float
     clamped: bool
     deadman_s: float = Field(description="the body stops if no command arrives within this long")
+
+
+# -- what a body publishes of the commands it executed (``body/command``) -----------------------
+
+class ActMotion(BaseModel):
+    """What an `act` did, as a replayed body answers it again."""
+
+    moved: float = Field(description="metres travelled")
+    turned: float = Field(description="degrees turned, left positive")
+    collided: bool
+
+
+class DrivenVelocity(DriveRequest):
+    """A velocity command as the body received it: by `drive`, or from the velocity stream (with its ``seq``)."""
+
+    seq: int | None = Field(default=None, ge=0, description="the stream's counter (none: a `drive` query)")
+
+
+class DriveOutcome(BaseModel):
+    """The velocity a body applied: the command after its gate clamped it."""
+
+    v: float
+    omega: float
+    clamped: bool
+
+
+_COMMAND_MODELS: dict[str, tuple[type[BaseModel], type[BaseModel]]] = {"act": (ActRequest, ActMotion),
+                                                                       "drive": (DrivenVelocity, DriveOutcome)}
+
+
+class BodyCommand(BaseModel):
+    """A motion command a body executed, published on ``<ns>/<robot>/body/command``.
+
+    Queries to a body's skills are invisible to other processes; this topic makes them recordable
+    (``agentvln record``) and lets a replayed body answer with what the recorded body reported. The
+    request and result models follow ``kind``: ``act`` an ActRequest and ActMotion, ``drive`` a
+    DrivenVelocity and DriveOutcome.
+    """
+
+    seq: int = Field(ge=0, description="counter of the body that executed it")
+    stamp: float = Field(default_factory=time.time)
+    kind: Literal["act", "drive"]
+    request: ActRequest | DrivenVelocity = Field(description="the skill request as the body received it")
+    result: ActMotion | DriveOutcome = Field(description="what the body reported")
+
+    @field_validator("request", "result", mode="before")
+    @classmethod
+    def _model_of_kind(cls, value: Any, info: ValidationInfo) -> Any:
+        """Chosen by ``kind``: the two requests' fields are all optional, so a guess could pick the wrong one."""
+        models = _COMMAND_MODELS.get(info.data.get("kind", ""))
+        if models is None:
+            return value
+        model = models[0] if info.field_name == "request" else models[1]
+        return value if isinstance(value, model) else model.model_validate(value)

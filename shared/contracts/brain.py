@@ -7,15 +7,16 @@ A task is a navigation instruction the brain runs to its end, one at a time; its
 
 from __future__ import annotations
 
+import time
 from enum import Enum
-from typing import Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, JsonValue
+from pydantic import (BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationInfo, field_validator,
+                      model_validator)
 
-from agentvln.shared.messages import Task, TaskEvent, TaskOptions
-
-JsonObject = dict[str, JsonValue]
-"""A JSON object whose shape is another model's (a planner request or result, a dialect's parse)."""
+from agentvln.shared.contracts.planner import (MoveRequest, MoveResult, NavigateRequest, NavigateResult, StopRequest,
+                                               StopResult)
+from agentvln.shared.messages import SkillCall, Task, TaskOptions, TaskState
 
 
 class BrainError(str, Enum):
@@ -26,9 +27,10 @@ class BrainError(str, Enum):
     BAD_OPTIONS = "bad_options"  # options the configured backend cannot run
 
 
-__all__ = ["BrainError", "DecisionLatency", "DecisionRecord", "EventList", "EventsRequest", "ListRequest", "PlanarPose",
-           "PerceptionQuery", "PlannerCall", "StateRecord", "SubmitRequest", "Task", "TaskEvent", "TaskList", "TaskOptions",
-           "TaskRef"]
+__all__ = ["BrainError", "DecisionLatency", "DecisionRecord", "EventKind", "EventList", "EventsRequest", "ListRequest",
+           "MoveCall", "NavigateCall", "OfficialOutput", "ParsedOutput", "PerceptionQuery", "PlanarPose", "PlannerCall",
+           "PlannerOutcome", "PolicyCallInfo", "Refusal", "StateRecord", "StopCall", "SubmitRequest", "Task", "TaskEvent",
+           "TaskList", "TaskOptions", "TaskRef", "VisionCacheStats"]
 
 
 class SubmitRequest(BaseModel):
@@ -81,16 +83,128 @@ class PlanarPose(BaseModel):
     yaw: float
 
 
-class PlannerCall(BaseModel):
+class NavigateCall(BaseModel):
     skill: str = Field(description="e.g. planner/navigate")
-    arguments: JsonObject = Field(description="the request as sent: a NavigateRequest, MoveRequest or StopRequest")
+    arguments: NavigateRequest
+
+
+class MoveCall(BaseModel):
+    skill: str = Field(description="e.g. planner/move")
+    arguments: MoveRequest
+
+
+class StopCall(BaseModel):
+    skill: str = Field(description="e.g. planner/stop")
+    arguments: StopRequest
+
+
+def _planner_skill(value: Any) -> str | None:
+    """Which planner skill a call names: the last part of its key (the planner's service name is a setting)."""
+    if isinstance(value, BaseModel):
+        return {NavigateCall: "navigate", MoveCall: "move", StopCall: "stop"}.get(type(value))
+    skill = value.get("skill") if isinstance(value, dict) else None
+    return skill.rsplit("/", 1)[-1] if isinstance(skill, str) else None
+
+
+PlannerCall = Annotated[Annotated[NavigateCall, Tag("navigate")] | Annotated[MoveCall, Tag("move")]
+                        | Annotated[StopCall, Tag("stop")], Discriminator(_planner_skill)]
+"""The planner call a decision dispatched: its key and the request as sent."""
+
+
+class Refusal(BaseModel):
+    """A skill's error reply as a decision records it: the call was refused and the robot did not move."""
+
+    error: str = Field(description="the skill's error code, e.g. goal_in_obstacle")
+    detail: str = ""
+
+
+_OUTCOME_TAGS: dict[type[BaseModel], str] = {NavigateResult: "navigate", MoveResult: "move", StopResult: "stop",
+                                             Refusal: "refused"}
+_OUTCOME_KEYS = (("error", "refused"), ("goal", "navigate"), ("executed", "move"), ("stopped", "stop"))
+
+
+def _outcome_kind(value: Any) -> str | None:
+    """Which result a JSON object is, by the one field only it requires."""
+    if isinstance(value, BaseModel):
+        return _OUTCOME_TAGS.get(type(value))
+    if isinstance(value, dict):
+        return next((tag for key, tag in _OUTCOME_KEYS if key in value), None)
+    return None
+
+
+PlannerOutcome = Annotated[Annotated[NavigateResult, Tag("navigate")] | Annotated[MoveResult, Tag("move")]
+                           | Annotated[StopResult, Tag("stop")] | Annotated[Refusal, Tag("refused")],
+                           Discriminator(_outcome_kind)]
+"""What a planner call came to: its skill's result, or the refusal."""
+
+
+class OfficialOutput(BaseModel):
+    """The ``agentvln`` dialect's reading of an output in the official grammar.
+
+    ``unknown`` is a bare coordinate (executed like a waypoint); ``fail`` an unparseable output.
+    """
+
+    kind: Literal["stop", "waypoint", "target", "actions", "unknown", "fail"]
+    pixel: tuple[float, float] | None = None
+    actions: list[Literal["forward", "left", "right"]] = Field(default_factory=list)
+
+
+def _parse_kind(value: Any) -> str | None:
+    if isinstance(value, BaseModel):
+        return {OfficialOutput: "official", SkillCall: "tool"}.get(type(value))
+    if isinstance(value, dict):
+        return "official" if "kind" in value else "tool" if "skill" in value else None
+    return None
+
+
+ParsedOutput = Annotated[Annotated[OfficialOutput, Tag("official")] | Annotated[SkillCall, Tag("tool")],
+                         Discriminator(_parse_kind)]
+"""A dialect's reading of the policy's output: the official grammar's, or the tools dialect's call."""
 
 
 class PerceptionQuery(BaseModel):
     """One QD-PCoT question of the tools dialect and the answer the model was given."""
 
-    call: JsonObject = Field(description="the tool call as parsed (a SkillCall)")
+    call: SkillCall = Field(description="the tool call as parsed; its arguments are the model's, as it wrote them")
     answer: str
+
+
+class VisionCacheStats(BaseModel):
+    """The transformers backend's vision feature cache after a call."""
+
+    frames: int
+    max_frames: int
+    hits: int
+    misses: int
+    evictions: int
+    bytes: int
+
+
+class PolicyCallInfo(BaseModel):
+    """What producing one output took. The transformers backend fills the fields below; a backend of
+    one's own may add JSON fields of its own (they are kept, and shown with the decision)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    images: int | None = Field(default=None, description="images in the model input")
+    encoded: int | None = Field(default=None, description="of those, encoded by the vision tower (cache misses)")
+    new_tokens: int | None = None
+    encode_s: float | None = None
+    prepare_s: float | None = None
+    generate_s: float | None = None
+    cache: VisionCacheStats | None = None
+
+    @model_validator(mode="after")
+    def _json_extras(self) -> PolicyCallInfo:
+        """Extras cross the network in every decision event: JSON values only, so the event always dumps."""
+        from pydantic_core import to_jsonable_python
+
+        for name, value in (self.model_extra or {}).items():
+            try:
+                to_jsonable_python(value)
+            except Exception:  # PydanticSerializationError and the like: not JSON
+                raise ValueError(f"policy_call.{name} is not a JSON value ({type(value).__name__})") from None
+        return self
 
 
 class DecisionRecord(BaseModel):
@@ -112,14 +226,16 @@ class DecisionRecord(BaseModel):
     frame_jpeg: str | None = Field(default=None, description="a small base64 JPEG of the frame (the dashboard's)")
     prompt: str = Field(default="", description="the prompt's first 300 characters")
     raw: str = Field(default="", description="the policy's output, exactly")
-    parsed: JsonObject | None = Field(default=None, description="the dialect's reading of it; none: unparseable")
+    parsed: ParsedOutput | None = Field(default=None, description="the dialect's reading of it; none: unparseable")
     queries: list[PerceptionQuery] | None = Field(default=None, description="tools dialect: questions asked first")
     call: PlannerCall | None = Field(default=None, description="the planner call dispatched; none for STOP")
-    result: JsonObject | None = Field(default=None, description="its result (NavigateResult, MoveResult, StopResult) "
-                                                                "or the refusal, {error, detail}")
+    result: PlannerOutcome | None = Field(default=None, description="its result (NavigateResult, MoveResult, "
+                                                                   "StopResult) or the refusal, {error, detail}")
     latency: DecisionLatency | None = None
-    policy_call: JsonObject | None = Field(default=None, description="what the policy's call took (a VLM: images "
-                                                                     "encoded, cache hits, phases)")
+    policy_call: PolicyCallInfo | None = Field(default=None, description="what the policy's call took (a VLM: "
+                                                                         "images encoded, cache hits, phases)")
+    frame_url: str | None = Field(default=None, description="the gateway's: where it serves frame_jpeg, which it "
+                                                            "stores apart")
 
 
 class StateRecord(BaseModel):
@@ -129,3 +245,45 @@ class StateRecord(BaseModel):
     steps: int | None = None
     decisions: int | None = None
     seconds: float | None = None
+    source: Literal["gateway"] | None = Field(default=None, description="gateway: the gateway wrote this event "
+                                                                        "(the task's brain was gone)")
+
+
+EventKind = Literal["state", "decision"]
+_RECORDS: dict[str, type[BaseModel]] = {"state": StateRecord, "decision": DecisionRecord}
+
+
+class TaskEvent(BaseModel):
+    """One status event of a navigation task, published by the brain on ``task/<id>/event``.
+
+    Its data is the kind's record: a ``state`` event's a StateRecord, a ``decision`` event's a
+    DecisionRecord. The brain publishes it without null fields (``wire()``); reading fills them in.
+    """
+
+    task_id: str = Field(min_length=1, max_length=128)
+    seq: int = Field(ge=0, description="per-task sequence number; consumers resume from it")
+    stamp: float = Field(default_factory=time.time)
+    kind: EventKind
+    state: TaskState | None = None
+    message: str = ""
+    data: DecisionRecord | StateRecord = Field(default_factory=StateRecord, description="the kind's record")
+
+    @field_validator("data", mode="before")
+    @classmethod
+    def _record_of_kind(cls, value: Any, info: ValidationInfo) -> Any:
+        """The record model is chosen by ``kind``, not guessed from the fields (both are mostly optional)."""
+        model = _RECORDS.get(info.data.get("kind", ""))
+        if model is None or isinstance(value, model):
+            return value
+        return model.model_validate(value)
+
+    @model_validator(mode="after")
+    def _kind_matches(self) -> TaskEvent:
+        if not isinstance(self.data, _RECORDS[self.kind]):
+            raise ValueError(f"a {self.kind} event's data is a {_RECORDS[self.kind].__name__}, "
+                             f"not a {type(self.data).__name__}")
+        return self
+
+    def wire(self) -> str:
+        """The JSON the brain publishes: null fields left out (a consumer reads them back as None)."""
+        return self.model_dump_json(exclude_none=True)

@@ -82,6 +82,19 @@ class NavigateResult(BaseModel):
     plan: list[tuple[float, float]] | None = Field(default=None, description="the plan followed at the end")
 
 
+class NavigateProgress(BaseModel):
+    """What `navigate` publishes on its progress key after each primitive (velocity mode: each control tick)."""
+
+    step: int
+    distance: float = Field(description="metres from the goal, straight line")
+    x: float
+    y: float
+    yaw: float
+    collisions: int
+    plan: list[tuple[float, float]] | None = Field(default=None, description="the plan, when it is new since the "
+                                                                             "last event (left out otherwise)")
+
+
 class MoveRequest(BaseModel):
     action: Literal["forward", "left", "right"]
     count: int = Field(default=1, ge=1, le=20)

@@ -75,11 +75,14 @@ class SkillContext:
             return False
         return True
 
-    def progress(self, data: BaseModel | dict[str, Any]) -> None:
-        """Publish a progress event for this call (thread-safe; a no-op when nobody serves them)."""
+    def progress(self, data: BaseModel) -> None:
+        """Publish a progress event for this call (thread-safe; a no-op when nobody serves them).
+
+        ``data`` is the skill's progress model (e.g. NavigateProgress); null fields are left out.
+        """
         if self._publish is None:
             return
-        payload = data.model_dump(mode="json") if isinstance(data, BaseModel) else dict(data)
+        payload = data.model_dump(mode="json", exclude_none=True)
         self._publish(ProgressEvent(call_id=self.call_id, skill=self.skill.name, seq=next(self._seq), data=payload))
 
 

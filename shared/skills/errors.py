@@ -8,13 +8,13 @@ not there from one that is slow from one that said no.
 from __future__ import annotations
 
 from enum import Enum
-from typing import Any
+from pydantic import JsonValue
 
 
 class SkillError(Exception):
     """Raised by a handler: becomes an error reply ``{"error": code, "detail": detail}``."""
 
-    def __init__(self, code: str | Enum, detail: str = "", data: dict[str, Any] | None = None) -> None:
+    def __init__(self, code: str | Enum, detail: str = "", data: dict[str, JsonValue] | None = None) -> None:
         code = code.value if isinstance(code, Enum) else code  # a contract's error enum: its wire string
         super().__init__(f"{code}: {detail}" if detail else code)
         self.code: str = code
@@ -52,7 +52,7 @@ class SkillTimeout(SkillCallError):
 class SkillReplyError(SkillCallError):
     """The skill answered with an error reply."""
 
-    def __init__(self, skill: str, code: str, detail: str = "", data: dict[str, Any] | None = None) -> None:
+    def __init__(self, skill: str, code: str, detail: str = "", data: dict[str, JsonValue] | None = None) -> None:
         super().__init__(skill, f"{code}: {detail}" if detail else code)
         self.code = code
         self.detail = detail

@@ -18,9 +18,8 @@ from __future__ import annotations
 
 import time
 from enum import Enum
-from typing import Any
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, JsonValue
 
 PARAM_DESCRIBE = "describe"
 PARAM_CALL_ID = "call_id"
@@ -53,7 +52,7 @@ class SkillErrorBody(BaseModel):
 
     error: str = Field(description="a short stable code, e.g. invalid_input")
     detail: str = Field(default="", description="what was wrong, for a person")
-    data: dict[str, Any] | None = Field(default=None, description="structured extras, e.g. validation errors")
+    data: dict[str, JsonValue] | None = Field(default=None, description="structured extras, e.g. validation errors")
 
 
 class SkillDescription(BaseModel):
@@ -64,8 +63,8 @@ class SkillDescription(BaseModel):
     key: str
     description: str
     tau: Tau
-    input_schema: dict[str, Any]
-    output_schema: dict[str, Any]
+    input_schema: dict[str, JsonValue] = Field(description="a JSON Schema document")
+    output_schema: dict[str, JsonValue] = Field(description="a JSON Schema document")
     cancellable: bool
 
 
@@ -74,7 +73,8 @@ class ProgressEvent(BaseModel):
     skill: str
     seq: int = Field(ge=0)
     stamp: float = Field(default_factory=time.time)
-    data: dict[str, Any] = Field(default_factory=dict)
+    data: dict[str, JsonValue] = Field(default_factory=dict, description="the skill's progress model as JSON "
+                                       "(planner/navigate: NavigateProgress)")
 
 
 class CancelReply(BaseModel):

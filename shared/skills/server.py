@@ -26,6 +26,7 @@ from typing import Any
 
 import zenoh
 from pydantic import BaseModel, ValidationError
+from pydantic_core import to_jsonable_python
 
 from agentvln.shared.codec import (
     DEFAULT_MAX_PAYLOAD_BYTES,
@@ -79,7 +80,10 @@ class _Reply:
 
     def err(self, code: str, detail: str = "", data: dict[str, Any] | None = None) -> None:
         if self._claim():
-            body = SkillErrorBody(error=code, detail=detail, data=data).model_dump_json(exclude_none=True)
+            try:
+                body = SkillErrorBody(error=code, detail=detail, data=data).model_dump_json(exclude_none=True)
+            except ValidationError:  # extras that are not JSON: the error still goes out, without them
+                body = SkillErrorBody(error=code, detail=detail).model_dump_json(exclude_none=True)
             try:
                 self.query.reply_err(body, encoding=_JSON)
             finally:
@@ -340,7 +344,7 @@ class SkillServer:
         except ValidationError as exc:
             errors = exc.errors(include_url=False, include_input=False, include_context=False)
             detail = "; ".join(f"{'.'.join(map(str, e['loc'])) or '(body)'}: {e['msg']}" for e in errors)
-            raise SkillError(ErrorCode.INVALID_INPUT.value, detail, {"errors": errors}) from None
+            raise SkillError(ErrorCode.INVALID_INPUT.value, detail, {"errors": to_jsonable_python(errors)}) from None
 
     @staticmethod
     def _validate_output(skill: Skill[Any, Any], value: Any) -> BaseModel:

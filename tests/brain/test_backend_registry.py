@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import textwrap
@@ -23,7 +24,7 @@ from agentvln.services.brain.loop import Runner
 from agentvln.services.brain.settings import BrainSettings
 from agentvln.services.brain.state import BrainState
 from agentvln.services.brain.tasks import EventPublisher
-from agentvln.shared.contracts.brain import SubmitRequest
+from agentvln.shared.contracts.brain import DecisionRecord, SubmitRequest
 from agentvln.shared.messages import Task, TaskOptions, TaskState
 from agentvln.shared.skills import SkillError
 from tests.brain.test_runner import CANDIDATES, FakeServices
@@ -32,6 +33,7 @@ ECHO = textwrap.dedent('''
     """A backend in one file: nothing else in the repository names it."""
     from agentvln.services.brain.backends.base import PolicyReply, backends
     from agentvln.services.brain.dialects.agentvln import waypoint_text
+    from agentvln.shared.contracts.brain import PolicyCallInfo
 
 
     class EchoPolicy:
@@ -40,7 +42,7 @@ ECHO = textwrap.dedent('''
 
         async def decide(self, inp):
             text = waypoint_text(inp.candidates[0].pixel) if inp.decision == 0 else "STOP"
-            return PolicyReply(text, {"echoed": inp.decision})
+            return PolicyReply(text, PolicyCallInfo(echoed=inp.decision))
 
 
     @backends.register("echo")
@@ -75,8 +77,12 @@ async def test_a_backend_in_one_new_file_runs_a_task(echo_backend: str, lone_ses
     await runner.run()
     assert task.state is TaskState.SUCCEEDED and task.decisions == 2
     decisions = [e.data for e in events.log["t1"] if e.kind == "decision"]
-    assert decisions[0]["call"]["arguments"]["waypoint"]["id"] == CANDIDATES[0].id
-    assert [d["policy_call"] for d in decisions] == [{"echoed": 0}, {"echoed": 1}]  # what the reply said it took
+    assert all(isinstance(d, DecisionRecord) for d in decisions)
+    assert decisions[0].call.arguments.waypoint.id == CANDIDATES[0].id  # type: ignore[union-attr]
+    # what the reply said it took, as a backend of its own put it (an extra field), on the wire too
+    assert [d.policy_call.model_extra for d in decisions] == [{"echoed": 0}, {"echoed": 1}]  # type: ignore[union-attr]
+    wire = [json.loads(e.wire())["data"]["policy_call"] for e in events.log["t1"] if e.kind == "decision"]
+    assert wire == [{"echoed": 0}, {"echoed": 1}]
 
 
 def test_an_unknown_backend_names_the_known_ones(monkeypatch: pytest.MonkeyPatch) -> None:

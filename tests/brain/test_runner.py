@@ -16,12 +16,14 @@ from agentvln.services.brain.loop import Runner
 from agentvln.services.brain.settings import BrainSettings
 from agentvln.services.brain.tasks import EventPublisher
 from agentvln.shared.contracts.body import ObserveRequest, observation
-from agentvln.shared.contracts.brain import DecisionRecord, StateRecord
+from agentvln.shared.contracts.brain import (DecisionRecord, NavigateCall, OfficialOutput, Refusal, StateRecord,
+                                             TaskEvent)
 from agentvln.shared.contracts.perception import PerceiveRequest, PerceiveResult
 from agentvln.shared.contracts.perception import Answer, MeasureRequest
 from agentvln.shared.contracts.planner import (MoveRequest, MoveResult, NavigateRequest, NavigateResult, StopRequest,
                                                StopResult)
-from agentvln.shared.messages import (BodyState, CameraIntrinsics, CameraView, CandidateWaypoint, Pose, RGBDFrame, Task,
+from agentvln.shared.messages import (BodyState, CameraIntrinsics, CameraView, CandidateWaypoint, Pose, RGBDFrame, SkillCall,
+                                      Task,
                                       TaskState)
 from agentvln.shared.skills import SkillDescription, SkillReplyError, Tau
 
@@ -101,10 +103,13 @@ async def test_each_motion_names_what_it_refers_to_and_the_frame_number_goes_thr
     assert turn == MoveRequest(action="left", count=2)
     assert task.steps == 4 + 4 + 2
     decisions = [e for e in events if e.kind == "decision"]
-    assert [e.data["frame_seq"] for e in decisions] == [100, 101, 102, 103]
-    assert decisions[1].data["call"]["arguments"] == {"pixel": [30.0, 20.0], "frame_seq": 101, "max_steps": 496}
-    assert [e.data["stage"] if "stage" in e.data else e.message for e in decisions] == \
-        ["global", "local", "correction", "stop"]
+    records = [e.data for e in decisions]
+    assert all(isinstance(d, DecisionRecord) for d in records)
+    assert [d.frame_seq for d in records] == [100, 101, 102, 103]
+    assert records[1].call.arguments == NavigateRequest(pixel=(30, 20), frame_seq=101, max_steps=496)
+    assert json.loads(decisions[1].wire())["data"]["call"]["arguments"] == {"pixel": [30.0, 20.0], "frame_seq": 101,
+                                                                            "max_steps": 496}  # nulls left out
+    assert [d.stage for d in records] == ["global", "local", "correction", "stop"]
 
 
 async def test_a_refusal_is_recorded_for_the_next_decision_and_an_estop_ends_the_task() -> None:
@@ -113,7 +118,7 @@ async def test_a_refusal_is_recorded_for_the_next_decision_and_an_estop_ends_the
     task, events = await run([target_text((30, 20)), waypoint_text(CANDIDATES[0].pixel), "STOP"], services)
     assert task.state is TaskState.CANCELLED and task.reason == "estop" and task.decisions == 1
     first = next(e for e in events if e.kind == "decision")
-    assert first.data["result"] == {"error": "goal_in_obstacle", "detail": "refused: goal_in_obstacle"}
+    assert first.data.result == Refusal(error="goal_in_obstacle", detail="refused: goal_in_obstacle")
 
 
 @pytest.mark.parametrize("raw", ["no grammar at all", "<frontiers_coord> (9999, 9999)"])
@@ -146,8 +151,11 @@ async def test_the_tools_dialect_speaks_in_candidate_ids_and_the_brain_sends_wha
     assert navigate == NavigateRequest(waypoint=CANDIDATES[2], max_steps=500)
     assert stop == StopRequest() and fallback == MoveRequest(action="forward", count=1)
     decisions = [e for e in events if e.kind == "decision"]
-    assert decisions[0].data["queries"][0]["answer"] == "The pixel of frame 100 is 2.0 meters away."
-    assert [d.data["stage"] for d in decisions] == ["global", "correction", "correction", "stop"]
+    (query,) = decisions[0].data.queries
+    assert query.answer == "The pixel of frame 100 is 2.0 meters away."
+    assert query.call == SkillCall(skill="perception/measure", arguments={"pixel": [30, 20]})  # as the model wrote it
+    assert [d.data.stage for d in decisions] == ["global", "correction", "correction", "stop"]
+    assert isinstance(decisions[0].data.parsed, SkillCall) and decisions[0].data.parsed.skill == "planner/navigate"
 
 
 class DepthReader(ReplayPolicy):
@@ -183,12 +191,16 @@ async def test_every_event_is_its_kinds_record() -> None:
     services = FakeServices()
     _, events = await run([waypoint_text(CANDIDATES[1].pixel), "STOP"], services)
     started, navigate, stop, ended = events
-    assert StateRecord.model_validate(started.data) == StateRecord(backend="replay")
-    assert StateRecord.model_validate(ended.data).decisions == 2
-    first = DecisionRecord.model_validate(navigate.data)
+    assert started.data == StateRecord(backend="replay")
+    assert isinstance(ended.data, StateRecord) and ended.data.decisions == 2
+    first = navigate.data
+    assert isinstance(first, DecisionRecord)
     assert (first.decision, first.stage, first.frame_seq, first.steps) == (1, "global", 100, 4)  # navigate took 4
-    assert first.call is not None and first.call.skill == "planner/navigate" and first.result["reason"] == "reached"
-    assert first.latency is not None and first.parsed == {"kind": "waypoint", "pixel": [30.0, 40.0], "actions": []}
-    assert first.queries is None and "queries" not in navigate.data  # the official dialect asks none
-    last = DecisionRecord.model_validate(stop.data)
-    assert last.stage == "stop" and last.call is None and last.result is None
+    assert isinstance(first.call, NavigateCall) and first.call.skill == "planner/navigate"
+    assert isinstance(first.result, NavigateResult) and first.result.reason == "reached"
+    assert first.latency is not None and first.parsed == OfficialOutput(kind="waypoint", pixel=(30, 40))
+    assert first.queries is None and "queries" not in json.loads(navigate.wire())["data"]  # the official dialect asks none
+    last = stop.data
+    assert isinstance(last, DecisionRecord) and last.stage == "stop" and last.call is None and last.result is None
+    for event in events:  # what a subscriber reads is what the brain held, record types included
+        assert TaskEvent.model_validate_json(event.wire()) == event

@@ -6,11 +6,13 @@ import base64
 from pathlib import Path
 
 import pytest
+from pydantic import ValidationError
 
 from agentvln.services.gateway.hub import _contiguous_end
 from agentvln.services.gateway.settings import GatewaySettings
 from agentvln.services.gateway.store import TaskStore
-from agentvln.shared.messages import Task, TaskEvent, TaskState
+from agentvln.shared.contracts.brain import DecisionRecord, TaskEvent
+from agentvln.shared.messages import Task, TaskState
 
 
 def event(seq: int, kind: str = "decision", state: TaskState = TaskState.RUNNING, message: str = "",
@@ -25,13 +27,17 @@ def test_events_fold_into_the_record_and_duplicates_are_ignored(tmp_path: Path) 
     jpeg = base64.b64encode(b"\xff\xd8fake").decode()
     assert store.add_event(event(1, decision=1, stage="global", steps=4, frame_jpeg=jpeg), "r0")
     assert not store.add_event(event(1, decision=1, stage="global", steps=4), "r0")  # a replayed duplicate
-    assert store.add_event(event(2, decision=10**6, steps="many"), "r0")  # not a DecisionRecord: stored, not counted
+    with pytest.raises(ValidationError, match="steps"):  # not a DecisionRecord: no such event reaches the store
+        event(2, decision=10**6, steps="many")
+    assert store.add_event(event(2, decision=2, stage="correction", steps=6, frame_jpeg="not base64!"), "r0")
     row = store.get("t1")
     assert row is not None and row.task.state is TaskState.RUNNING and row.task.started is not None
-    assert (row.task.decisions, row.task.steps, row.last_seq) == (1, 4, 2)
+    assert (row.task.decisions, row.task.steps, row.last_seq) == (2, 6, 2)
     stored = store.events_after("t1", -1)
-    assert [e.seq for e in stored] == [0, 1, 2] and stored[1].data["frame_url"] == "/v1/tasks/t1/frames/1.jpg"
-    assert "frame_jpeg" not in stored[1].data and store.frame("t1", 1) == b"\xff\xd8fake"
+    assert [e.seq for e in stored] == [0, 1, 2] and all(isinstance(e.data, DecisionRecord) for e in stored[1:])
+    assert stored[1].data.frame_url == "/v1/tasks/t1/frames/1.jpg" and stored[1].data.frame_jpeg is None
+    assert store.frame("t1", 1) == b"\xff\xd8fake"
+    assert stored[2].data.frame_url is None and store.frame("t1", 2) is None  # an undecodable frame is not linked
     store.add_event(event(3, "state", TaskState.SUCCEEDED, "stop", steps=4, decisions=1), "r0")
     # a late snapshot from the brain does not move the task back
     store.upsert_task(Task(task_id="t1", instruction="go to the sofa", state=TaskState.RUNNING), "r0")
@@ -40,11 +46,13 @@ def test_events_fold_into_the_record_and_duplicates_are_ignored(tmp_path: Path) 
     store.close()
     reopened = TaskStore(tmp_path / "db.sqlite3")  # it is all on disk
     assert reopened.event_seqs("t1") == [0, 1, 2, 3] and reopened.counts() == {"succeeded": 1}
+    reopened.db.execute("UPDATE events SET data = ? WHERE seq = 2", ('{"decision": "x"}',))  # an unreadable row
+    assert [e.seq for e in reopened.events_after("t1", -1)] == [0, 1, 3]  # skipped, the others still served
 
 
 def test_an_event_for_an_unknown_task_makes_a_placeholder(tmp_path: Path) -> None:
     store = TaskStore(tmp_path / "db.sqlite3")
-    store.add_event(event(3), "r9")
+    store.add_event(event(3, decision=1, stage="global"), "r9")
     row = store.get("t1")
     assert row is not None and row.robot == "r9" and row.task.instruction == "" and row.last_seq == 3
     store.upsert_task(Task(task_id="t1", instruction="later filled", state=TaskState.RUNNING, decisions=5), "r9")

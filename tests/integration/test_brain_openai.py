@@ -119,8 +119,8 @@ async def test_tools_dialect_with_a_qd_pcot_round(client: SkillClient, model_ser
     second_text = "".join(p.get("text", "") for p in model_server.requests[1]["messages"][1]["content"])
     assert "Perception answered: There" in second_text and "free space ahead of you" in second_text
     decision = next(e for e in events if e.task_id == task["task_id"] and e.kind == "decision")
-    assert decision.data["queries"][0]["call"]["skill"] == "perception/measure"
-    assert decision.data["call"]["skill"] == "planner/move"
+    assert decision.data.queries[0].call.skill == "perception/measure"
+    assert decision.data.call.skill == "planner/move" and decision.data.call.arguments.action == "right"
 
 
 async def test_a_model_server_that_is_down_fails_the_task_clearly(client: SkillClient,

@@ -59,8 +59,9 @@ async def test_the_oracle_brain_completes_episodes(client: SkillClient, episodes
     assert [e.seq for e in mine] == list(range(len(mine)))
     assert mine[0].kind == "state" and mine[0].message == "started" and mine[-1].message == "stop"
     decisions = [e for e in mine if e.kind == "decision"]
-    assert decisions and all({"raw", "parsed", "call", "result", "latency", "stage"} <= e.data.keys() for e in decisions)
-    assert decisions[-1].data["parsed"]["kind"] == "stop"
+    assert decisions and all(e.data.raw and e.data.parsed and e.data.latency for e in decisions)
+    assert all(e.data.call and e.data.result for e in decisions[:-1])  # each moved, and said how it went
+    assert decisions[-1].data.parsed.kind == "stop" and decisions[-1].data.call is None
 
 
 async def test_the_rules_brain_looks_around_and_explores(client: SkillClient, episodes, session: zenoh.Session,
@@ -72,7 +73,7 @@ async def test_the_rules_brain_looks_around_and_explores(client: SkillClient, ep
                                                   "options": {"backend": "rules", "max_steps": 120}}, timeout=10)
         done = await wait_task(client, task["task_id"])
     assert done["reason"] in ("stop", "budget: steps"), done["reason"]
-    raws = [e.data["raw"] for e in events if e.task_id == task["task_id"] and e.kind == "decision"]
+    raws = [e.data.raw for e in events if e.task_id == task["task_id"] and e.kind == "decision"]
     assert raws[:6] == ["<action> TURN_LEFT TURN_LEFT TURN_LEFT TURN_LEFT"] * 6 or raws[-1] == "STOP"
 
 

@@ -39,12 +39,12 @@ async def test_a_task_runs_decisions_with_the_tiny_model(client: SkillClient, se
         done = await wait_task(client, task["task_id"])
     assert done["decisions"] >= 1 and done["reason"] in ("stop", "budget: decisions")
     decisions = [e for e in events if e.task_id == task["task_id"] and e.kind == "decision"]
-    assert decisions and all(isinstance(e.data["raw"], str) for e in decisions)
-    assert all(e.data["latency"]["policy_s"] > 0 for e in decisions)  # the model really ran
-    calls = [e.data["policy_call"] for e in decisions]
-    assert all(c["cache"]["max_frames"] == 7 for c in calls)  # the setting reaches the backend
-    assert calls[0]["encoded"] == calls[0]["images"] == 1
+    assert decisions and all(isinstance(e.data.raw, str) for e in decisions)
+    assert all(e.data.latency.policy_s > 0 for e in decisions)  # the model really ran
+    calls = [e.data.policy_call for e in decisions]
+    assert all(c.cache.max_frames == 7 for c in calls)  # the setting reaches the backend
+    assert calls[0].encoded == calls[0].images == 1
     if len(calls) >= 3:  # the oldest history frame was encoded (at the history budget) the decision before
-        assert calls[2]["encoded"] < calls[2]["images"] and calls[2]["cache"]["hits"] >= 1, calls
-    assert all(e.data["parsed"]["kind"] in {"stop", "waypoint", "target", "actions", "unknown", "fail"}
+        assert calls[2].encoded < calls[2].images and calls[2].cache.hits >= 1, calls
+    assert all(e.data.parsed.kind in {"stop", "waypoint", "target", "actions", "unknown", "fail"}
                for e in decisions)

@@ -119,9 +119,17 @@ async def test_a_malformed_episode_file_is_a_clear_error(client: SkillClient, tm
     assert exc.value.code == "bad_reset" and "malformed" in exc.value.detail
 
 
+async def _estop_seen(client: SkillClient, engaged: bool) -> None:
+    """Until the body's state shows the e-stop as put (the topic is asynchronous)."""
+    deadline = time.monotonic() + 20
+    while (await client.call("sim/observe", {"depth": False}, timeout=20))["state"]["estop"] is not engaged:
+        assert time.monotonic() < deadline, f"the body never showed estop={engaged}"
+        await asyncio.sleep(0.02)
+
+
 async def test_estop_is_latched(client: SkillClient, session: zenoh.Session, network: Network) -> None:
     session.put(network.keys.estop, json.dumps({"engaged": True}), encoding="application/json")
-    await asyncio.sleep(0.3)
+    await _estop_seen(client, True)
     try:
         for request_ in ({"action": "forward"}, {"turn": 10}):
             with pytest.raises(SkillReplyError) as exc:
@@ -133,7 +141,7 @@ async def test_estop_is_latched(client: SkillClient, session: zenoh.Session, net
         assert state["state"]["estop"] is True
     finally:
         session.put(network.keys.estop, json.dumps({"engaged": False}), encoding="application/json")
-        await asyncio.sleep(0.3)
+        await _estop_seen(client, False)
     assert not (await client.call("sim/act", {"turn": 10}, timeout=20))["collided"]
 
 

@@ -24,7 +24,8 @@ from agentvln.services.robot.mcap_log import (
     mcap_summary,
     read_mcap,
 )
-from agentvln.shared.messages import CameraIntrinsics, Pose, TaskEvent
+from agentvln.shared.contracts.brain import TaskEvent
+from agentvln.shared.messages import CameraIntrinsics, Pose
 
 T0 = 1_700_000_000_000_000_000
 STEP = 100_000_000  # 10 Hz
@@ -237,8 +238,10 @@ def test_truncated_file_is_an_error_unless_recovering(tmp_path: Path) -> None:
 def test_corrupt_chunk_is_an_error(tmp_path: Path) -> None:
     path = tmp_path / "bad.mcap"
     _record(path, compression="zstd", chunk_size=16 * 1024)
+    with open(path, "rb") as stream:  # inside the compressed records of a chunk, wherever the layout put it
+        chunk = make_reader(stream).get_summary().chunk_indexes[1]
     data = bytearray(path.read_bytes())
-    middle = len(data) // 3
+    middle = chunk.chunk_start_offset + chunk.chunk_length // 2
     data[middle:middle + 64] = b"\xa5" * 64
     path.write_bytes(bytes(data))
     with pytest.raises(McapFileError):

@@ -16,7 +16,8 @@ import zenoh
 from agentvln.services.robot.mcap_log import McapRecorder, mcap_summary, read_mcap
 from agentvln.services.robot.recording import Topics, write_frame
 from agentvln.services.sim.episodes import generate_split, save_episodes
-from agentvln.shared.messages import BodyCommand, CameraIntrinsics, Pose, RGBDFrame
+from agentvln.shared.contracts.body import BodyCommand
+from agentvln.shared.messages import CameraIntrinsics, Pose, RGBDFrame
 from agentvln.shared.skills import SkillClient, SkillReplyError
 from tests.conftest import Network, start_service
 from tests.support import AGENTVLN, TaskEvents, run_cli, wait_for, wait_task
@@ -25,7 +26,7 @@ MAX_STEPS = 100  # primitives: several decisions, waypoints among them; keeps th
 
 
 def _decisions(events: list, task_id: str) -> list[tuple[str, str]]:
-    return [(e.data.get("stage"), e.data.get("raw")) for e in events if e.task_id == task_id and e.kind == "decision"]
+    return [(e.data.stage, e.data.raw) for e in events if e.task_id == task_id and e.kind == "decision"]
 
 
 async def _run_task(client: SkillClient, session: zenoh.Session, network: Network, instruction: str,

@@ -80,9 +80,9 @@ async def test_context_cancellation_and_progress() -> None:
 
     skill = make_skill(h, "svc", tau=Tau.PLANNING)
     ctx = SkillContext(skill, "c1", publish=published.append)
-    ctx.progress({"a": 1})
+    ctx.progress(Out(y=1))
     ctx.progress(Out(y=2))
-    assert [(e.seq, e.data) for e in published] == [(0, {"a": 1}), (1, {"y": 2})]
+    assert [(e.seq, e.data) for e in published] == [(0, {"y": 1}), (1, {"y": 2})]
     assert not await ctx.wait_cancelled(0.01)
     ctx.cancel()
     assert ctx.cancelled and await ctx.wait_cancelled(1.0)
@@ -103,3 +103,19 @@ def test_call_runs_a_def_handler_on_the_calling_thread() -> None:
     assert skill.call(In(x=1), SkillContext(skill, "c1")) == Out(y=2)
     with pytest.raises(TypeError, match="async handler"):
         make_skill(awaits, "svc", tau=Tau.PERCEPTION).call(In(x=1), SkillContext(skill, "c2"))
+
+
+def test_an_error_reply_goes_out_even_with_extras_that_are_not_json() -> None:
+    """The error path must not raise: a query left unanswered reads as a dead service to its caller."""
+    import json
+    from types import SimpleNamespace
+
+    from agentvln.shared.skills.server import _Reply
+
+    sent: list[str] = []
+    query = SimpleNamespace(reply_err=lambda body, encoding: sent.append(body), drop=lambda: None)
+    _Reply(query, "k").err("bad_thing", "it broke", {"why": object(), "loc": ("a", 1)})  # type: ignore[arg-type, dict-item]
+    assert json.loads(sent[0]) == {"error": "bad_thing", "detail": "it broke"}
+    sent.clear()
+    _Reply(query, "k").err("bad_thing", "it broke", {"loc": ["a", 1]})  # type: ignore[arg-type]
+    assert json.loads(sent[0])["data"] == {"loc": ["a", 1]}

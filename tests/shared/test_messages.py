@@ -11,7 +11,8 @@ from hypothesis import strategies as st
 from pydantic import ValidationError
 
 from agentvln.shared.codec import Encoding, decode, encode
-from agentvln.shared.messages import CameraIntrinsics, CandidateWaypoint, Pose, RGBDFrame, TaskEvent, TaskState
+from agentvln.shared.contracts.brain import TaskEvent
+from agentvln.shared.messages import CameraIntrinsics, CandidateWaypoint, Pose, RGBDFrame, TaskState
 
 quaternions = st.tuples(*[st.floats(-1, 1)] * 4).filter(lambda q: sum(c * c for c in q) > 1e-3)
 

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
+from agentvln.shared.contracts.brain import PolicyCallInfo
 from agentvln.shared.messages import DEFAULT_GEOMETRY, BodyGeometry, CameraView, CandidateWaypoint, RGBDFrame, Task
 from agentvln.shared.registry import Registry
 from agentvln.shared.skills import SkillClient
@@ -60,7 +61,7 @@ class PolicyReply:
     took (a VLM's images encoded, cache hits, phase times), which the decision event carries as ``policy_call``."""
 
     text: str
-    call_info: dict[str, Any] | None = None
+    call_info: PolicyCallInfo | None = None
 
 
 def depth_of(frame: CameraView) -> np.ndarray:

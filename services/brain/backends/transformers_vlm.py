@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from agentvln.services.brain.backends.base import Backend, DecisionInput, PolicyReply, backends
+from agentvln.shared.contracts.brain import PolicyCallInfo
 
 if TYPE_CHECKING:
     from agentvln.services.brain.settings import BrainSettings
@@ -88,7 +89,7 @@ class TransformersPolicy:
 
     async def decide(self, inp: DecisionInput) -> PolicyReply:
         text = await asyncio.to_thread(self.generate, inp)
-        return PolicyReply(text, dict(self.last_call))
+        return PolicyReply(text, PolicyCallInfo.model_validate(self.last_call))
 
     def budgets(self, inp: DecisionInput) -> list[int]:
         """Pixel budget per image: the current frame (last) at full budget, history frames smaller."""

@@ -17,6 +17,7 @@ import numpy as np
 from pydantic import BaseModel
 
 from agentvln.services.brain.dialects.base import Plan, Question, View
+from agentvln.shared.contracts.brain import OfficialOutput
 from agentvln.shared.contracts.planner import MoveRequest, NavigateRequest
 from agentvln.shared.skills import SkillDescription
 
@@ -213,8 +214,8 @@ class AgentVLNDialect:
         actions = list(parsed.actions) if parsed.kind == "actions" else ["forward"]  # the official fallback
         return Plan(stage, MoveRequest(action=actions[0], count=run_length(actions)))
 
-    def described(self, parsed: Parsed) -> dict[str, Any]:
-        return {"kind": parsed.kind, "pixel": parsed.pixel, "actions": list(parsed.actions)}
+    def described(self, parsed: Parsed) -> OfficialOutput:
+        return OfficialOutput(kind=parsed.kind, pixel=parsed.pixel, actions=list(parsed.actions))  # type: ignore[arg-type]
 
 
 def run_length(actions: list[str]) -> int:

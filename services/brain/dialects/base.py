@@ -16,7 +16,8 @@ from pydantic import BaseModel
 
 from agentvln.services.brain.backends.base import Outcome
 from agentvln.shared.contracts.planner import MoveRequest, NavigateRequest, StopRequest
-from agentvln.shared.messages import CandidateWaypoint
+from agentvln.shared.contracts.brain import OfficialOutput
+from agentvln.shared.messages import CandidateWaypoint, SkillCall
 from agentvln.shared.skills import SkillDescription
 
 ParsedT = TypeVar("ParsedT")
@@ -39,7 +40,7 @@ class Question:
     """A perception question the model asked before moving: the call to make, or why none can be made."""
 
     skill: str
-    asked: dict[str, Any]  # the model's call, as the decision event's ``queries`` record it
+    asked: SkillCall  # the model's call, as the decision event's ``queries`` record it
     request: BaseModel | None = None
     output: type[BaseModel] | None = None
     error: str | None = None  # arguments the skill cannot take: this is the answer, no call is made
@@ -89,6 +90,6 @@ class Dialect(Protocol[ParsedT]):
         """The planner request that follows the output, with the official fallbacks."""
         ...
 
-    def described(self, parsed: ParsedT) -> dict[str, Any] | None:
+    def described(self, parsed: ParsedT) -> OfficialOutput | SkillCall | None:
         """The parsed output as the decision event's ``parsed`` records it."""
         ...

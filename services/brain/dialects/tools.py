@@ -222,8 +222,8 @@ class ToolsDialect:
         try:
             request, output = perception_request(parsed, frame_seq)
         except ToolArgumentError as exc:
-            return Question(parsed.skill, parsed.model_dump(), error=str(exc))
-        return Question(parsed.skill, parsed.model_dump(), request, output)
+            return Question(parsed.skill, parsed, error=str(exc))
+        return Question(parsed.skill, parsed, request, output)
 
     def answer(self, result: BaseModel) -> str:
         return answer_text(result)
@@ -247,5 +247,5 @@ class ToolsDialect:
             return Plan("correction", request)
         return Plan("global" if request.waypoint else "local", request)
 
-    def described(self, parsed: SkillCall | None) -> dict[str, Any] | None:
-        return parsed.model_dump() if parsed else None
+    def described(self, parsed: SkillCall | None) -> SkillCall | None:
+        return parsed

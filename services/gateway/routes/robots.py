@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Query, Response
 
 from agentvln.shared.contracts.perception import MapRequest, MapResult
 from agentvln.services.gateway.deps import GatewayState, Mutating, Reading, StateDep
 from agentvln.services.gateway.models import ErrorBody, EstopRequest, EstopStatus, RobotStatus
-from agentvln.shared.skills import SkillCallError
+from agentvln.shared.skills import SkillCallError, SkillDescription
 
 router = APIRouter(prefix="/v1", tags=["robots"])
 Robot = Annotated[str, Path(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_\-.]+$")]
@@ -38,13 +38,13 @@ async def read_robots(state: StateDep) -> list[RobotStatus]:
 
 
 @router.get("/skills", dependencies=Reading, responses=ERRORS)
-async def read_skills(state: StateDep, robot: RobotQuery = None) -> list[dict[str, Any]]:
+async def read_skills(state: StateDep, robot: RobotQuery = None) -> list[SkillDescription]:
     """The robot's live skills with their JSON schemas and tau class (from liveliness discovery)."""
     name = robot or state.settings.robot
     found = await state.hub.client(name).describe_all(timeout=min(3.0, state.settings.skill_timeout_s))
     if not found and robot is not None:
         _known(state, name)
-    return [d.model_dump(mode="json") for d in found]
+    return found
 
 
 @router.get("/robots/{robot}/map.png", dependencies=Reading, responses={

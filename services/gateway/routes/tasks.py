@@ -23,7 +23,8 @@ from agentvln.services.gateway.deps import (
 )
 from agentvln.services.gateway.models import ErrorBody, TaskCreate, TaskLinks, TaskPublic, TasksPublic
 from agentvln.services.gateway.store import TaskRow
-from agentvln.shared.messages import Task, TaskEvent, TaskState
+from agentvln.shared.contracts.brain import TaskEvent
+from agentvln.shared.messages import Task, TaskState
 
 router = APIRouter(prefix="/v1/tasks", tags=["tasks"])
 TaskId = Annotated[str, Path(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_\-.]+$")]
@@ -107,7 +108,7 @@ def _start_after(after: int | None, last_event_id: str | None) -> int:
 
 
 def _sse(event: TaskEvent) -> dict[str, str]:
-    return {"id": str(event.seq), "event": event.kind, "data": event.model_dump_json()}
+    return {"id": str(event.seq), "event": event.kind, "data": event.model_dump_json()}  # every field, null or not
 
 
 @router.get("/{task_id}/events", dependencies=Reading, responses={
