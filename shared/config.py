@@ -17,10 +17,13 @@ import yaml
 from pydantic import AliasChoices, Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, PydanticBaseSettingsSource, SettingsConfigDict
 
+from agentvln.shared.codec import DEFAULT_MAX_DEPTH, DEFAULT_MAX_ITEMS, DEFAULT_MAX_PAYLOAD_BYTES
 from agentvln.shared.keys import Keys, check_segment
 
 CONFIG_FILE_ENV = "AGENTVLN_CONFIG"
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+MESSAGE_HEADROOM_BYTES = 1024 * 1024
+"""What a zenoh message may carry beyond its payload (key, selector, attachments, framing)."""
 
 
 def _common(name: str) -> AliasChoices:
@@ -61,6 +64,12 @@ class ZenohSettings(BaseSettings):
                     "when this process may lock the memory zenoh's pools need (RLIMIT_MEMLOCK or "
                     "CAP_IPC_LOCK), off with a warning otherwise",
     )
+    zenoh_max_message_bytes: int | None = Field(
+        default=None, ge=65536, validation_alias=_common("zenoh_max_message_bytes"),
+        description="largest message this process takes in (zenoh's transport/link/rx/max_message_size; "
+                    "zenoh drops larger ones unread); default: a skill server's payload limit plus 1 MiB, "
+                    "or the default payload limit plus 1 MiB in other processes",
+    )
     namespace: str = Field(default="agentvln", validation_alias=_common("namespace"))
     robot: str = Field(default="robot0", validation_alias=_common("robot"))
 
@@ -75,13 +84,26 @@ class ZenohSettings(BaseSettings):
     def keys(self) -> Keys:
         return Keys(self.namespace, self.robot)
 
+    @property
+    def rx_max_message_bytes(self) -> int:
+        """What ``zenoh_config`` sets as zenoh's receive limit."""
+        return self.zenoh_max_message_bytes or DEFAULT_MAX_PAYLOAD_BYTES + MESSAGE_HEADROOM_BYTES
+
 
 class ServiceSettings(ZenohSettings):
     """Base of every service's settings: the connection plus limits every skill server honours."""
 
-    max_payload_bytes: int = Field(default=32 * 1024 * 1024, ge=1024, description="largest request decoded")
-    max_concurrency: int = Field(default=64, ge=1, description="skill calls handled at once; more wait")
+    max_payload_bytes: int = Field(default=DEFAULT_MAX_PAYLOAD_BYTES, ge=1024, description="largest request decoded")
+    max_items: int = Field(default=DEFAULT_MAX_ITEMS, ge=100, description="most items (array elements and map entries, "
+                                                                "summed) a request may hold")
+    max_depth: int = Field(default=DEFAULT_MAX_DEPTH, ge=4, le=512, description="deepest nesting of arrays and maps in a request")
+    max_concurrency: int = Field(default=64, ge=1, description="skill calls (async or def) handled at once")
+    max_queued: int = Field(default=64, ge=0, description="calls waiting for a slot; more are answered overloaded")
     worker_threads: int = Field(default=4, ge=1, description="threads for blocking (def) skill handlers")
+
+    @property
+    def rx_max_message_bytes(self) -> int:
+        return self.zenoh_max_message_bytes or self.max_payload_bytes + MESSAGE_HEADROOM_BYTES
 
     @classmethod
     def settings_customise_sources(

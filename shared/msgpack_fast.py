@@ -10,7 +10,9 @@ consumed differs from ``msgpack.packb``/``unpackb``:
 - unpacking: for large payloads a small parser walks the structure and returns large bins as
   zero-copy memoryview slices (so ``np.frombuffer`` views the payload itself). Its work is bounded:
   a payload with too many small items, ext types or deep nesting is handed to msgpack's C
-  unpacker instead.
+  unpacker instead, which ``max_items`` bounds too (``TooManyItems``): no container may be longer
+  (msgpack's own ``max_array_len``/``max_map_len`` refuse it from its header), and the lengths of
+  the containers built so far are summed by the list and map hooks, which stop the parse.
 """
 
 from __future__ import annotations
@@ -114,6 +116,10 @@ def packb(value: Any, default: Callable[[Any], Any]) -> bytes:
     return pack_parts(value, default).join()  # the one copy of each array
 
 
+class TooManyItems(ValueError):
+    """The payload holds more items (array elements and map entries, summed) than allowed."""
+
+
 class _HandOver(Exception):
     """The payload is better (or only) read by msgpack's C unpacker."""
 
@@ -128,10 +134,11 @@ _LEN = {0xC4: _U8, 0xC5: _U16, 0xC6: _U32, 0xD9: _U8, 0xDA: _U16, 0xDB: _U32, 0x
 
 
 class _Reader:
-    def __init__(self, data: memoryview) -> None:
+    def __init__(self, data: memoryview, max_items: int | None = None) -> None:
         self.data = data
         self.pos = 0
         self.items = 0
+        self.max_items = _MAX_ITEMS if max_items is None else min(_MAX_ITEMS, max_items)
 
     def take(self, n: int) -> memoryview:
         end = self.pos + n
@@ -143,7 +150,7 @@ class _Reader:
 
     def value(self, depth: int = 0) -> Any:
         self.items += 1
-        if self.items > _MAX_ITEMS or depth > _MAX_DEPTH:
+        if self.items > self.max_items or depth > _MAX_DEPTH:
             raise _HandOver
         b = self.take(1)[0]
         if b <= 0x7F:
@@ -192,10 +199,35 @@ class _Reader:
         return out
 
 
-def unpackb(data: bytes | bytearray | memoryview) -> Any:
-    """Unpack; large payloads keep large bins as zero-copy memoryviews into ``data``."""
+class _Counter:
+    """msgpack's list and map hook: sums the lengths of the containers built, stops past ``limit``.
+
+    An empty container counts as one (it is an object built too). msgpack builds containers inner
+    first, so the sum is checked before any outer container is built: the work done is at most
+    ``limit`` items plus the scalars of one container (at most ``limit`` too).
+    """
+
+    __slots__ = ("items", "limit")
+
+    def __init__(self, limit: int) -> None:
+        self.items = 0
+        self.limit = limit
+
+    def __call__(self, container: Any) -> Any:
+        self.items += len(container) or 1
+        if self.items > self.limit:
+            raise TooManyItems(f"the payload holds more than {self.limit} items")
+        return container
+
+
+def unpackb(data: bytes | bytearray | memoryview, *, max_items: int | None = None) -> Any:
+    """Unpack; large payloads keep large bins as zero-copy memoryviews into ``data``.
+
+    With ``max_items``, a payload holding more items is refused with ``TooManyItems`` (or msgpack's
+    ``ValueError`` "... exceeds max_array_len") before more than about twice that many are built.
+    """
     if len(data) >= ZERO_COPY_MIN_PAYLOAD:
-        reader = _Reader(memoryview(data).cast("B"))
+        reader = _Reader(memoryview(data).cast("B"), max_items)
         try:
             value = reader.value()
         except _HandOver:
@@ -204,4 +236,8 @@ def unpackb(data: bytes | bytearray | memoryview) -> Any:
             if reader.pos != len(data):
                 raise ValueError(f"{len(data) - reader.pos} bytes of extra data after the msgpack value")
             return value
-    return msgpack.unpackb(data, raw=False, strict_map_key=False)
+    if max_items is None:
+        return msgpack.unpackb(data, raw=False, strict_map_key=False)
+    count = _Counter(max_items)
+    return msgpack.unpackb(data, raw=False, strict_map_key=False, max_array_len=max_items, max_map_len=max_items,
+                           list_hook=count, object_hook=count)

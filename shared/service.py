@@ -146,8 +146,9 @@ async def serve(service: Service, settings: ServiceSettings, stop: asyncio.Event
     try:
         async with service.lifespan(settings, session) as state:
             server = SkillServer(session, settings.keys, service.skills, state=state,
-                                 max_payload_bytes=settings.max_payload_bytes,
-                                 max_concurrency=settings.max_concurrency, worker_threads=settings.worker_threads)
+                                 max_payload_bytes=settings.max_payload_bytes, max_items=settings.max_items,
+                                 max_depth=settings.max_depth, max_concurrency=settings.max_concurrency,
+                                 max_queued=settings.max_queued, worker_threads=settings.worker_threads)
             await server.start()
             log.info("service %s ready: %d skills for %s", service.name, len(service.skills), settings.keys.prefix)
             if ready is not None:

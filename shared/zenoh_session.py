@@ -43,6 +43,10 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
         config.insert_json5("listen/endpoints", json.dumps(settings.zenoh_listen))
     config.insert_json5("scouting/multicast/enabled", json.dumps(settings.zenoh_multicast))
     config.insert_json5("transport/link/tx/lease", json.dumps(settings.zenoh_lease_ms))
+    # zenoh reassembles a fragmented message up to this size and drops a larger one unread (the
+    # session lives on); its default is 1 GiB. Messages through shared memory are not bounded
+    # here: the skill server checks their size before it copies them.
+    config.insert_json5("transport/link/rx/max_message_size", json.dumps(settings.rx_max_message_bytes))
     if not shm_enabled(settings):
         config.insert_json5("transport/shared_memory/enabled", "false")
     if settings.zenoh_admin:

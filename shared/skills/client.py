@@ -9,6 +9,8 @@ call id, so a planning skill does not keep driving the robot for a caller that h
 
 Large payloads go through zenoh as they are; a skill stages a large reply in zenoh's shared memory
 when zenoh SHM is on (``AGENTVLN_ZENOH_SHM``), so a caller on the same host maps it, not copies it.
+A reply is decoded with bounded work too (``max_reply_bytes``, ``max_reply_items``): whatever
+answers on a skill's key is not trusted to be the skill (docs/security.md).
 """
 
 from __future__ import annotations
@@ -25,7 +27,15 @@ from typing import Any, TypeVar, overload
 import zenoh
 from pydantic import BaseModel, ValidationError
 
-from agentvln.shared.codec import CodecError, Encoding, decode, encode_message, parse_encoding
+from agentvln.shared.codec import (
+    DEFAULT_MAX_DEPTH,
+    CodecError,
+    Encoding,
+    check_size,
+    decode,
+    encode_message,
+    parse_encoding,
+)
 from agentvln.shared.keys import Keys
 from agentvln.shared.skills.errors import (
     SkillBadReply,
@@ -52,6 +62,10 @@ ModelT = TypeVar("ModelT", bound=BaseModel)
 _INPUT_CODES = {c.value for c in (ErrorCode.MALFORMED_PAYLOAD, ErrorCode.INVALID_INPUT, ErrorCode.PAYLOAD_TOO_LARGE,
                                   ErrorCode.UNSUPPORTED_ENCODING, ErrorCode.BAD_PARAMETERS)}
 _GRACE_S = 1.0  # beyond the zenoh timeout, in case the query is never finalised
+DEFAULT_MAX_REPLY_BYTES = 256 * 1024 * 1024
+"""Largest reply decoded (a 4096 x 4096 RGB-D frame from the demo's ``frame`` is 117 MB)."""
+DEFAULT_MAX_REPLY_ITEMS = 2_000_000
+"""Most items a reply may hold (twenty times what a request may: replies carry event and task lists)."""
 _ZENOH_ENCODING = {e: zenoh.Encoding(e.value) for e in Encoding}
 
 
@@ -101,9 +115,13 @@ async def gather_replies(start: Callable[[zenoh.handlers.Callback], Any], timeou
 class SkillClient:
     """Calls, describes and discovers the skills of one robot over a session it does not own."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+    def __init__(self, session: zenoh.Session, keys: Keys, *, max_reply_bytes: int = DEFAULT_MAX_REPLY_BYTES,
+                 max_reply_items: int = DEFAULT_MAX_REPLY_ITEMS, max_reply_depth: int = DEFAULT_MAX_DEPTH) -> None:
         self.session = session
         self.keys = keys
+        self.max_reply_bytes = max_reply_bytes
+        self.max_reply_items = max_reply_items
+        self.max_reply_depth = max_reply_depth
         self._id_prefix = uuid.uuid4().hex[:16]  # call ids: unique per client, cheap per call
         self._ids = itertools.count()
         self._refs: dict[str, SkillRef] = {}  # "service/skill" -> its ref (a pure function of the name)
@@ -303,10 +321,15 @@ class SkillClient:
         sample = reply.ok
         assert sample is not None  # a reply is either an error or a sample
         try:
-            value = decode(sample.payload.to_bytes(), parse_encoding(str(sample.encoding)), max_bytes=1 << 34)
+            check_size(len(sample.payload), self.max_reply_bytes)  # before the copy
+            value = decode(sample.payload.to_bytes(), parse_encoding(str(sample.encoding)),
+                           max_bytes=self.max_reply_bytes, max_items=self.max_reply_items,
+                           max_depth=self.max_reply_depth)
             return output.model_validate(value) if output is not None else value
         except (CodecError, ValidationError) as exc:
             raise SkillBadReply(name, f"unexpected reply: {exc}") from None
+        except RecursionError:
+            raise SkillBadReply(name, "unexpected reply: nested too deeply") from None
 
     async def _cancel_quietly(self, ref: SkillRef, call_id: str) -> None:
         try:

@@ -46,6 +46,7 @@ class ErrorCode(str, Enum):
     CANCELLED = "cancelled"
     SHUTTING_DOWN = "shutting_down"
     INVALID_OUTPUT = "invalid_output"
+    OVERLOADED = "overloaded"
 
 
 class SkillErrorBody(BaseModel):

@@ -10,6 +10,12 @@ on zenoh's own thread (that would stall the whole session). Every query is answe
 exactly once - a reply or a JSON ``reply_err`` - and then finalised, so a caller never waits for a
 reply that is not coming. Large replies are staged in zenoh's shared memory when it is on
 (``zenoh_session.outgoing``).
+
+Work per request is bounded before it starts (docs/security.md): the payload's size is checked
+before it is copied; every call, async or def, first takes one of ``max_concurrency`` slots (at
+most ``max_queued`` more wait for one, the rest are answered ``overloaded``); only then is the
+payload decoded, with bounded items and depth (``codec.decode``), and a large payload of an async
+skill is decoded on a decode thread, not on the event loop its control loops share.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import queue
 import threading
 import time
 import uuid
+from collections import deque
 from collections.abc import Callable, Iterable
 from typing import Any
 
@@ -28,9 +35,12 @@ import zenoh
 from pydantic import BaseModel, ValidationError
 
 from agentvln.shared.codec import (
+    DEFAULT_MAX_DEPTH,
+    DEFAULT_MAX_ITEMS,
     DEFAULT_MAX_PAYLOAD_BYTES,
     CodecError,
     Encoding,
+    check_size,
     decode,
     encode_message,
     parse_encoding,
@@ -52,16 +62,33 @@ from agentvln.shared.zenoh_session import outgoing
 log = logging.getLogger(__name__)
 _JSON = zenoh.Encoding.APPLICATION_JSON
 _ZENOH_ENCODING = {Encoding.JSON: _JSON, Encoding.MSGPACK: zenoh.Encoding(Encoding.MSGPACK.value)}
+INLINE_DECODE_MAX_BYTES = 8 * 1024
+"""An async skill's payload up to this size is decoded on the event loop (a millisecond at most:
+no hand-over for the small calls that are most of them); a larger one on a decode thread."""
+_Prepared = tuple[Encoding, BaseModel, SkillContext]
 
 
 class _Reply:
-    """One query's single answer; the first reply wins, later ones are dropped."""
+    """One query's single answer; the first reply wins, later ones are dropped.
+
+    It also holds the call's concurrency slot, if it took one: ``release()`` gives it back (once).
+    """
 
     def __init__(self, query: zenoh.Query, key: zenoh.KeyExpr) -> None:
         self.query = query
         self.key = key
         self._lock = threading.Lock()
         self._done = False
+        self._release: Callable[[], None] | None = None
+
+    def hold(self, release: Callable[[], None]) -> None:
+        self._release = release
+
+    def release(self) -> None:
+        with self._lock:
+            release, self._release = self._release, None
+        if release is not None:
+            release()
 
     def _claim(self) -> bool:
         with self._lock:
@@ -93,6 +120,48 @@ def _call_id(given: str | None) -> str:
         return check_segment(given, "call_id")
     except ValueError as exc:
         raise SkillError(ErrorCode.BAD_PARAMETERS.value, str(exc)) from None
+
+
+class _Admission:
+    """At most ``slots`` calls run at once and at most ``queued`` more wait, first come first
+    served; the rest are refused at once. Thread-safe: zenoh threads enter, any thread leaves.
+
+    A waiting call holds only its zenoh query (its payload is not copied or decoded until it runs).
+    """
+
+    def __init__(self, slots: int, queued: int) -> None:
+        self._lock = threading.Lock()
+        self._free = slots
+        self._queued = queued
+        self._waiting: deque[tuple[Callable[[], None], _Reply]] = deque()
+
+    def enter(self, start: Callable[[], None], reply: _Reply) -> bool:
+        """Run ``start`` now or once a slot frees up (it must not raise); False: refused."""
+        with self._lock:
+            if self._free <= 0:
+                if len(self._waiting) >= self._queued:
+                    return False
+                self._waiting.append((start, reply))
+                return True
+            self._free -= 1
+        start()
+        return True
+
+    def leave(self) -> None:
+        """A call ended: its slot goes to the first waiting call, or back to the pool."""
+        with self._lock:
+            if not self._waiting:
+                self._free += 1
+                return
+            start, _ = self._waiting.popleft()
+        start()
+
+    def drain(self) -> list[_Reply]:
+        """Take every waiting call out (on close), for the caller to answer."""
+        with self._lock:
+            waiting = [reply for _, reply in self._waiting]
+            self._waiting.clear()
+        return waiting
 
 
 class _Workers(concurrent.futures.Executor):
@@ -159,14 +228,19 @@ class SkillServer:
 
     def __init__(self, session: zenoh.Session, keys: Keys, skills: Iterable[Skill[Any, Any]], *,
                  state: Any = None, max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES,
-                 max_concurrency: int = 64, worker_threads: int = 4) -> None:
+                 max_items: int = DEFAULT_MAX_ITEMS, max_depth: int = DEFAULT_MAX_DEPTH,
+                 max_concurrency: int = 64, max_queued: int = 64, worker_threads: int = 4,
+                 decode_threads: int = 2) -> None:
         self.session = session
         self.keys = keys
         self.skills = list(skills)
         self.state = state
         self.max_payload_bytes = max_payload_bytes
-        self._slots = asyncio.Semaphore(max_concurrency)
+        self.max_items = max_items
+        self.max_depth = max_depth
+        self._admission = _Admission(max_concurrency, max_queued)
         self._executor = _Workers(worker_threads, "skill-worker")
+        self._decoder = _Workers(decode_threads, "skill-decode")  # large async-skill payloads
         self._loop: asyncio.AbstractEventLoop | None = None
         self._entities: list[Any] = []
         self._inflight: dict[str, SkillContext] = {}  # call id -> its context, for ?cancel
@@ -195,6 +269,8 @@ class SkillServer:
             except zenoh.ZError:  # the session may already be closed
                 pass
         self._entities.clear()
+        for reply in self._admission.drain():  # waiting for a slot: they never start
+            reply.err(ErrorCode.SHUTTING_DOWN.value, "the service is shutting down")
         for ctx in list(self._inflight.values()):
             ctx.cancel()
         if self._jobs:
@@ -209,6 +285,7 @@ class SkillServer:
                 task.cancel()
             await asyncio.gather(*pending, return_exceptions=True)
         self._executor.shutdown(wait=False, cancel_futures=True)
+        self._decoder.shutdown(wait=False, cancel_futures=True)
 
     # -- query path --------------------------------------------------------------------------
 
@@ -217,9 +294,10 @@ class SkillServer:
         key_expr = zenoh.KeyExpr(key)
 
         def on_query(query: zenoh.Query) -> None:
-            """On a zenoh thread: answer control queries at once, hand calls to the loop or a worker.
+            """On a zenoh thread: answer control queries at once, admit calls and hand them over.
 
             ``describe`` and ``cancel`` never wait behind busy handlers (a cancel is a safety path).
+            A call over the size limit is refused here, before its payload is copied.
             """
             reply = _Reply(query, key_expr)
             try:
@@ -230,35 +308,81 @@ class SkillServer:
                 if PARAM_CANCEL in params:
                     reply.ok(self._cancel(skill, params.get(PARAM_CANCEL) or "").model_dump_json().encode(), Encoding.JSON)
                     return
-                loop = self._loop
-                if loop is None or loop.is_closed() or self._closing:
+                if self._loop is None or self._loop.is_closed() or self._closing:
                     reply.err(ErrorCode.SHUTTING_DOWN.value, "the service is shutting down")
                     return
-                if skill.blocking:  # a def handler: straight to a worker thread, no event loop in between
-                    job = self._executor.submit(self._answer_sync, skill, query, reply)
-                    self._jobs[job] = reply
-                    job.add_done_callback(self._job_done)
-                    return
-                loop.call_soon_threadsafe(self._spawn, skill, query, reply)
-            except RuntimeError:  # the loop or the executor closed between the check and the call
-                reply.err(ErrorCode.SHUTTING_DOWN.value, "the service is shutting down")
+                payload = query.payload
+                check_size(len(payload) if payload is not None else 0, self.max_payload_bytes)
+                if not self._admission.enter(lambda: self._start(skill, query, reply), reply):
+                    reply.err(ErrorCode.OVERLOADED.value, "the service is handling as many calls as it takes; "
+                                                          "try again later")
+            except CodecError as exc:
+                reply.err(exc.code, exc.detail)
             except Exception as exc:  # never leave a query unanswered
                 log.exception("control query on %s failed", key)
                 reply.err(ErrorCode.SKILL_FAILED.value, f"{type(exc).__name__}: {exc}")
 
         return on_query
 
-    def _job_done(self, job: concurrent.futures.Future[None]) -> None:
-        self._jobs.pop(job, None)
+    def _start(self, skill: Skill[Any, Any], query: zenoh.Query, reply: _Reply) -> None:
+        """Start an admitted call (it holds a slot): to a worker, the decode pool or the loop. Never raises."""
+        reply.hold(self._admission.leave)
+        loop = self._loop
+        try:
+            if loop is None or loop.is_closed() or self._closing:
+                raise RuntimeError("closed")
+            if skill.blocking:  # a def handler: straight to a worker thread, no event loop in between
+                self._track(self._executor.submit(self._answer_sync, skill, query, reply), reply)
+            elif query.payload is not None and len(query.payload) > INLINE_DECODE_MAX_BYTES:
+                self._track(self._decoder.submit(self._prepare_for_loop, skill, query, reply, loop), reply)
+            else:
+                loop.call_soon_threadsafe(self._spawn, skill, query, reply, None)
+        except RuntimeError:  # the loop or the executor closed between the check and the call
+            reply.err(ErrorCode.SHUTTING_DOWN.value, "the service is shutting down")
+            reply.release()
+        except Exception as exc:  # never leave a query unanswered, nor its slot taken
+            log.exception("starting a call of %s failed", skill.qualified_name)
+            reply.err(ErrorCode.SKILL_FAILED.value, f"{type(exc).__name__}: {exc}")
+            reply.release()
 
-    def _spawn(self, skill: Skill[Any, Any], query: zenoh.Query, reply: _Reply) -> None:
-        task = asyncio.ensure_future(self._answer(skill, query, reply))
+    def _track(self, job: concurrent.futures.Future[None], reply: _Reply) -> None:
+        self._jobs[job] = reply
+        job.add_done_callback(self._job_done)
+
+    def _job_done(self, job: concurrent.futures.Future[None]) -> None:
+        self._jobs.pop(job, None)  # a job cancelled by close() was answered there; its slot no longer matters
+
+    def _prepare_for_loop(self, skill: Skill[Any, Any], query: zenoh.Query, reply: _Reply,
+                          loop: asyncio.AbstractEventLoop) -> None:
+        """On a decode thread: decode and validate a large payload, then hand the call to the loop."""
+        try:
+            prepared = self._prepare(skill, query)
+        except Exception as exc:
+            self._fail(skill, reply, exc)
+            reply.release()
+            return
+        try:
+            loop.call_soon_threadsafe(self._spawn, skill, query, reply, prepared)
+        except RuntimeError:  # the loop has closed
+            self._inflight.pop(prepared[2].call_id, None)
+            reply.err(ErrorCode.SHUTTING_DOWN.value, "the service is shutting down")
+            reply.release()
+
+    def _spawn(self, skill: Skill[Any, Any], query: zenoh.Query, reply: _Reply, prepared: _Prepared | None) -> None:
+        if self._closing:  # close() has already gathered the tasks it waits for
+            if prepared is not None:
+                self._inflight.pop(prepared[2].call_id, None)
+            reply.err(ErrorCode.SHUTTING_DOWN.value, "the service is shutting down")
+            reply.release()
+            return
+        task = asyncio.ensure_future(self._answer(skill, query, reply, prepared))
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
 
-    async def _answer(self, skill: Skill[Any, Any], query: zenoh.Query, reply: _Reply) -> None:
+    async def _answer(self, skill: Skill[Any, Any], query: zenoh.Query, reply: _Reply,
+                      prepared: _Prepared | None) -> None:
         try:
-            await self._run(skill, query, reply)
+            await self._run(skill, prepared or self._prepare(skill, query), reply)
         except asyncio.CancelledError:
             reply.err(ErrorCode.SHUTTING_DOWN.value, "the service is shutting down")
             raise
@@ -266,6 +390,7 @@ class SkillServer:
             self._fail(skill, reply, exc)
         finally:
             reply.err(ErrorCode.SKILL_FAILED.value, "the skill ended without replying")  # no-op if answered
+            reply.release()
 
     def _answer_sync(self, skill: Skill[Any, Any], query: zenoh.Query, reply: _Reply) -> None:
         """On a worker thread: a def handler's whole call, with no event loop in between."""
@@ -282,6 +407,7 @@ class SkillServer:
             self._fail(skill, reply, exc)
         finally:
             reply.err(ErrorCode.SKILL_FAILED.value, "the skill ended without replying")  # no-op if answered
+            reply.release()
 
     def _fail(self, skill: Skill[Any, Any], reply: _Reply, exc: Exception) -> None:
         if isinstance(exc, SkillError):
@@ -302,14 +428,22 @@ class SkillServer:
                 ctx.cancel()
         return CancelReply(cancelled=hits)
 
-    def _prepare(self, skill: Skill[Any, Any], query: zenoh.Query
-                 ) -> tuple[Encoding, BaseModel, SkillContext]:
-        """Decode and validate the request, and register the call (thread-safe)."""
+    def _prepare(self, skill: Skill[Any, Any], query: zenoh.Query) -> _Prepared:
+        """Decode and validate the request with bounded work, and register the call (thread-safe).
+
+        A payload that makes a validator recurse too deeply is malformed, not a handler's bug.
+        """
         call_id = _call_id(query.parameters.get(PARAM_CALL_ID))
         encoding = parse_encoding(str(query.encoding) if query.encoding is not None else None)
         payload = query.payload
         raw = payload.to_bytes() if payload is not None else b""
-        request = self._validate_input(skill, decode(raw, encoding, max_bytes=self.max_payload_bytes))
+        value = decode(raw, encoding, max_bytes=self.max_payload_bytes, max_items=self.max_items,
+                       max_depth=self.max_depth)
+        del raw
+        try:
+            request = self._validate_input(skill, value)
+        except RecursionError:
+            raise CodecError(ErrorCode.MALFORMED_PAYLOAD.value, "the payload is nested too deeply") from None
         ctx = SkillContext(skill, call_id, self.state, self._publisher(skill, call_id))
         if self._inflight.setdefault(call_id, ctx) is not ctx:  # setdefault: one atomic step under the GIL
             raise SkillError(ErrorCode.BAD_PARAMETERS.value, f"call_id {call_id!r} is already in flight")
@@ -319,13 +453,12 @@ class SkillServer:
         message = encode_message(self._validate_output(skill, result), encoding)
         reply.ok(outgoing(message), encoding)
 
-    async def _run(self, skill: Skill[Any, Any], query: zenoh.Query, reply: _Reply) -> None:
-        encoding, request, ctx = self._prepare(skill, query)
+    async def _run(self, skill: Skill[Any, Any], prepared: _Prepared, reply: _Reply) -> None:
+        encoding, request, ctx = prepared
         try:
-            async with self._slots:
-                started = time.perf_counter()
-                result = await skill.invoke(request, ctx, self._run_blocking)
-                log.debug("%s %s took %.1f ms", skill.qualified_name, ctx.call_id, (time.perf_counter() - started) * 1e3)
+            started = time.perf_counter()
+            result = await skill.invoke(request, ctx, self._run_blocking)
+            log.debug("%s %s took %.1f ms", skill.qualified_name, ctx.call_id, (time.perf_counter() - started) * 1e3)
         finally:
             self._inflight.pop(ctx.call_id, None)
         self._send(skill, result, encoding, reply)

@@ -109,3 +109,58 @@ def test_blobs_are_raw_in_msgpack_and_standard_base64_in_json(encoding: Encoding
         assert base64.b64encode(data).decode() in wire.decode()
     with pytest.raises(ValueError):
         BlobHolder.model_validate({"blob": "not base64!"})
+
+
+# -- bounded work: items and depth (docs/security.md) ------------------------------------------
+
+def _nested(inner: int, outer: int, item: bytes = b"\x80") -> bytes:
+    one = b"\xdd" + inner.to_bytes(4, "big") + item * inner
+    return b"\xdd" + outer.to_bytes(4, "big") + one * outer
+
+
+@pytest.mark.parametrize(("data", "encoding"), [
+    (b"\xdd" + (200_000).to_bytes(4, "big") + b"\x80" * 200_000, Encoding.MSGPACK),  # one long array
+    (_nested(600, 400), Encoding.MSGPACK),                  # many short arrays of empty maps
+    (_nested(600, 400, b"\x90"), Encoding.MSGPACK),         # ... of empty arrays
+    (_nested(600, 400, b"\xa2ab"), Encoding.MSGPACK),       # ... of small strings
+    (msgpack.packb([{"k": [1, 2]}] * 60_000), Encoding.MSGPACK),
+    (b"[" + b"{}," * 100_000 + b"{}]", Encoding.JSON),
+    (b'{"a": [' + b"1," * 100_000 + b"1]}", Encoding.JSON),
+])
+def test_too_many_items_are_refused_as_too_large(data: bytes, encoding: Encoding) -> None:
+    with pytest.raises(CodecError) as exc:
+        decode(data, encoding, max_items=100_000)
+    assert exc.value.code == "payload_too_large" and "100000" in exc.value.detail
+
+
+@pytest.mark.parametrize("encoding", list(Encoding))
+def test_payloads_within_the_item_limit_decode(encoding: Encoding) -> None:
+    value = {"points": [[float(i), 1.5] for i in range(30_000)], "label": "a, b: [c]"}
+    assert decode(encode(value, encoding), encoding, max_items=100_000) == value
+
+
+@pytest.mark.parametrize(("data", "encoding"), [
+    (b"\x91" * 33 + b"\xc0", Encoding.MSGPACK),
+    (b"\x81\xa1k" * 40 + b"\xc0", Encoding.MSGPACK),
+    (b"\x91" * 2000 + b"\xc0", Encoding.MSGPACK),     # past msgpack's own stack
+    (b"[" * 33 + b"]" * 33, Encoding.JSON),
+    (b"[" * 50_000 + b"]" * 50_000, Encoding.JSON),  # past Python's recursion limit
+])
+def test_deep_nesting_is_malformed(data: bytes, encoding: Encoding) -> None:
+    with pytest.raises(CodecError) as exc:
+        decode(data, encoding, max_depth=32)
+    assert exc.value.code == "malformed_payload"
+
+
+@pytest.mark.parametrize("encoding", list(Encoding))
+def test_nesting_up_to_the_limit_decodes(encoding: Encoding) -> None:
+    value: object = 1
+    for _ in range(31):
+        value = [value]
+    assert decode(encode(value, encoding), encoding, max_depth=32) == value
+
+
+def test_a_large_frame_payload_is_not_slowed_by_the_limits() -> None:
+    frame = {"rgb": {"dtype": "uint8", "shape": [480, 640, 3], "data": bytes(480 * 640 * 3)}, "seq": 1}
+    back = decode(msgpack.packb(frame), Encoding.MSGPACK, max_items=100)
+    assert isinstance(back["rgb"]["data"], memoryview) and back["seq"] == 1  # still zero-copy
