@@ -14,6 +14,8 @@ from __future__ import annotations
 import gzip
 import json
 import math
+import os
+from collections import OrderedDict
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal
@@ -24,6 +26,7 @@ from pydantic import BaseModel, Field, ValidationError
 from agentvln.services.sim.generator import generate, scene_id_for, seed_of
 from agentvln.services.sim.instructions import generate_instruction, goal_candidates, goal_point
 from agentvln.services.sim.navigation import NavGrid, path_length
+from agentvln.shared.files import AllowedFiles, read_bounded
 from agentvln.shared.geometry import subdivide
 from agentvln.services.sim.scene import Scene
 
@@ -111,28 +114,65 @@ class EpisodeFile(BaseModel):
     episodes: list[Episode]
 
 
-def load_episodes(path: Path) -> list[Episode]:
-    """Read an R2R-CE episode file, with a clear error for anything unreadable or malformed."""
-    path = Path(path)
+def load_episodes(path: Path, max_bytes: int = MAX_EPISODE_FILE_BYTES) -> list[Episode]:
+    """Read an R2R-CE episode file, with a clear error for anything unreadable, too large or malformed."""
+    return parse_episodes(read_bounded(Path(path), max_bytes, "episode file"), str(path))
+
+
+def parse_episodes(raw: bytes, name: str) -> list[Episode]:
+    """Episodes from a file's (decompressed) bytes; ``name`` is how errors call the file."""
     try:
-        size = path.stat().st_size
-        if size > MAX_EPISODE_FILE_BYTES:
-            raise ValueError(f"{path} is {size} bytes; the limit is {MAX_EPISODE_FILE_BYTES}")
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise ValueError(f"cannot read episode file {path}: {exc.strerror}") from None
-    try:
-        if raw[:2] == b"\x1f\x8b":
-            raw = gzip.decompress(raw)
         data = json.loads(raw)
-    except (OSError, EOFError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"episode file {path} is not (gzipped) JSON: {exc}") from None
+    except RecursionError:
+        raise ValueError(f"episode file {name} is not (gzipped) JSON: nested too deeply") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"episode file {name} is not (gzipped) JSON: {exc}") from None
     try:
         return EpisodeFile.model_validate(data).episodes
     except ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(map(str, first["loc"]))
-        raise ValueError(f"episode file {path} is malformed at {where}: {first['msg']}") from None
+        raise ValueError(f"episode file {name} is malformed at {where}: {first['msg']}") from None
+    except RecursionError:
+        raise ValueError(f"episode file {name} is malformed: nested too deeply") from None
+
+
+class EpisodeFiles:
+    """The episode files ``reset`` reads on a peer's request, each parsed once.
+
+    Only files ``allowed`` takes are opened (``FileRefused``, ``FileTooLarge`` otherwise); the cache
+    is keyed by the real file, its size and modification time (a ``../`` spelling of a file is that
+    file, an edited file is read again) and keeps the ``cache_files`` most recently used.
+    """
+
+    def __init__(self, allowed: AllowedFiles, cache_files: int = 4) -> None:
+        self.allowed = allowed
+        self.cache_files = cache_files
+        self._cache: OrderedDict[tuple[Path, int, int], dict[str, Episode]] = OrderedDict()
+
+    def episode(self, requested: str | Path, episode_id: str) -> Episode:
+        """Raises ``FileRefused``/``FileTooLarge``/``ValueError`` for the file, ``KeyError`` for the id."""
+        real = self.allowed.resolve(requested)
+        info = os.stat(real)
+        key = (real, info.st_size, info.st_mtime_ns)
+        episodes = self._cache.get(key)
+        if episodes is None:
+            raw = self.allowed.read(real)
+            episodes = {str(e.episode_id): e for e in parse_episodes(raw, self.allowed.shown(real))}
+            del raw
+            self._cache[key] = episodes
+            while len(self._cache) > self.cache_files:
+                self._cache.popitem(last=False)
+        else:
+            self._cache.move_to_end(key)
+        try:
+            return episodes[str(episode_id)]
+        except KeyError:
+            raise KeyError(f"no episode {episode_id!r} in {self.allowed.shown(real)}") from None
+
+    @property
+    def cached(self) -> int:
+        return len(self._cache)
 
 
 def save_episodes(path: Path, episodes: list[Episode]) -> None:
@@ -214,5 +254,5 @@ def scene_for(episode: Episode) -> Scene:
     return generate(seed_of(episode.scene_key))
 
 
-__all__ = ["Episode", "EpisodeFile", "generate_split", "load_episodes", "save_episodes", "scene_episodes",
-           "scene_for", "scene_id_for"]
+__all__ = ["Episode", "EpisodeFile", "EpisodeFiles", "generate_split", "load_episodes", "parse_episodes",
+           "save_episodes", "scene_episodes", "scene_for", "scene_id_for"]

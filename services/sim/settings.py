@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import Field
-from pydantic_settings import SettingsConfigDict
+from pydantic import Field, field_validator
+from pydantic_settings import NoDecode, SettingsConfigDict
 
+from agentvln.services.sim.episodes import MAX_EPISODE_FILE_BYTES
 from agentvln.shared.config import ServiceSettings
 
 
@@ -16,6 +17,12 @@ class SimSettings(ServiceSettings):
 
     scene: str = Field(default="apt1-000000", description="scene loaded at start (until a reset)")
     episodes_file: Path | None = Field(default=None, description="R2R-CE episode file that `reset` reads ids from")
+    episodes_dirs: Annotated[list[Path], NoDecode] = Field(
+        default_factory=list, description="folders whose episode files a `reset` request may name (comma "
+                                          "separated); besides these only `episodes_file` is opened")
+    episodes_max_bytes: int = Field(default=MAX_EPISODE_FILE_BYTES, ge=1024,
+                                    description="largest episode file read, as stored and decompressed")
+    episodes_cache_files: int = Field(default=4, ge=1, le=64, description="episode files kept parsed")
     width: int = Field(default=640, ge=32, le=1920)
     height: int = Field(default=480, ge=32, le=1080)
     hfov_deg: float = Field(default=110.0, gt=10, lt=170)
@@ -38,3 +45,10 @@ class SimSettings(ServiceSettings):
     drive_frame_hz: float = Field(default=5.0, ge=0, le=30,
                                   description="velocity mode: frames per second on sensor/rgbd while the body "
                                               "moves (0: none), plus one when it comes to rest")
+
+    @field_validator("episodes_dirs", mode="before")
+    @classmethod
+    def _split_dirs(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            return [part.strip() for part in value.split(",") if part.strip()]
+        return value

@@ -7,13 +7,13 @@ never interleave inside the simulator.
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 from agentvln.services.sim.state import SimState
 from agentvln.shared.contracts.body import (ActRequest, ActResult, BodyError, DriveRequest, DriveResult, Observation,
                                             ObserveRequest, observation)
 from agentvln.shared.contracts.sim import (ResetRequest, ResetResult, SimError, TopdownRequest, TopdownResult, Truth,
                                            TruthRequest)
+from agentvln.shared.files import FileRefused, FileTooLarge
 from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
 
 skills = SkillSet("sim")
@@ -93,7 +93,7 @@ async def reset(request: ResetRequest, ctx: SkillContext) -> ResetResult:
                 path = request.episodes_file or state.settings.episodes_file
                 if path is None:
                     raise SkillError(SimError.NO_EPISODES_FILE, "give episodes_file (none is configured)")
-                episode = world.episode_from(Path(path), str(request.episode_id))
+                episode = state.episodes.episode(path, str(request.episode_id))
                 world.load_episode(episode)
             else:
                 assert request.scene_id is not None
@@ -102,6 +102,11 @@ async def reset(request: ResetRequest, ctx: SkillContext) -> ResetResult:
                            pose.yaw if pose else 0.0)
         except KeyError as exc:
             raise SkillError(SimError.UNKNOWN_EPISODE, str(exc.args[0])) from None
+        except FileRefused as exc:
+            raise SkillError(SimError.EPISODES_FILE_REFUSED, f"{exc} (episodes_dirs, or the episodes_file setting)"
+                             ) from None
+        except FileTooLarge as exc:
+            raise SkillError(SimError.EPISODES_FILE_TOO_LARGE, str(exc)) from None
         except ValueError as exc:
             raise SkillError(SimError.BAD_RESET, str(exc)) from None
         assert world.scene is not None

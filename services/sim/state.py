@@ -13,10 +13,12 @@ from typing import TypeVar
 
 import zenoh
 from agentvln.shared.contracts.body import BodyError, VelocityCommand
+from agentvln.services.sim.episodes import EpisodeFiles
 from agentvln.services.sim.mjcf import CameraSpec
 from agentvln.services.sim.settings import SimSettings
 from agentvln.services.sim.world import SimWorld
 from agentvln.shared.codec import Encoding, encode
+from agentvln.shared.files import AllowedFiles
 from agentvln.shared.messages import BodyCommand, BodyState
 from agentvln.shared.skills import SkillError
 from agentvln.shared.zenoh_session import subscribe_estop, subscribe_velocity
@@ -37,6 +39,9 @@ class SimState:
                               forward_step=settings.forward_step, turn_step=math.radians(settings.turn_step_deg),
                               noise_factor=settings.noise_factor, noise_seed=settings.noise_seed,
                               sliding=settings.sliding)
+        self.episodes = EpisodeFiles(AllowedFiles.of(settings.episodes_dirs, [settings.episodes_file],
+                                                     max_bytes=settings.episodes_max_bytes, what="episodes_file"),
+                                     settings.episodes_cache_files)
         self.estop = False
         self.v = self.omega = 0.0
         self._last_command = 0.0

@@ -14,13 +14,12 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from functools import lru_cache
-from pathlib import Path
 
 import numpy as np
 
 from agentvln.shared.contracts.sim import Truth
 from agentvln.services.sim.body import Body, MoveResult, noise_scale
-from agentvln.services.sim.episodes import SUCCESS_RADIUS, Episode, load_episodes
+from agentvln.services.sim.episodes import SUCCESS_RADIUS, Episode
 from agentvln.services.sim.generator import generate, seed_of
 from agentvln.services.sim.mjcf import CameraSpec, to_mjcf
 from agentvln.services.sim.navigation import NavGrid
@@ -71,7 +70,6 @@ class SimWorld:
         self._oracle = math.inf
         self._frame_cache: tuple[tuple[float, float, float, bool], RGBDFrame] | None = None
         self.recent: deque[RGBDFrame] = deque(maxlen=8)  # the last frames rendered, for observe {"seq": n}
-        self._episode_files: dict[Path, dict[str, Episode]] = {}
         self.geometry = BodyGeometry(camera_height=self.camera.height_m, radius=self.radius,
                                      forward_step=self.forward_step, turn_step_deg=round(math.degrees(self.turn_step), 9))
 
@@ -107,15 +105,6 @@ class SimWorld:
     def load_episode(self, episode: Episode) -> None:
         x, y, yaw = episode.start
         self.load(episode.scene_key, x, y, yaw, episode)
-
-    def episode_from(self, path: Path, episode_id: str) -> Episode:
-        path = Path(path)
-        if path not in self._episode_files:
-            self._episode_files[path] = {str(e.episode_id): e for e in load_episodes(path)}
-        try:
-            return self._episode_files[path][str(episode_id)]
-        except KeyError:
-            raise KeyError(f"no episode {episode_id!r} in {path}") from None
 
     # -- sensing ------------------------------------------------------------------------------
 

@@ -21,6 +21,8 @@ class SimError(str, Enum):
     NO_EPISODES_FILE = "no_episodes_file"
     UNKNOWN_EPISODE = "unknown_episode"
     BAD_RESET = "bad_reset"
+    EPISODES_FILE_REFUSED = "episodes_file_refused"
+    EPISODES_FILE_TOO_LARGE = "episodes_file_too_large"
 
 
 class Pose2D(BaseModel):
@@ -39,7 +41,9 @@ class ResetRequest(BaseModel):
     """Load an episode (by id, from ``episodes_file`` or the service's configured file), or a scene and pose."""
 
     episode_id: str | int | None = None
-    episodes_file: str | None = Field(default=None, description="R2R-CE .json(.gz) path readable by the service")
+    episodes_file: str | None = Field(default=None, max_length=4096,
+                                      description="R2R-CE .json(.gz) file under the service's episode folders "
+                                                  "(absolute, or relative to one of them), or its configured file")
     scene_id: str | None = Field(default=None, description="e.g. apt1-000042")
     pose: Pose2D | None = Field(default=None, description="with scene_id; default: a free spot near the centre")
 

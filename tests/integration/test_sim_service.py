@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import gzip
 import json
 import math
+import os
 import time
 from pathlib import Path
 
@@ -30,9 +32,16 @@ def episodes_file(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list]
 
 
 @pytest.fixture(scope="module")
-def sim(network: Network, session: zenoh.Session, episodes_file, tmp_path_factory) -> Proc:
+def episodes_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The folder whose files `reset` may name (AGENTVLN_SIM_EPISODES_DIRS)."""
+    return tmp_path_factory.mktemp("episodes-dir")
+
+
+@pytest.fixture(scope="module")
+def sim(network: Network, session: zenoh.Session, episodes_file, episodes_dir: Path, tmp_path_factory) -> Proc:
     env = {"AGENTVLN_SIM_EPISODES_FILE": str(episodes_file[0]), "AGENTVLN_SIM_DEADMAN_S": "0.3",
-           "AGENTVLN_SIM_SCENE": "apt1-000003"}
+           "AGENTVLN_SIM_SCENE": "apt1-000003", "AGENTVLN_SIM_EPISODES_DIRS": str(episodes_dir),
+           "AGENTVLN_SIM_EPISODES_MAX_BYTES": str(1 << 20)}
     return start_service(network, session, "sim", "sim", 6, tmp_path_factory.mktemp("sim") / "sim.log", env=env)
 
 
@@ -95,7 +104,7 @@ async def test_episode_reset_and_truth(client: SkillClient, episodes_file) -> No
     ("sim/reset", {"scene_id": "castle-1"}, "bad_reset"),
     ("sim/reset", {"scene_id": "apt1-000003", "pose": {"x": -5, "y": 0}}, "bad_reset"),
     ("sim/reset", {"episode_id": "no-such-episode"}, "unknown_episode"),
-    ("sim/reset", {"episode_id": 0, "episodes_file": "/nonexistent/file.json.gz"}, "bad_reset"),
+    ("sim/reset", {"episode_id": 0, "episodes_file": "/nonexistent/file.json.gz"}, "episodes_file_refused"),
 ])
 async def test_bad_input_is_a_clear_error(client: SkillClient, sim: Proc, skill: str, request_: dict,
                                           code: str) -> None:
@@ -111,12 +120,52 @@ def test_nan_typed_in_json_is_refused(session: zenoh.Session, network: Network, 
     assert body["error"] == "invalid_input" and sim.alive()
 
 
-async def test_a_malformed_episode_file_is_a_clear_error(client: SkillClient, tmp_path: Path) -> None:
-    bad = tmp_path / "bad.json"
+async def test_a_malformed_episode_file_is_a_clear_error(client: SkillClient, episodes_dir: Path) -> None:
+    bad = episodes_dir / "bad.json"
     bad.write_text('{"episodes": [{"episode_id": 0}]}')
     with pytest.raises(SkillReplyError) as exc:
         await client.call("sim/reset", {"episode_id": 0, "episodes_file": str(bad)}, timeout=20)
     assert exc.value.code == "bad_reset" and "malformed" in exc.value.detail
+
+
+async def test_episode_files_come_only_from_the_configured_folders(client: SkillClient, sim: Proc, episodes_file,
+                                                                   episodes_dir: Path, tmp_path: Path) -> None:
+    """A peer names a file: outside the folders, a device, a symlink out, a ``../`` way out, a gzip bomb -
+    each refused with a code whose detail names no outside path; the file inside is read, and
+    ``../`` spellings of it are one cache entry (the service's memory does not grow with them)."""
+    path, episodes = episodes_file
+    inside = episodes_dir / "val.json.gz"
+    inside.write_bytes(path.read_bytes())
+    (tmp_path / "secret.json").write_text('{"episodes": []}')
+    os.symlink(tmp_path / "secret.json", episodes_dir / "link-out.json")
+    (episodes_dir / "bomb.json.gz").write_bytes(gzip.compress(b" " * (16 << 20)))  # 16 MiB from 16 KB; limit 1 MiB
+    refused = [str(tmp_path / "secret.json"), "/etc/shadow", "/etc/passwd", "/dev/zero", "/proc/self/environ",
+               str(episodes_dir / ".." / tmp_path.name / "secret.json"), "../secret.json", "link-out.json",
+               str(episodes_dir), "no-such.json"]
+    for name in refused:
+        with pytest.raises(SkillReplyError) as exc:
+            await client.call("sim/reset", {"episode_id": 0, "episodes_file": name}, encoding=Encoding.JSON, timeout=20)
+        assert exc.value.code == "episodes_file_refused", (name, exc.value)
+        assert "/" not in exc.value.detail and "secret" not in exc.value.detail, exc.value.detail
+    with pytest.raises(SkillReplyError) as bomb:
+        await client.call("sim/reset", {"episode_id": 0, "episodes_file": "bomb.json.gz"}, timeout=20)
+    assert bomb.value.code == "episodes_file_too_large" and str(episodes_dir) not in bomb.value.detail
+    spellings = [str(inside), "val.json.gz", "./val.json.gz", str(episodes_dir / ".." / episodes_dir.name / "val.json.gz")]
+    before = _rss_kib(sim.pid)
+    for k in range(50):
+        name = spellings[k % 4] if k < 4 else str(episodes_dir / ("./" * k) / "val.json.gz")
+        reset = await client.call("sim/reset", {"episode_id": episodes[0].episode_id, "episodes_file": name},
+                                  timeout=20)
+        assert reset["episode_id"] == str(episodes[0].episode_id)
+    assert _rss_kib(sim.pid) - before < 32 * 1024  # one parsed file, not fifty
+    assert sim.alive()
+
+
+def _rss_kib(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return 0
 
 
 async def test_estop_is_latched(client: SkillClient, session: zenoh.Session, network: Network) -> None:
@@ -254,3 +303,33 @@ async def test_estop_stops_a_driving_body_within_one_tick(client: SkillClient, s
     assert (later.x, later.y, later.yaw) == (stopped.x, stopped.y, stopped.yaw) and later.v == 0.0
     released = await client.call("sim/drive", {"v": 0.0, "omega": 0.3}, timeout=20)
     assert released["omega"] == pytest.approx(0.3)  # accepted again once released
+
+
+async def test_a_payload_bomb_does_not_delay_the_deadman(client: SkillClient, session: zenoh.Session,
+                                                         network: Network, sim: Proc) -> None:
+    """A 32 MiB msgpack array of empty maps sent to `reset` (it took 10 s and 2.3 GB to decode, and
+    held the control loop as long) is refused at once, and the 0.3 s deadman stops a driving body on time."""
+    await client.call("sim/reset", {"scene_id": "apt1-000003"}, timeout=20)
+    states: list[tuple[float, BodyState]] = []
+    sub = session.declare_subscriber(
+        network.keys.body_state,
+        lambda s: states.append((time.monotonic(), BodyState.model_validate_json(s.payload.to_bytes()))))
+    n = 32 * 1024 * 1024 - 1024
+    bomb = b"\x81\xaaepisode_id\xdd" + n.to_bytes(4, "big") + b"\x80" * n
+    try:
+        await _drive_for(client, 0.5, 0.0, 0.5)  # turning in place
+        assert states and states[-1][1].omega == pytest.approx(0.5)
+        await client.call("sim/drive", {"v": 0.0, "omega": 0.5}, timeout=20)
+        last_command = time.monotonic()
+        replies = await asyncio.to_thread(lambda: list(session.get(network.keys.skill("sim", "reset"), payload=bomb,
+                                                                   encoding="application/msgpack", timeout=30)))
+        deadline = time.monotonic() + 10
+        while not any(s.omega == 0.0 for t, s in states if t > last_command) and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)
+    finally:
+        sub.undeclare()
+    body = json.loads(replies[0].err.payload.to_bytes())
+    assert body["error"] == "payload_too_large"
+    stopped = next(t for t, s in states if t > last_command and s.omega == 0.0)
+    assert stopped - last_command < 0.3 + 0.4, f"the deadman fired {stopped - last_command:.2f} s after the last command"
+    assert sim.alive() and (await client.call("sim/truth", {}, timeout=20))["scene_id"] == "apt1-000003"

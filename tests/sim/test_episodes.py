@@ -125,7 +125,7 @@ def test_scene_is_regenerated_from_the_episode(generated) -> None:
 
 @pytest.mark.parametrize(("content", "message"), [
     (b"{", "not (gzipped) JSON"),
-    (b"\x1f\x8b\x08garbage", "not (gzipped) JSON"),
+    (b"\x1f\x8b\x08garbage", "not valid gzip"),
     (b'{"nope": []}', "malformed at episodes"),
     (b'{"episodes": [{"episode_id": 1}]}', "malformed at episodes.0"),
     (b'{"episodes": [{"episode_id": 1, "scene_id": "s", "start_position": [0, 0], "start_rotation": [0,0,0,1],'
