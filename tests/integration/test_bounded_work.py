@@ -16,7 +16,6 @@ from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
 from typing import Any
 
-import msgpack
 import pytest
 import zenoh
 from pydantic import BaseModel
@@ -108,7 +107,7 @@ class Ticks:
 
     def longest_gap(self, since: float, until: float) -> float:
         inside = [since, *(t for t in self.times if since <= t <= until), until]
-        return max(b - a for a, b in zip(inside, inside[1:]))
+        return max(b - a for a, b in zip(inside, inside[1:], strict=False))
 
 
 @pytest.fixture(scope="module")
