@@ -4,6 +4,11 @@ Events arrive on ``<ns>/*/task/*/event`` from every robot's brain. Pub/sub drops
 heard, so the hub also asks the brain (`brain/events`) for whatever it missed: gaps in a task's
 sequence numbers, tasks left unfinished across a gateway restart, tasks submitted elsewhere.
 A brain that vanishes (its liveliness token goes) fails its unfinished tasks after a grace period.
+
+Anyone on the router can publish on those keys, so a live event is recorded only for a task the
+gateway knows or the robot's brain confirms (``brain/get``), of that robot, not after the task's
+end, and at most ``max_seq_ahead`` past its last event; beyond that only the brain's own log
+(``brain/events``) is believed. What ``brain/events`` and ``brain/list`` answer is the brain's.
 """
 
 from __future__ import annotations
@@ -12,13 +17,15 @@ import asyncio
 import contextlib
 import logging
 import time
+from collections import OrderedDict
 from collections.abc import AsyncIterator
-from typing import Any
+from typing import Any, Literal
 
 import zenoh
 from pydantic import ValidationError
 
-from agentvln.shared.contracts.brain import BrainError, EventList, EventsRequest, ListRequest, TaskList, TaskRef
+from agentvln.shared.contracts.brain import (MAX_SEQ, BrainError, EventList, EventsRequest, ListRequest, TaskList,
+                                             TaskRef)
 from agentvln.services.gateway.metrics import Metrics
 from agentvln.services.gateway.settings import GatewaySettings
 from agentvln.services.gateway.store import TaskStore
@@ -29,6 +36,9 @@ from agentvln.shared.skills import SkillCallError, SkillClient, SkillReplyError
 
 log = logging.getLogger(__name__)
 GAP_WAIT_S = 3.0  # how long a follower waits for a missing event before moving past it
+MAX_CONFIRMING = 16  # brain/get confirmations of unknown task ids in flight; more unknown ids wait for brain/list
+DENIED_KEPT = 1024  # task ids a brain said it does not have, remembered so a repeated forgery costs no query
+Refused = Literal["unknown_task", "no_brain", "other_robot", "key_mismatch", "after_end", "seq_ahead"]
 
 
 class EventHub:
@@ -44,6 +54,9 @@ class EventHub:
         self._signals: dict[str, asyncio.Event] = {}
         self._clients: dict[str, SkillClient] = {}
         self._backfilling: set[str] = set()
+        self._confirming: set[str] = set()
+        self._denied: OrderedDict[str, None] = OrderedDict()
+        self._failing: set[str] = set()  # task ids whose reconciliation raised (logged once each)
         self._tasks: set[asyncio.Task[Any]] = set()
         self._declared: list[Any] = []
         self.loop: asyncio.AbstractEventLoop | None = None
@@ -89,10 +102,10 @@ class EventHub:
     # -- zenoh callbacks (zenoh's threads) -------------------------------------------------------
 
     def _on_event_sample(self, sample: zenoh.Sample) -> None:
-        robot = str(sample.key_expr).split("/")[1]
+        parts = str(sample.key_expr).split("/")  # <ns>/<robot>/task/<id>/event
         payload = sample.payload.to_bytes()
         assert self.loop is not None
-        self.loop.call_soon_threadsafe(self._ingest_raw, robot, payload)
+        self.loop.call_soon_threadsafe(self._ingest_raw, parts[1], parts[3], payload)
 
     def _on_body_sample(self, sample: zenoh.Sample) -> None:
         robot = str(sample.key_expr).split("/")[1]
@@ -110,14 +123,77 @@ class EventHub:
 
     # -- events ----------------------------------------------------------------------------------
 
-    def _ingest_raw(self, robot: str, payload: bytes) -> None:
+    def _ingest_raw(self, robot: str, key_task: str, payload: bytes) -> None:
         try:
             event = TaskEvent.model_validate_json(payload)
         except ValidationError as exc:
             self.metrics.bad_events.inc()
             log.warning("ignoring a malformed task event from %s: %s", robot, exc.errors()[:1])
             return
+        refused = self._refusal(event, robot, key_task)
+        if refused is not None:
+            self._refuse(refused, event, robot)
+            return
         self.ingest(event, robot, live=True)
+
+    def _refusal(self, event: TaskEvent, robot: str, key_task: str) -> Refused | Literal["pending"] | None:
+        """Why a live event is not recorded, or None. Unknown tasks are asked about, far seqs fetched."""
+        if event.task_id != key_task:
+            return "key_mismatch"
+        row = self.store.get(event.task_id)
+        if row is None:
+            if event.task_id in self._denied:
+                return "unknown_task"
+            self._confirm(robot, event.task_id)
+            return "pending"  # if the brain confirms the task, the backfill brings this event from its log
+        if row.robot != robot:
+            return "other_robot"
+        if row.task.state.terminal:
+            end = self.store.end_seq(event.task_id)
+            if end is not None and event.seq > end:
+                return "after_end"
+        if event.seq > row.last_seq + self.settings.max_seq_ahead:
+            self._spawn(self.backfill(robot, event.task_id))  # the brain's log has it, if it is real
+            return "seq_ahead"
+        return None
+
+    def _refuse(self, reason: Refused | Literal["pending"], event: TaskEvent, robot: str) -> None:
+        if reason == "pending":
+            return
+        self.metrics.refused_events.labels(reason).inc()
+        log.info("not recording event %d of task %s from %s: %s", event.seq, event.task_id, robot, reason)
+
+    def _confirm(self, robot: str, task_id: str) -> None:
+        """Ask the robot's brain about a task id the store lacks (once at a time, a bounded number at once)."""
+        if task_id in self._confirming or task_id in self._denied or len(self._confirming) >= MAX_CONFIRMING:
+            return
+        self._confirming.add(task_id)
+        self._spawn(self._confirm_task(robot, task_id))
+
+    async def _confirm_task(self, robot: str, task_id: str) -> None:
+        try:
+            task = await self.client(robot).call("brain/get", TaskRef(task_id=task_id), output=Task,
+                                                 timeout=self.settings.skill_timeout_s)
+        except (SkillReplyError, ValidationError) as exc:  # unknown_task, or an id no brain could have made
+            if isinstance(exc, ValidationError) or exc.code == BrainError.UNKNOWN_TASK:
+                self._denied[task_id] = None
+                while len(self._denied) > DENIED_KEPT:
+                    self._denied.popitem(last=False)
+                self.metrics.refused_events.labels("unknown_task").inc()
+                log.info("not recording events of task %s from %s: its brain does not know it", task_id, robot)
+            return
+        except SkillCallError as exc:  # no brain answers for that robot: nothing to believe
+            self.metrics.refused_events.labels("no_brain").inc()
+            log.info("not recording events of task %s from %s: no brain confirms it (%s)", task_id, robot, exc)
+            return
+        finally:
+            self._confirming.discard(task_id)
+        if task.task_id != task_id:
+            return
+        if self.store.get(task_id) is None:
+            self.store.upsert_task(task, robot)
+        await self.backfill(robot, task_id)  # the events, from the brain's log
+        self.notify(task_id)
 
     def ingest(self, event: TaskEvent, robot: str, live: bool = False) -> bool:
         row = self.store.get(event.task_id)
@@ -167,8 +243,10 @@ class EventHub:
                         self._orphan(robot, task_id, "error: the brain no longer knows this task (it restarted)")
                     return
                 for event in reply.events:
-                    self.ingest(event, robot)
-                self.store.upsert_task(reply.task, robot)
+                    if event.task_id == task_id:
+                        self.ingest(event, robot)
+                if reply.task.task_id == task_id:
+                    self.store.upsert_task(reply.task, robot)
                 self.notify(task_id)
                 if not reply.more:
                     return
@@ -181,6 +259,11 @@ class EventHub:
         """End a task whose brain is gone, with an event of the gateway's own (data.source = gateway)."""
         row = self.store.get(task_id)
         if row is None or row.task.state.terminal:
+            return
+        if row.last_seq >= MAX_SEQ:  # no seq left for an event (a row of a release that did not bound them)
+            self.store.end_task(task_id, TaskState.FAILED, reason)
+            self.notify(task_id)
+            log.warning("task %s failed: %s", task_id, reason)
             return
         event = TaskEvent(task_id=task_id, seq=row.last_seq + 1, kind="state", state=TaskState.FAILED,
                           message=reason, data=StateRecord(source="gateway"))
@@ -195,11 +278,19 @@ class EventHub:
                 await self._discover(robot)
         now = time.time()
         for row in self.store.unfinished():
-            if self.brains.get(row.robot):
-                if now - row.updated > self.settings.sync_interval_s:  # quiet: something may have been missed
-                    await self.backfill(row.robot, row.task.task_id)
-            elif now - self._brain_lost.get(row.robot, self._started) > self.settings.brain_grace_s:
-                self._orphan(row.robot, row.task.task_id, f"error: the brain of {row.robot} went away")
+            try:
+                await self._reconcile(row.robot, row.task.task_id, row.updated, now)
+            except Exception:  # noqa: BLE001 - one task's failure must not hold up the others
+                if row.task.task_id not in self._failing:
+                    self._failing.add(row.task.task_id)
+                    log.exception("reconciling task %s failed (said once; the others go on)", row.task.task_id)
+
+    async def _reconcile(self, robot: str, task_id: str, updated: float, now: float) -> None:
+        if self.brains.get(robot):
+            if now - updated > self.settings.sync_interval_s:  # quiet: something may have been missed
+                await self.backfill(robot, task_id)
+        elif now - self._brain_lost.get(robot, self._started) > self.settings.brain_grace_s:
+            self._orphan(robot, task_id, f"error: the brain of {robot} went away")
 
     async def _discover(self, robot: str) -> None:
         """Tasks the brain has that the store does not (submitted while the gateway was away)."""

@@ -29,6 +29,11 @@ class Metrics:
                                 registry=r)
         self.events = Counter("agentvln_task_events", "task events recorded", ["kind"], registry=r)
         self.bad_events = Counter("agentvln_task_events_malformed", "task events that failed validation", registry=r)
+        self.refused_events = Counter("agentvln_task_events_refused", "well-formed live task events not recorded "
+                                      "(unknown_task, no_brain, other_robot, key_mismatch, after_end, seq_ahead)",
+                                      ["reason"], registry=r)
+        self.refused_streams = Counter("agentvln_streams_refused", "SSE and WebSocket streams refused at a cap",
+                                       ["cap"], registry=r)
         self.event_lag = Histogram("agentvln_task_event_lag_seconds", "brain publish to gateway record",
                                    buckets=LATENCY_BUCKETS, registry=r)
         self.skill_latency = Histogram("agentvln_skill_latency_seconds", "time per decision phase",

@@ -18,10 +18,12 @@ from typing import Any
 
 from pydantic import ValidationError
 
+from agentvln.services.gateway.settings import private_dir, private_file
 from agentvln.shared.contracts.brain import DecisionRecord, TaskEvent
 from agentvln.shared.messages import Task, TaskOptions, TaskState
 
 log = logging.getLogger(__name__)
+JPEG_START = b"\xff\xd8\xff"  # SOI and the first marker: every JPEG begins so, no HTML page does
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS tasks (
@@ -92,8 +94,12 @@ class EstopRow:
 
 class TaskStore:
     def __init__(self, path: Path) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
+        private_dir(path.parent)
+        for part in ("", "-wal", "-shm"):  # SQLite creates the last two with the database's mode; older ones may not be
+            if part == "" or path.with_name(path.name + part).exists():
+                private_file(path.with_name(path.name + part))
         self.path = path
+        self._unreadable: set[str] = set()  # task ids whose row was reported unreadable (once each)
         self.db = sqlite3.connect(path, check_same_thread=False, isolation_level=None)
         self.db.row_factory = sqlite3.Row
         self.db.execute("PRAGMA journal_mode=WAL")
@@ -111,7 +117,7 @@ class TaskStore:
         now = time.time()
         if row is None:
             self.db.execute(
-                "INSERT INTO tasks (task_id, robot, instruction, state, reason, created, started, finished, steps,"
+                "INSERT OR REPLACE INTO tasks (task_id, robot, instruction, state, reason, created, started, finished, steps,"
                 " decisions, options, episode_id, updated) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)",
                 (task.task_id, robot, task.instruction, task.state.value, task.reason, task.created, task.started,
                  task.finished, task.steps, task.decisions, task.options.model_dump_json(exclude_none=True),
@@ -135,7 +141,8 @@ class TaskStore:
 
     def get(self, task_id: str) -> TaskRow | None:
         found = self.db.execute("SELECT * FROM tasks WHERE task_id=?", (task_id,)).fetchone()
-        return None if found is None else _task_row(found)
+        rows = [] if found is None else _readable(self._unreadable, [found])
+        return rows[0] if rows else None
 
     def list(self, *, limit: int, offset: int, state: TaskState | None = None,
              robot: str | None = None) -> tuple[list[TaskRow], int]:
@@ -143,11 +150,17 @@ class TaskStore:
         total = self.db.execute(f"SELECT COUNT(*) FROM tasks{where}", args).fetchone()[0]
         rows = self.db.execute(f"SELECT * FROM tasks{where} ORDER BY created DESC, task_id LIMIT ? OFFSET ?",
                                (*args, limit, offset)).fetchall()
-        return [_task_row(r) for r in rows], int(total)
+        return _readable(self._unreadable, rows), int(total)
 
     def unfinished(self) -> list[TaskRow]:
         rows = self.db.execute("SELECT * FROM tasks WHERE state IN ('queued', 'running')").fetchall()
-        return [_task_row(r) for r in rows]
+        return _readable(self._unreadable, rows)
+
+    def end_task(self, task_id: str, state: TaskState, reason: str) -> None:
+        """End a task without an event: for a row whose ``last_seq`` leaves no room for one (an older release's)."""
+        now = time.time()
+        self.db.execute("UPDATE tasks SET state=?, reason=?, finished=?, updated=? WHERE task_id=?",
+                        (state.value, reason, now, now, task_id))
 
     def counts(self) -> dict[str, int]:
         return {r[0]: r[1] for r in self.db.execute("SELECT state, COUNT(*) FROM tasks GROUP BY state")}
@@ -158,7 +171,7 @@ class TaskStore:
         """Store an event once (a replayed duplicate is ignored) and fold it into the task record."""
         record, image = event.data, None
         if isinstance(record, DecisionRecord) and record.frame_jpeg:  # stored apart; the event row keeps its URL
-            image = _b64(record.frame_jpeg)
+            image = _jpeg(record.frame_jpeg)
             url = f"/v1/tasks/{event.task_id}/frames/{event.seq}.jpg" if image else None
             record = record.model_copy(update={"frame_jpeg": None, "frame_url": url})
         self.placeholder(event.task_id, robot, event.stamp)
@@ -199,12 +212,20 @@ class TaskStore:
                                (task_id, after, limit)).fetchall()
         return [event for r in rows if (event := _event(r)) is not None]
 
+    def end_seq(self, task_id: str) -> int | None:
+        """The seq of the task's first stored terminal state event (nothing follows it), if any."""
+        found = self.db.execute("SELECT MIN(seq) FROM events WHERE task_id=? AND kind='state' AND state IN"
+                                " ('succeeded', 'failed', 'cancelled')", (task_id,)).fetchone()
+        return None if found is None or found[0] is None else int(found[0])
+
     def event_seqs(self, task_id: str) -> list[int]:
         return [r[0] for r in self.db.execute("SELECT seq FROM events WHERE task_id=? ORDER BY seq", (task_id,))]
 
     def frame(self, task_id: str, seq: int) -> bytes | None:
+        """A stored JPEG; a row that is not one (kept by a release that did not check) is not served."""
         found = self.db.execute("SELECT jpeg FROM frames WHERE task_id=? AND seq=?", (task_id, seq)).fetchone()
-        return None if found is None else bytes(found[0])
+        jpeg = None if found is None else bytes(found[0])
+        return jpeg if jpeg is not None and jpeg.startswith(JPEG_START) else None
 
     # -- e-stop --------------------------------------------------------------------------------
 
@@ -216,6 +237,21 @@ class TaskStore:
     def estops(self) -> list[EstopRow]:
         return [EstopRow(r["robot"], bool(r["engaged"]), r["changed"], r["reason"])
                 for r in self.db.execute("SELECT * FROM estop ORDER BY robot")]
+
+
+def _readable(reported: set[str], rows: list[sqlite3.Row]) -> list[TaskRow]:
+    """The rows that read as tasks; one that does not (another release's, or edited) is skipped,
+    reported once, so it neither fails a listing nor stops the reconciliation of the others."""
+    out: list[TaskRow] = []
+    for r in rows:
+        try:
+            out.append(_task_row(r))
+        except (ValidationError, ValueError, TypeError) as exc:
+            if r["task_id"] not in reported:
+                reported.add(r["task_id"])
+                log.warning("task %s: its stored record is skipped, it does not read: %s", r["task_id"],
+                            str(exc).splitlines()[0])
+    return out
 
 
 def _event(r: sqlite3.Row) -> TaskEvent | None:
@@ -230,11 +266,14 @@ def _event(r: sqlite3.Row) -> TaskEvent | None:
         return None
 
 
-def _b64(text: str) -> bytes | None:
+def _jpeg(text: str) -> bytes | None:
+    """The frame's bytes when they are base64 of a JPEG; anything else is not stored (it would be
+    served as image/jpeg from the gateway's origin)."""
     try:
-        return base64.b64decode(text, validate=True)
+        data = base64.b64decode(text, validate=True)
     except (ValueError, binascii.Error):
         return None
+    return data if data.startswith(JPEG_START) else None
 
 
 def _filters(state: TaskState | None, robot: str | None) -> tuple[str, tuple[Any, ...]]:

@@ -14,6 +14,7 @@ from typing import Annotated, Any, Literal
 from pydantic import (BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationInfo, field_validator,
                       model_validator)
 
+from agentvln.shared.contracts.fields import FiniteFloat
 from agentvln.shared.contracts.planner import (MoveRequest, MoveResult, NavigateRequest, NavigateResult, StopRequest,
                                                StopResult)
 from agentvln.shared.messages import SkillCall, Task, TaskOptions, TaskState
@@ -27,7 +28,14 @@ class BrainError(str, Enum):
     BAD_OPTIONS = "bad_options"  # options the configured backend cannot run
 
 
-__all__ = ["BrainError", "DecisionLatency", "DecisionRecord", "EventKind", "EventList", "EventsRequest", "ListRequest",
+MAX_SEQ = 10_000_000
+"""Largest event ``seq`` (and step or decision count) a task may reach: a task runs at most 100 000
+steps (``TaskOptions.max_steps``), so this leaves room; anything above it is refused on reading, and
+it keeps every such number inside SQLite's 64-bit integers, ``last_seq + 1`` included."""
+Count = Annotated[int, Field(ge=0, le=MAX_SEQ)]
+
+__all__ = ["MAX_SEQ", "BrainError", "Count",
+           "DecisionLatency", "DecisionRecord", "EventKind", "EventList", "EventsRequest", "ListRequest",
            "MoveCall", "NavigateCall", "OfficialOutput", "ParsedOutput", "PerceptionQuery", "PlanarPose", "PlannerCall",
            "PlannerOutcome", "PolicyCallInfo", "Refusal", "StateRecord", "StopCall", "SubmitRequest", "Task", "TaskEvent",
            "TaskList", "TaskOptions", "TaskRef", "VisionCacheStats"]
@@ -45,7 +53,7 @@ class TaskRef(BaseModel):
 
 class EventsRequest(BaseModel):
     task_id: str = Field(min_length=1, max_length=64)
-    after: int = Field(default=-1, ge=-1, description="return events with seq greater than this")
+    after: int = Field(default=-1, ge=-1, le=MAX_SEQ, description="return events with seq greater than this")
     limit: int = Field(default=1000, ge=1, le=10_000)
 
 
@@ -216,10 +224,10 @@ class DecisionRecord(BaseModel):
 
     model_config = ConfigDict(validate_assignment=True)  # the brain fills it in as the decision goes
 
-    decision: int = Field(ge=0, description="the decision's number in its task, from 1")
+    decision: int = Field(ge=0, le=MAX_SEQ, description="the decision's number in its task, from 1")
     stage: Literal["global", "local", "correction", "stop"]
     frame_seq: int | None = Field(default=None, description="the body's frame number the decision was made on")
-    steps: int = Field(default=0, description="primitive steps the task has taken, this decision's motion included")
+    steps: Count = Field(default=0, description="primitive steps the task has taken, this decision's motion included")
     candidates: list[tuple[float, float]] = Field(default_factory=list, description="the visual prompts' pixels")
     pose: PlanarPose | None = None
     image_size: tuple[int, int] | None = Field(default=None, description="(width, height) the pixels refer to")
@@ -242,9 +250,9 @@ class StateRecord(BaseModel):
     """The data of a ``state`` event: the backend when a task starts, its totals when it ends."""
 
     backend: str | None = None
-    steps: int | None = None
-    decisions: int | None = None
-    seconds: float | None = None
+    steps: Count | None = None
+    decisions: Count | None = None
+    seconds: FiniteFloat | None = None
     source: Literal["gateway"] | None = Field(default=None, description="gateway: the gateway wrote this event "
                                                                         "(the task's brain was gone)")
 
@@ -261,8 +269,8 @@ class TaskEvent(BaseModel):
     """
 
     task_id: str = Field(min_length=1, max_length=128)
-    seq: int = Field(ge=0, description="per-task sequence number; consumers resume from it")
-    stamp: float = Field(default_factory=time.time)
+    seq: int = Field(ge=0, le=MAX_SEQ, description="per-task sequence number; consumers resume from it")
+    stamp: FiniteFloat = Field(default_factory=time.time)
     kind: EventKind
     state: TaskState | None = None
     message: str = ""
