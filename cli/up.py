@@ -33,7 +33,7 @@ def up(
     ready_timeout: Annotated[float, typer.Option(help="seconds to wait for every service")] = 180.0,
 ) -> None:
     """Start router, sim, perception, planner, brain and gateway; print the dashboard URL; stop on Ctrl-C."""
-    from agentvln.services.gateway.settings import GatewaySettings
+    from agentvln.services.gateway.settings import GatewaySettings, private_dir
 
     overrides: dict[str, object] = {"host": host, "port": port}
     if data_dir is not None:
@@ -43,17 +43,19 @@ def up(
         token = settings.resolve_token()
     except (ValueError, OSError) as exc:
         fail(f"bad gateway configuration: {exc}", code=2)
-    env = dict(os.environ)
+    # the token goes to the gateway alone: a service's environment is readable by its own user's
+    # processes and ends up in crash reports, and none of the others needs it
+    env = {name: value for name, value in os.environ.items() if name != "AGENTVLN_GATEWAY_TOKEN"}
     env.update(AGENTVLN_ZENOH_CONNECT=f"tcp/127.0.0.1:{router_port}", AGENTVLN_GATEWAY_PORT=str(port),
-               AGENTVLN_GATEWAY_HOST=host, AGENTVLN_GATEWAY_DATA_DIR=str(settings.data_dir),
-               AGENTVLN_GATEWAY_TOKEN=token)
+               AGENTVLN_GATEWAY_HOST=host, AGENTVLN_GATEWAY_DATA_DIR=str(settings.data_dir))
     env["AGENTVLN_BRAIN_BACKEND"] = backend or env.get("AGENTVLN_BRAIN_BACKEND", "rules")
     logs = settings.data_dir / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
+    private_dir(logs)  # the logs hold instructions and answers, like the database
     exe = [sys.executable, "-m", "agentvln.cli"]
     children = [ChildProcess("router", [*exe, "router", "--listen", f"tcp/127.0.0.1:{router_port}"], env,
                              logs / "router.log")]
-    children += [ChildProcess(name, [*exe, "serve", name], env, logs / f"{name}.log") for name in SERVICES]
+    children += [ChildProcess(name, [*exe, "serve", name], {**env, "AGENTVLN_GATEWAY_TOKEN": token}
+                              if name == "gateway" else env, logs / f"{name}.log") for name in SERVICES]
 
     stopping = False
 

@@ -14,12 +14,13 @@ import zenoh
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
+from fastapi.middleware.trustedhost import TrustedHostMiddleware
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from agentvln.services.gateway.deps import Connection, GatewayState
+from agentvln.services.gateway.deps import Connection, GatewayState, StreamSlots
 from agentvln.services.gateway.hub import EventHub
 from agentvln.services.gateway.metrics import Metrics
 from agentvln.services.gateway.routes import health, robots, tasks
@@ -76,7 +77,8 @@ def create_app(settings: GatewaySettings | None = None,
             if on_connect_error is not None:
                 on_connect_error(exc)
             return None
-        app.state.gateway = GatewayState(settings, session, store, hub, metrics, token)
+        app.state.gateway = GatewayState(settings, session, store, hub, metrics, token,
+                                         StreamSlots(settings.max_streams, settings.max_streams_per_client))
         log.info("gateway connected to Zenoh at %s", where)
         return app.state.gateway
 
@@ -108,6 +110,10 @@ def create_app(settings: GatewaySettings | None = None,
                            allow_headers=["Authorization", "Content-Type", "Last-Event-ID"])
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.middleware("http")(_timed)
+    # outermost: a Host no one configured (DNS rebinding: evil.example resolving to 127.0.0.1) is 400
+    # before any route, WebSocket included; every answer says nosniff
+    app.add_middleware(TrustedHostMiddleware, allowed_hosts=settings.trusted_hosts)
+    app.add_middleware(NoSniff)
     for module in (tasks, robots, health):
         app.include_router(module.router)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
@@ -153,6 +159,26 @@ async def _timed(request: Request, call_next: Any) -> Any:
         gateway.metrics.http.labels(request.method, path, str(response.status_code)).observe(
             time.perf_counter() - started)
     return response
+
+
+class NoSniff:
+    """``X-Content-Type-Options: nosniff`` on every response: a browser renders what the type says
+    (a frame as an image), never HTML it guessed from the bytes."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def send_nosniff(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                message["headers"] = [*message.get("headers", []), (b"x-content-type-options", b"nosniff")]
+            await send(message)
+
+        await self.app(scope, receive, send_nosniff)
 
 
 class BodyLimit:

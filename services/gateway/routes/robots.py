@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, HTTPException, Path, Query, Response
 
 from agentvln.shared.contracts.perception import MapRequest, MapResult
-from agentvln.services.gateway.deps import GatewayState, Mutating, Reading, StateDep
+from agentvln.services.gateway.deps import GatewayState, Mutating, Reading, ReadingMedia, StateDep
 from agentvln.services.gateway.models import ErrorBody, EstopRequest, EstopStatus, RobotStatus
 from agentvln.shared.skills import SkillCallError, SkillDescription
 
@@ -47,7 +47,7 @@ async def read_skills(state: StateDep, robot: RobotQuery = None) -> list[SkillDe
     return found
 
 
-@router.get("/robots/{robot}/map.png", dependencies=Reading, responses={
+@router.get("/robots/{robot}/map.png", dependencies=ReadingMedia, responses={
     **ERRORS, 200: {"content": {"image/png": {}}, "description": "occupancy map with the trajectory"}})
 async def read_map(robot: Robot, state: StateDep) -> Response:
     """The perception service's occupancy map (north up) with the camera trajectory drawn."""
