@@ -24,7 +24,15 @@
 #                          robot's ROS graph (Unitree Go2 + D455 by default; docs/deploy-go2.md):
 #       COMPOSE_PROFILES=robot AGENTVLN_BODY=robot docker compose up -d
 
+# Every container runs unprivileged: the project image as its user agentvln (uid 10001), zenohd as
+# that same uid (its shared-memory segments are then the services' own), no capabilities, and no
+# setuid escalation.
+x-unprivileged: &unprivileged
+  cap_drop: [ALL]
+  security_opt: ["no-new-privileges:true"]
+
 x-agentvln: &agentvln
+  <<: *unprivileged
   image: ${AGENTVLN_IMAGE:-agentvln:latest}
   build: .
   restart: unless-stopped
@@ -50,7 +58,9 @@ x-agentvln: &agentvln
 
 services:
   router:
+    <<: *unprivileged
     image: eclipse/zenoh:1.10.2
+    user: "10001:10001"  # the image's default is root; zenohd needs no privilege (port 7447, /dev/shm)
     restart: unless-stopped
     command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
     # for sites without an image registry: docker-compose.offline.yml runs `agentvln router` instead

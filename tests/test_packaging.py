@@ -106,6 +106,10 @@ def test_compose_file_validates() -> None:
     assert robot["profiles"] == ["robot"] and robot["command"] == ["serve", "robot"]
     assert bridge["profiles"] == ["robot"] and bridge["network_mode"] == "host"  # DDS needs the host network
     assert "tcp/127.0.0.1:7447" in bridge["command"]  # through the router's published port
+    for name in ("router", "sim", "perception", "planner", "brain", "gateway", "robot", "demo"):
+        service = services[name]  # unprivileged: no capabilities, no setuid escalation
+        assert service["cap_drop"] == ["ALL"] and "no-new-privileges:true" in service["security_opt"], name
+    assert services["router"]["user"] == "10001:10001"  # zenohd's image would run as root
     no_token = {k: v for k, v in env.items() if k != "AGENTVLN_GATEWAY_TOKEN"}
     refused = subprocess.run([tool, "-f", str(COMPOSE), "config", "-q"], capture_output=True, text=True, timeout=60,
                              cwd=REPO, env=no_token)

@@ -33,6 +33,7 @@ class Gateway:
     proc: Proc | None = None
     starts: int = 0
     env: dict[str, str] = field(default_factory=dict)
+    wrapper: list[str] = field(default_factory=list)  # run the gateway under this (e.g. prlimit)
 
     @property
     def url(self) -> str:
@@ -47,7 +48,8 @@ class Gateway:
         env = {"AGENTVLN_GATEWAY_PORT": str(self.port), "AGENTVLN_GATEWAY_DATA_DIR": str(self.data_dir),
                "AGENTVLN_GATEWAY_TOKEN": TOKEN, "AGENTVLN_GATEWAY_SYNC_INTERVAL_S": "0.5",
                "AGENTVLN_GATEWAY_BRAIN_GRACE_S": "2", **self.env}
-        self.proc = self.net.start([AGENTVLN, "serve", "gateway"], self.log_dir / f"gateway-{self.starts}.log", env)
+        self.proc = self.net.start([*self.wrapper, AGENTVLN, "serve", "gateway"],
+                                   self.log_dir / f"gateway-{self.starts}.log", env)
 
         def ready() -> bool:
             assert self.proc is not None

@@ -62,6 +62,34 @@ def test_up_prints_the_dashboard_url_with_a_token_it_keeps(up: Up) -> None:
                                                                   ("router", "sim", "perception", "planner", "brain", "gateway")}
 
 
+def _children(pid: int) -> dict[str, dict[str, str]]:
+    """The processes ``pid`` started: their command line's last word -> their environment."""
+    found = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            if int(stat.read_text().rsplit(")", 1)[1].split()[1]) != pid:
+                continue
+            argv = (stat.parent / "cmdline").read_bytes().split(b"\0")
+            environ = (stat.parent / "environ").read_bytes().split(b"\0")
+        except (OSError, ValueError, IndexError):  # a process that just ended
+            continue
+        words = [a.decode() for a in argv if a]
+        name = words[-1] if words[-1] != "--listen" and "serve" in words else "router"
+        found[name] = dict(e.decode(errors="replace").partition("=")[::2] for e in environ if e)
+    return found
+
+
+def test_up_gives_the_gateway_token_to_the_gateway_alone(up: Up) -> None:
+    token = (up.data_dir / "gateway.token").read_text().strip()
+    children = _children(up.proc.pid)
+    assert set(children) == {"router", "sim", "perception", "planner", "brain", "gateway"}, set(children)
+    assert children["gateway"].get("AGENTVLN_GATEWAY_TOKEN") == token
+    for name, env in children.items():
+        if name != "gateway":
+            assert "AGENTVLN_GATEWAY_TOKEN" not in env and token not in "".join(env.values()), name
+    assert (up.data_dir / "logs").stat().st_mode & 0o077 == 0  # the logs hold instructions too
+
+
 def test_navigate_follows_an_episode_to_success(up: Up) -> None:
     code, out = navigate(up, "--episode", "0")
     assert code == 0, out
