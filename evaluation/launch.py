@@ -43,7 +43,8 @@ class LocalStack:
         self.logs.mkdir(parents=True, exist_ok=True)
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         exe = [sys.executable, "-m", "agentvln.cli"]
-        base = {**os.environ, **self.env, "AGENTVLN_ZENOH_CONNECT": self.endpoint,
+        # no gateway here: the services run without an e-stop authority (docs/security.md, "E-stop authority")
+        base = {**os.environ, "AGENTVLN_ESTOP_AUTHORITY": "none", **self.env, "AGENTVLN_ZENOH_CONNECT": self.endpoint,
                 "AGENTVLN_LOG_LEVEL": os.environ.get("AGENTVLN_LOG_LEVEL", "WARNING")}
         router = ChildProcess("router", [*exe, "router", "--listen", self.endpoint], base, self.logs / "router.log")
         router.start()

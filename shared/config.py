@@ -90,6 +90,15 @@ class ZenohSettings(BaseSettings):
         return self.zenoh_max_message_bytes or DEFAULT_MAX_PAYLOAD_BYTES + MESSAGE_HEADROOM_BYTES
 
 
+def estop_authority_field(service: str) -> Any:
+    """``estop_authority`` of a service that moves the body: ``AGENTVLN_<SERVICE>_ESTOP_AUTHORITY`` or, for a
+    whole stack at once, ``AGENTVLN_ESTOP_AUTHORITY`` (docs/security.md, "E-stop authority")."""
+    return Field(default="gateway", validation_alias=AliasChoices(
+        f"AGENTVLN_{service.upper()}_ESTOP_AUTHORITY", "AGENTVLN_ESTOP_AUTHORITY", "estop_authority"),
+        description="gateway: start latched until the gateway's e-stop state is heard, and release only when it "
+                    "says so; none: standalone (no gateway), start released, a release on the topic is honoured")
+
+
 class ServiceSettings(ZenohSettings):
     """Base of every service's settings: the connection plus limits every skill server honours."""
 

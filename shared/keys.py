@@ -72,6 +72,24 @@ class Keys:
         return f"{self.prefix}/safety/estop"
 
     @property
+    def estop_state(self) -> str:
+        """The e-stop authority's latched state (queryable, ``EstopState``): what a release is checked against."""
+        return f"{self.prefix}/safety/estop/state"
+
+    def commander(self, commander_id: str) -> str:
+        """The liveliness token of a caller that commands motion (a ``SkillClient``): motion stops when it goes."""
+        return f"{self.prefix}/commander/{check_segment(commander_id, 'commander id')}"
+
+    @property
+    def all_commanders(self) -> str:
+        return f"{self.prefix}/commander/*"
+
+    def parse_commander(self, key: str) -> str | None:
+        head = f"{self.prefix}/commander/"
+        rest = key[len(head):] if key.startswith(head) else ""
+        return rest if rest and "/" not in rest else None
+
+    @property
     def candidates(self) -> str:
         """Each perceive's candidates with their frame number (for recordings and dashboards)."""
         return f"{self.prefix}/perception/candidates"

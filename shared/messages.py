@@ -247,22 +247,16 @@ class BodyState(BaseModel):
     geometry: BodyGeometry | None = Field(default=None, description="the body's camera height, radius and steps")
 
 
-def estop_payload(engaged: bool) -> str:
-    """The JSON published on ``<ns>/<robot>/safety/estop`` (latched: it holds until the opposite is sent)."""
-    return json.dumps({"engaged": engaged})
+def estop_payload(engaged: bool, source: str | None = None) -> str:
+    """The JSON published on ``<ns>/<robot>/safety/estop`` (latched: it holds until its authority releases it)."""
+    return json.dumps({"engaged": engaged} if source is None else {"engaged": engaged, "source": source})
 
 
 def parse_estop(payload: bytes) -> bool:
     """Whether an e-stop message engages; ``{"engaged": bool}`` or a bare JSON boolean. ValueError otherwise."""
-    try:
-        value = json.loads(payload)
-    except ValueError:
-        raise ValueError(f"e-stop message is not JSON: {payload[:100]!r}") from None
-    if isinstance(value, dict) and isinstance(value.get("engaged"), bool):
-        return value["engaged"]
-    if isinstance(value, bool):
-        return value
-    raise ValueError(f'e-stop message must be {{"engaged": true|false}}, got {payload[:100]!r}')
+    from agentvln.shared.contracts.safety import parse_estop_message
+
+    return parse_estop_message(payload).engaged
 
 
 class TaskState(str, Enum):

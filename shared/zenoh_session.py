@@ -127,22 +127,6 @@ def _shm_fits() -> bool:
     return True
 
 
-def subscribe_estop(session: zenoh.Session, key: str, on_change: Callable[[bool], None]) -> zenoh.Subscriber:
-    """Call ``on_change(engaged)`` for every e-stop message on ``key``, on zenoh's thread (no hop:
-    an e-stop must not wait behind anything). A malformed message is logged and ignored."""
-    from agentvln.shared.messages import parse_estop
-
-    def on_sample(sample: zenoh.Sample) -> None:
-        try:
-            engaged = parse_estop(sample.payload.to_bytes())
-        except ValueError as exc:
-            log.warning("ignoring %s", exc)
-            return
-        on_change(engaged)
-
-    return session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=False))
-
-
 def subscribe_velocity(session: zenoh.Session, key: str, on_command: Callable[[Any], None]) -> zenoh.Subscriber:
     """Call ``on_command(VelocityCommand)`` for each valid velocity command on ``key``, on zenoh's thread.
 

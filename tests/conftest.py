@@ -28,7 +28,9 @@ class Network:
 
     @property
     def env(self) -> dict[str, str]:
-        return {"AGENTVLN_ZENOH_CONNECT": self.endpoint, "AGENTVLN_ROBOT": self.robot}
+        """What every process started here gets. No gateway runs unless a test starts one, so the bodies
+        and the planner run without an e-stop authority; tests with a gateway set ``gateway`` (stack.py)."""
+        return {"AGENTVLN_ZENOH_CONNECT": self.endpoint, "AGENTVLN_ROBOT": self.robot, "AGENTVLN_ESTOP_AUTHORITY": "none"}
 
     @property
     def keys(self) -> Keys:

@@ -3,7 +3,13 @@
 Events arrive on ``<ns>/*/task/*/event`` from every robot's brain. Pub/sub drops what nobody
 heard, so the hub also asks the brain (`brain/events`) for whatever it missed: gaps in a task's
 sequence numbers, tasks left unfinished across a gateway restart, tasks submitted elsewhere.
-A brain that vanishes (its liveliness token goes) fails its unfinished tasks after a grace period.
+A brain that vanishes (its liveliness token goes) fails its unfinished tasks after a grace period,
+and its robot is told to stop at once.
+
+The hub is also the e-stop's authority: it latches it per robot (in SQLite, so a restart keeps it),
+serves that state on ``<ns>/<robot>/safety/estop/state`` (what bodies and the planner check a
+release against), records every engage it hears on the topic from anyone, sends it again, and
+answers a release on the topic that it did not make with the engage (docs/security.md).
 """
 
 from __future__ import annotations
@@ -11,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import threading
 import time
 from collections.abc import AsyncIterator
 from typing import Any
@@ -24,6 +31,8 @@ from agentvln.services.gateway.settings import GatewaySettings
 from agentvln.services.gateway.store import TaskStore
 from agentvln.shared.keys import Keys
 from agentvln.shared.contracts.brain import DecisionRecord, StateRecord, TaskEvent
+from agentvln.shared.contracts.planner import StopRequest, StopResult
+from agentvln.shared.contracts.safety import EstopState, parse_estop_message
 from agentvln.shared.messages import BodyState, Task, TaskState, estop_payload
 from agentvln.shared.skills import SkillCallError, SkillClient, SkillReplyError
 
@@ -48,13 +57,21 @@ class EventHub:
         self._declared: list[Any] = []
         self.loop: asyncio.AbstractEventLoop | None = None
         self._started = time.time()
+        # the e-stop latch per robot, read on zenoh's threads (the state queryable, the topic) and written
+        # before anything is published, so an answer never lags what the hub has said or heard
+        self._estop_lock = threading.Lock()
+        self._estops: dict[str, EstopState] = {}
 
     # -- lifecycle -----------------------------------------------------------------------------
 
     async def start(self) -> None:
         self.loop = asyncio.get_running_loop()
         cb = zenoh.handlers.Callback
+        for row in self.store.estops():
+            self._estops[row.robot] = EstopState(engaged=row.engaged, changed=row.changed, reason=row.reason)
         self._declared = [
+            self.session.declare_queryable(f"{self.ns}/*/safety/estop/state", cb(self._on_estop_query, indirect=False)),
+            self.session.declare_subscriber(f"{self.ns}/*/safety/estop", cb(self._on_estop_sample, indirect=False)),
             self.session.declare_subscriber(f"{self.ns}/*/task/*/event", cb(self._on_event_sample, indirect=False)),
             self.session.declare_subscriber(f"{self.ns}/*/body/state", cb(self._on_body_sample, indirect=False)),
             self.session.liveliness().declare_subscriber(f"{self.ns}/*/alive/brain/submit",
@@ -239,19 +256,97 @@ class EventHub:
             self._spawn(self._discover(robot))
         else:
             self._brain_lost[robot] = time.time()
+            if any(row.robot == robot for row in self.store.unfinished()):
+                self._spawn(self._stop_motion(robot))
+
+    async def _stop_motion(self, robot: str) -> None:
+        """A brain with a task under way vanished: stop its robot now (the planner also stops by itself
+        when its commander goes; this covers a planner that does not watch, or a brain that lingers)."""
+        try:
+            reply = await self.client(robot).call(f"{self.settings.planner}/stop", StopRequest(), output=StopResult,
+                                                  timeout=self.settings.skill_timeout_s)
+        except SkillCallError as exc:
+            log.warning("the brain of %s went away mid-task and %s/stop failed: %s", robot, self.settings.planner, exc)
+            return
+        log.warning("the brain of %s went away mid-task: %s/stop sent (a motion was %s)", robot,
+                    self.settings.planner, "running" if reply.stopped else "not running")
 
     # -- e-stop ----------------------------------------------------------------------------------
 
     def publish_estop(self, robot: str, engaged: bool) -> None:
-        self.session.put(Keys(self.ns, robot).estop, estop_payload(engaged), encoding="application/json")
+        self.session.put(Keys(self.ns, robot).estop, estop_payload(engaged, source="gateway"),
+                         encoding="application/json")
+
+    def estop_state(self, robot: str) -> EstopState:
+        with self._estop_lock:
+            return self._estops.get(robot) or EstopState(engaged=False)
+
+    def _latch(self, robot: str, engaged: bool, reason: str) -> EstopState:
+        state = EstopState(engaged=engaged, changed=time.time(), reason=reason)
+        with self._estop_lock:
+            self._estops[robot] = state
+        return state
+
+    def engage(self, robot: str, reason: str) -> EstopState:
+        """Latch (the HTTP API, or an engage heard on the topic): the state first, then the topic, then the store."""
+        state = self._latch(robot, True, reason)
+        self.publish_estop(robot, True)
+        self.store.set_estop(robot, True, reason)
+        return state
+
+    def release(self, robot: str) -> EstopState:
+        """Release (the HTTP API only): bodies and the planner check the state this now answers."""
+        state = self._latch(robot, False, "released")
+        self.store.set_estop(robot, False, "released")
+        self.publish_estop(robot, False)
+        return state
+
+    def _on_estop_query(self, query: zenoh.Query) -> None:
+        """On zenoh's thread: the latched state of the robot the key names."""
+        try:
+            robot = str(query.key_expr).split("/")[1]
+            query.reply(query.key_expr, self.estop_state(robot).model_dump_json(), encoding="application/json")
+        except Exception:  # never leave a query unanswered by an exception
+            log.exception("answering %s failed", query.key_expr)
+        finally:
+            query.drop()
+
+    def _on_estop_sample(self, sample: zenoh.Sample) -> None:
+        """On zenoh's thread: an engage from anyone is latched here at once (so the state answers it
+        before any release check can ask); a release the hub did not make is answered with the engage."""
+        robot = str(sample.key_expr).split("/")[1]
+        try:
+            message = parse_estop_message(sample.payload.to_bytes())
+        except ValueError:
+            return
+        current = self.estop_state(robot)
+        assert self.loop is not None
+        if message.engaged and not current.engaged:
+            reason = f"engaged on the e-stop topic by {message.source or 'an unnamed peer'}"
+            self._latch(robot, True, reason)
+            self.loop.call_soon_threadsafe(self._peer_engaged, robot, reason)
+        elif not message.engaged and current.engaged:
+            self.loop.call_soon_threadsafe(self._refuse_release, robot, message.source)
+
+    def _peer_engaged(self, robot: str, reason: str) -> None:
+        if self.estop_state(robot).engaged:  # not released through the API since
+            log.warning("e-stop of %s %s: recorded and sent again", robot, reason)
+            self.engage(robot, reason)
+
+    def _refuse_release(self, robot: str, source: str | None) -> None:
+        if self.estop_state(robot).engaged:
+            log.warning("a release of %s's e-stop on the topic (by %s) was not the gateway's: engaging again",
+                        robot, source or "an unnamed peer")
+            self.publish_estop(robot, True)
 
     async def _estop_heartbeat(self) -> None:
         """Zenoh does not latch: re-send an engaged e-stop so a body that (re)starts late gets it too."""
         while True:
             await asyncio.sleep(self.settings.estop_repeat_s)
-            for row in self.store.estops():
-                if row.engaged:
-                    self.publish_estop(row.robot, True)
+            with self._estop_lock:
+                engaged = [robot for robot, state in self._estops.items() if state.engaged]
+            for robot in engaged:
+                self.publish_estop(robot, True)
 
     # -- following -------------------------------------------------------------------------------
 

@@ -34,6 +34,8 @@ class GatewaySettings(ServiceSettings):
     max_body_bytes: int = Field(default=256 * 1024, ge=1024, description="largest request body accepted")
     max_instruction_chars: int = Field(default=2000, ge=1, le=4000)
     body: str = Field(default="sim", description="the body service whose liveness /readyz requires")
+    planner: str = Field(default="planner", description="the service told to stop when a brain with a task "
+                                                        "under way vanishes")
     required_services: Annotated[list[str], NoDecode] = Field(
         default_factory=lambda: ["brain", "perception", "planner"], description="besides the body")
     skill_timeout_s: float = Field(default=10.0, gt=0, description="for the gateway's own skill calls")
@@ -44,7 +46,7 @@ class GatewaySettings(ServiceSettings):
 
     _split_lists = field_validator("cors_origins", "required_services", mode="before")(_split_endpoints)
 
-    @field_validator("body")
+    @field_validator("body", "planner")
     @classmethod
     def _segment(cls, value: str) -> str:
         return check_segment(value, "service name")

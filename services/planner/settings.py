@@ -7,12 +7,13 @@ from typing import Annotated, Any, Literal
 from pydantic import Field, field_validator
 from pydantic_settings import NoDecode, SettingsConfigDict
 
-from agentvln.shared.config import ServiceSettings
+from agentvln.shared.config import ServiceSettings, estop_authority_field
 
 
 class PlannerSettings(ServiceSettings):
     model_config = SettingsConfigDict(env_prefix="AGENTVLN_PLANNER_", extra="ignore", populate_by_name=True)
 
+    estop_authority: Literal["gateway", "none"] = estop_authority_field("planner")
     body: str = Field(default="sim", description="service with the body skills (act, drive, observe)")
     perception: str = Field(default="perception", description="service with perceive / map / pixel_to_world")
     velocity_transport: Literal["stream", "query"] = Field(

@@ -205,7 +205,7 @@ class _Runner:
         if body is not None and body.estop:  # the body's own latch (a stream command gets no refusal)
             return "estop", "the body reports its e-stop engaged"
         if self.ctx.cancelled:
-            return "cancelled", None
+            return "cancelled", self.ctx.commander_lost
         return None, None
 
     def _use(self, path: Plan) -> None:
@@ -431,7 +431,7 @@ async def move(request: MoveRequest, ctx: SkillContext) -> MoveResult:
                 reason = "estop"
                 break
             if ctx.cancelled:
-                reason = "cancelled"
+                reason, detail = "cancelled", ctx.commander_lost
                 break
             if request.action == "forward" and state.keepout:
                 pose = await state.pose()
@@ -460,15 +460,21 @@ async def move(request: MoveRequest, ctx: SkillContext) -> MoveResult:
 
 @skills.skill(tau=Tau.PLANNING)
 async def stop(request: StopRequest, ctx: SkillContext) -> StopResult:
-    """Halt now: the running motion skill ends at its next step; optionally latch or release the e-stop."""
+    """Halt now: the running motion skill ends at its next step; optionally latch the e-stop."""
     state = _state(ctx)
+    if request.estop == "release" and not state.latch.release_standalone():
+        raise SkillError(PlannerError.ESTOP_RELEASE_REFUSED,
+                         "the e-stop is released only by its authority, the gateway (DELETE /v1/estop with its token); "
+                         "planner/stop releases only with estop_authority = none (no gateway)")
     active = state.active
     if active is not None:
         active.cancel()
+    if request.estop == "engage":
+        state.latch.engage("engaged by planner/stop")
     if request.estop is not None:
         engaged = request.estop == "engage"
-        state.estop = engaged
-        state.session.put(state.settings.keys.estop, estop_payload(engaged), encoding="application/json")
+        state.session.put(state.settings.keys.estop, estop_payload(engaged, source="planner"),
+                          encoding="application/json")
     if state.settings.body_mode == "velocity":
         try:
             await state.body("drive", DriveRequest(v=0.0, omega=0.0), DriveResult, timeout=2.0)

@@ -17,7 +17,7 @@ from agentvln.shared.contracts.body import (BodyError, DriveRequest, DriveResult
 from agentvln.shared.contracts.planner import PlannerError
 from agentvln.shared.messages import DEFAULT_GEOMETRY, BodyGeometry, BodyState
 from agentvln.shared.skills import SkillCallError, SkillClient, SkillContext, SkillError, SkillReplyError
-from agentvln.shared.zenoh_session import subscribe_estop
+from agentvln.shared.safety import EstopLatch, refusal_detail
 from pydantic import BaseModel, ValidationError
 
 log = logging.getLogger(__name__)
@@ -29,7 +29,8 @@ class PlannerState:
         self.settings = settings
         self.session = session
         self.client = SkillClient(session, settings.keys)
-        self.estop = False
+        self.latch = EstopLatch(session, settings.keys, self.on_estop, authority=settings.estop_authority)
+        self.estop = self.latch.engaged  # latched until the authority's state is heard (estop_authority)
         self.motion = asyncio.Lock()
         self.active: SkillContext | None = None
         self.body_state: BodyState | None = None
@@ -75,11 +76,13 @@ class PlannerState:
 
     def refuse_if_estopped(self) -> None:
         if self.estop:
-            raise SkillError(PlannerError.ESTOP, "the e-stop is engaged; release it before moving")
+            raise SkillError(PlannerError.ESTOP, refusal_detail(self.latch))
 
     @contextlib.asynccontextmanager
     async def exclusive(self, ctx: SkillContext) -> AsyncIterator[None]:
-        """Only one motion skill moves the body at a time; a second one is refused, not queued."""
+        """Only one motion skill moves the body at a time; a second one is refused, not queued.
+        A planner that has not heard the e-stop authority yet asks it first."""
+        await self.latch.ensure_known()
         self.refuse_if_estopped()
         if self.motion.locked():
             raise SkillError(PlannerError.BUSY, "another motion skill is running; cancel it or call stop first")
@@ -103,7 +106,7 @@ class PlannerState:
             return
         self.refuse_if_estopped()
         self._velocity_seq += 1
-        command = VelocityCommand(v=v, omega=omega, seq=self._velocity_seq)
+        command = VelocityCommand(v=v, omega=omega, seq=self._velocity_seq, commander=self.client.commander)
         self.session.put(self.settings.keys.body_velocity, command.model_dump_json(), encoding="application/json")
 
     async def pose(self) -> BodyState:
@@ -140,10 +143,11 @@ a stale frame asks for a new decision)."""
 async def planner_lifespan(settings: PlannerSettings, session: zenoh.Session) -> AsyncIterator[PlannerState]:
     state = PlannerState(settings, session)
     keys = settings.keys
-    subs = [subscribe_estop(session, keys.estop, state.on_estop),
-            session.declare_subscriber(keys.body_state, zenoh.handlers.Callback(state.on_body_state, indirect=False))]
+    await state.latch.start()
+    subs = [session.declare_subscriber(keys.body_state, zenoh.handlers.Callback(state.on_body_state, indirect=False))]
     try:
         yield state
     finally:
         for sub in subs:
             sub.undeclare()
+        await state.latch.close()

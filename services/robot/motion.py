@@ -125,12 +125,14 @@ def wrap(angle: float) -> float:
 
 async def run_primitive(gate: VelocityGate, pose: Callable[[], tuple[float, float, float] | None],
                         forward: float = 0.0, turn: float = 0.0, speed: float = 0.25, turn_rate: float = 0.6,
-                        tolerance: tuple[float, float] = (0.02, math.radians(2.0))) -> PrimitiveResult:
+                        tolerance: tuple[float, float] = (0.02, math.radians(2.0)),
+                        stop: Callable[[], bool] | None = None) -> PrimitiveResult:
     """Drive ``forward`` metres or turn ``turn`` radians closed-loop on odometry (one of them non-zero).
 
     Slows down proportionally near the end so it does not overshoot; gives up after three times the
     nominal duration plus a second and reports the shortfall as ``collided`` (on a robot without a
-    bumper, "did not get there" is the honest signal). ``pose`` returns (x, y, yaw) or None.
+    bumper, "did not get there" is the honest signal). ``pose`` returns (x, y, yaw) or None. ``stop``
+    (the call cancelled, or its caller gone) ends it early, reported like a shortfall.
     """
     start = pose()
     if start is None:
@@ -144,7 +146,7 @@ async def run_primitive(gate: VelocityGate, pose: Callable[[], tuple[float, floa
     moved = turned = 0.0
     done = False
     try:
-        while time.monotonic() < deadline:
+        while time.monotonic() < deadline and not (stop is not None and stop()):
             now = pose()
             if now is not None:
                 x, y, yaw = now

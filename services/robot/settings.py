@@ -15,7 +15,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
 from agentvln.shared.messages import BodyGeometry
-from agentvln.shared.config import ServiceSettings
+from agentvln.shared.config import ServiceSettings, estop_authority_field
 
 PoseMsgType = Literal["nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseWithCovarianceStamped",
                       "geometry_msgs/msg/PoseStamped"]
@@ -36,6 +36,8 @@ def rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
 
 class RobotSettings(ServiceSettings):
     model_config = SettingsConfigDict(env_prefix="AGENTVLN_ROBOT_", extra="ignore", populate_by_name=True)
+
+    estop_authority: Literal["gateway", "none"] = estop_authority_field("robot")
 
     # -- camera ----------------------------------------------------------------------------------
     camera: Literal["realsense", "ros"] = Field(

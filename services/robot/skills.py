@@ -38,6 +38,7 @@ async def observe(request: ObserveRequest, ctx: SkillContext) -> Observation:
 async def act(request: ActRequest, ctx: SkillContext) -> ActResult:
     """One primitive (forward metres or turn degrees), closed-loop on odometry within the velocity limits."""
     state = _state(ctx)
+    await state.ensure_estop_known()
     state.refuse_if_estopped()
     s = state.settings
     if request.action == "forward":
@@ -53,7 +54,8 @@ async def act(request: ActRequest, ctx: SkillContext) -> ActResult:
     async with state.motion:
         try:
             result = await run_primitive(state.gate, state.planar_pose, forward=forward, turn=turn,
-                                         speed=min(s.primitive_v, s.max_v), turn_rate=min(s.primitive_omega, s.max_omega))
+                                         speed=min(s.primitive_v, s.max_v), turn_rate=min(s.primitive_omega, s.max_omega),
+                                         stop=lambda: ctx.cancelled)  # a cancel, or the caller gone
         except LookupError as exc:
             raise SkillError(BodyError.NO_POSE, str(exc)) from None
         except PermissionError:
@@ -70,6 +72,7 @@ async def act(request: ActRequest, ctx: SkillContext) -> ActResult:
 async def drive(request: DriveRequest, ctx: SkillContext) -> DriveResult:
     """Velocity mode: hold (v, omega), clamped and acceleration-limited, until the next command; the deadman stops it."""
     state = _state(ctx)
+    await state.ensure_estop_known()
     state.refuse_if_estopped()
     if state.motion.locked():
         raise SkillError(BodyError.BUSY, "a primitive is running on this body")
@@ -77,5 +80,6 @@ async def drive(request: DriveRequest, ctx: SkillContext) -> DriveResult:
         v, omega, clamped = state.gate.command(request.v, request.omega)
     except PermissionError:
         raise SkillError(BodyError.ESTOP, "the e-stop is engaged; release it before moving") from None
+    state.follower.follow(ctx.commander)  # held until the next command, the deadman, or this caller's loss
     state.publish_command(DrivenVelocity(v=request.v, omega=request.omega), DriveOutcome(v=v, omega=omega, clamped=clamped))
     return DriveResult(v=v, omega=omega, clamped=clamped, deadman_s=state.settings.deadman_s)

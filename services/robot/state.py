@@ -30,7 +30,9 @@ from agentvln.services.robot.settings import RobotSettings
 from agentvln.shared.codec import Encoding, encode
 from agentvln.shared.messages import BodyState, Pose, RGBDFrame
 from agentvln.shared.skills import SkillError
-from agentvln.shared.zenoh_session import subscribe_estop, subscribe_velocity
+from agentvln.shared.safety import EstopLatch, refusal_detail
+from agentvln.shared.skills.commanders import CommanderFollower, Commanders
+from agentvln.shared.zenoh_session import subscribe_velocity
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +68,10 @@ class RobotState:
                         control_hz=settings.control_hz, stop_repeats=settings.stop_repeats)
         self.cmd_key = ros2.bridge_key(settings.cmd_vel_topic, settings.ros_namespace)
         self.gate = VelocityGate(limits, self.send_twist)
+        self.gate.estop = session is not None and settings.estop_authority != "none"  # until the authority is heard
+        self.latch: EstopLatch | None = None
+        self.follower = CommanderFollower(None, self.commander_lost)  # who holds the velocity (lifespan)
+        self._loop: asyncio.AbstractEventLoop | None = None
         self.motion = asyncio.Lock()  # one motion skill at a time
         self.frame: RGBDFrame | None = None
         self.recent: deque[RGBDFrame] = deque(maxlen=settings.frames_held)  # for observe {"seq": n}
@@ -98,6 +104,7 @@ class RobotState:
             v, omega, clamped = self.gate.command(command.v, command.omega)
         except PermissionError:  # e-stopped
             return
+        self.follower.follow(command.commander)
         self.publish_command(DrivenVelocity(v=command.v, omega=command.omega, seq=command.seq),
                              DriveOutcome(v=v, omega=omega, clamped=clamped))
 
@@ -175,9 +182,19 @@ class RobotState:
             self._put(self.keys.rgbd, encode(rgbd, Encoding.MSGPACK), "application/msgpack")
 
     def on_estop(self, engaged: bool) -> None:
+        """The latch changed (``EstopLatch``: an engage from anyone, a release its authority confirmed)."""
         self.gate.set_estop(engaged)
         self.publish_state(force=True)
-        log.warning("e-stop %s", "ENGAGED" if engaged else "released")
+
+    def commander_lost(self, why: str) -> None:
+        """The caller whose velocity the gate holds went away (zenoh's or a timer thread): stop now."""
+        def stop() -> None:
+            log.warning("stopping: %s", why)
+            self.gate.stop()
+
+        if self._loop is not None:
+            with contextlib.suppress(RuntimeError):
+                self._loop.call_soon_threadsafe(stop)
 
     # -- for skills --------------------------------------------------------------------------------
 
@@ -211,7 +228,13 @@ class RobotState:
 
     def refuse_if_estopped(self) -> None:
         if self.gate.estop:
-            raise SkillError(BodyError.ESTOP, "the e-stop is engaged; release it before moving")
+            raise SkillError(BodyError.ESTOP, refusal_detail(self.latch) if self.latch is not None
+                             else "the e-stop is engaged; release it before moving")
+
+    async def ensure_estop_known(self) -> None:
+        """Before a motion: ask the e-stop authority now if its state has not been heard yet."""
+        if self.latch is not None:
+            await self.latch.ensure_known()
 
 
 def odometry_from_msg(data: bytes) -> tuple[int, np.ndarray, float, float]:
@@ -275,6 +298,12 @@ class RosCamera:
 async def robot_lifespan(settings: RobotSettings, session: zenoh.Session) -> AsyncIterator[RobotState]:
     state = RobotState(settings, session)
     loop = asyncio.get_running_loop()
+    state._loop = loop
+    commanders = Commanders(session, settings.keys)
+    commanders.start()
+    state.follower = CommanderFollower(commanders, state.commander_lost)
+    state.latch = EstopLatch(session, settings.keys, state.on_estop, authority=settings.estop_authority)
+    await state.latch.start()
     key = lambda topic: ros2.bridge_key(topic, settings.ros_namespace)  # noqa: E731
     camera: RealSenseCamera | RosCamera
     if settings.camera == "realsense":  # first: without a camera there is nothing to subscribe for
@@ -284,7 +313,6 @@ async def robot_lifespan(settings: RobotSettings, session: zenoh.Session) -> Asy
     else:
         camera = RosCamera(state, session)
     subscribers = [
-        subscribe_estop(session, settings.keys.estop, state.on_estop),
         subscribe_velocity(session, settings.keys.body_velocity,
                            lambda command: loop.call_soon_threadsafe(state.on_velocity, command)),
         session.declare_subscriber(key(settings.odom_topic), zenoh.handlers.Callback(state.on_odometry, indirect=False)),
@@ -304,3 +332,5 @@ async def robot_lifespan(settings: RobotSettings, session: zenoh.Session) -> Asy
         for sub in subscribers:
             with contextlib.suppress(Exception):
                 sub.undeclare()
+        await state.latch.close()
+        commanders.close()

@@ -9,12 +9,13 @@ from pydantic import Field, field_validator
 from pydantic_settings import NoDecode, SettingsConfigDict
 
 from agentvln.services.sim.episodes import MAX_EPISODE_FILE_BYTES
-from agentvln.shared.config import ServiceSettings
+from agentvln.shared.config import ServiceSettings, estop_authority_field
 
 
 class SimSettings(ServiceSettings):
     model_config = SettingsConfigDict(env_prefix="AGENTVLN_SIM_", extra="ignore", populate_by_name=True)
 
+    estop_authority: Literal["gateway", "none"] = estop_authority_field("sim")
     scene: str = Field(default="apt1-000000", description="scene loaded at start (until a reset)")
     episodes_file: Path | None = Field(default=None, description="R2R-CE episode file that `reset` reads ids from")
     episodes_dirs: Annotated[list[Path], NoDecode] = Field(

@@ -50,6 +50,7 @@ async def observe(request: ObserveRequest, ctx: SkillContext) -> Observation:
 async def act(request: ActRequest, ctx: SkillContext) -> ActResult:
     """Execute one motion primitive on the body (forward metres or turn degrees), with collision."""
     state = _state(ctx)
+    await state.ensure_estop_known()
     state.refuse_if_estopped()
     if request.action == "forward" or request.forward is not None:
         action, amount = "forward", request.forward
@@ -75,8 +76,10 @@ async def act(request: ActRequest, ctx: SkillContext) -> ActResult:
 async def drive(request: DriveRequest, ctx: SkillContext) -> DriveResult:
     """Velocity mode: hold (v, omega) until the next command; the body stops when commands stop arriving."""
     state = _state(ctx)
+    await state.ensure_estop_known()
     state.refuse_if_estopped()
     v, omega, clamped = state.command_velocity(request.v, request.omega)
+    state.follower.follow(ctx.commander)  # held until the next command, the deadman, or this caller's loss
     state.publish_command(DrivenVelocity(v=request.v, omega=request.omega), DriveOutcome(v=v, omega=omega, clamped=clamped))
     return DriveResult(v=v, omega=omega, clamped=clamped, deadman_s=state.settings.deadman_s)
 

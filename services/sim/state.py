@@ -22,7 +22,9 @@ from agentvln.shared.codec import Encoding, encode
 from agentvln.shared.files import AllowedFiles
 from agentvln.shared.messages import BodyState
 from agentvln.shared.skills import SkillError
-from agentvln.shared.zenoh_session import subscribe_estop, subscribe_velocity
+from agentvln.shared.safety import EstopLatch, refusal_detail
+from agentvln.shared.skills.commanders import CommanderFollower, Commanders
+from agentvln.shared.zenoh_session import subscribe_velocity
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -43,13 +45,17 @@ class SimState:
         self.episodes = EpisodeFiles(AllowedFiles.of(settings.episodes_dirs, [settings.episodes_file],
                                                      max_bytes=settings.episodes_max_bytes, what="episodes_file"),
                                      settings.episodes_cache_files)
-        self.estop = False
+        self.latch: EstopLatch | None = None
+        # latched until the authority's state is heard (a state without a session, in tests, has no authority)
+        self.estop = session is not None and settings.estop_authority != "none"
+        self.follower = CommanderFollower(None, self.commander_lost)  # who holds the velocity (lifespan)
         self.v = self.omega = 0.0
         self._last_command = 0.0
         self._command_seq = 0
         self._frame_task: asyncio.Task[None] | None = None  # the one drive-mode frame render in flight
         self._frame_at = 0.0  # monotonic time the last drive-mode frame was started
         self._rest_frame_due = False  # the body moved since the last frame: one more when it stops
+        self._loop: asyncio.AbstractEventLoop | None = None
 
     async def run(self, fn: Callable[[], T]) -> T:
         return await asyncio.get_running_loop().run_in_executor(self._thread, fn)
@@ -57,17 +63,34 @@ class SimState:
     # -- safety ---------------------------------------------------------------------------------
 
     def on_estop(self, engaged: bool) -> None:
-        """Latched e-stop from ``<ns>/<robot>/safety/estop``: JSON {"engaged": bool} (or true/false)."""
+        """The latch changed (``EstopLatch``: an engage from anyone, a release its authority confirmed)."""
         self.estop = engaged
         if engaged:
             self.stop_velocity()
         if self.session is not None:  # at once: whoever engaged it watches body/state for the stop
             self.session.put(self.keys.body_state, self.body_state().model_dump_json(), encoding="application/json")
-        log.warning("e-stop %s", "ENGAGED" if engaged else "released")
 
     def refuse_if_estopped(self) -> None:
         if self.estop:
-            raise SkillError(BodyError.ESTOP, "the e-stop is engaged; release it before moving")
+            raise SkillError(BodyError.ESTOP, refusal_detail(self.latch) if self.latch is not None
+                             else "the e-stop is engaged; release it before moving")
+
+    async def ensure_estop_known(self) -> None:
+        """Before a motion: ask the e-stop authority now if its state has not been heard yet."""
+        if self.latch is not None:
+            await self.latch.ensure_known()
+
+    def commander_lost(self, why: str) -> None:
+        """The caller whose velocity the body holds went away (zenoh's or a timer thread): stop now."""
+        def stop() -> None:
+            if self.v or self.omega:
+                log.warning("stopping: %s", why)
+                self.stop_velocity()
+                asyncio.ensure_future(self.publish_state())  # the stop, for whoever watches body/state
+
+        if self._loop is not None:
+            with contextlib.suppress(RuntimeError):
+                self._loop.call_soon_threadsafe(stop)
 
     # -- velocity mode -------------------------------------------------------------------------
 
@@ -86,6 +109,7 @@ class SimState:
         if self.estop:
             return  # the sender sees the e-stop in the body state and on the e-stop topic
         v, omega, clamped = self.command_velocity(command.v, command.omega)
+        self.follower.follow(command.commander)
         self.publish_command(DrivenVelocity(v=command.v, omega=command.omega, seq=command.seq),
                              DriveOutcome(v=v, omega=omega, clamped=clamped))
 
@@ -184,8 +208,13 @@ async def sim_lifespan(settings: SimSettings, session: zenoh.Session) -> AsyncIt
     state = SimState(settings, session)
     await state.run(lambda: state.world.load(settings.scene))
     loop = asyncio.get_running_loop()
-    subscribers = [subscribe_estop(session, settings.keys.estop, state.on_estop),
-                   subscribe_velocity(session, settings.keys.body_velocity,
+    state._loop = loop
+    commanders = Commanders(session, settings.keys)
+    commanders.start()
+    state.follower = CommanderFollower(commanders, state.commander_lost)
+    state.latch = EstopLatch(session, settings.keys, state.on_estop, authority=settings.estop_authority)
+    await state.latch.start()
+    subscribers = [subscribe_velocity(session, settings.keys.body_velocity,
                                       lambda command: loop.call_soon_threadsafe(state.on_velocity, command))]
     control = asyncio.create_task(state.control_loop())
     await state.publish_after_motion()
@@ -200,6 +229,8 @@ async def sim_lifespan(settings: SimSettings, session: zenoh.Session) -> AsyncIt
                 await state._frame_task
         for subscriber in subscribers:
             subscriber.undeclare()
+        await state.latch.close()
+        commanders.close()
         state.close()
 
 

@@ -107,6 +107,9 @@ class VelocityCommand(DriveRequest):
 
     seq: int = Field(ge=0, description="the sender's counter (recordings order by it)")
     stamp: float = Field(default_factory=time.time, description="sender's wall clock, seconds")
+    commander: str | None = Field(default=None, max_length=64, pattern=r"^[A-Za-z0-9_\-.]+$",
+                                  description="the sender's commander id: the body stops when its liveliness token "
+                                              "<ns>/<robot>/commander/<id> goes")
 
 
 class DriveResult(BaseModel):

@@ -19,6 +19,7 @@ class PlannerError(str, Enum):
     """Codes of the errors the planner's skills reply with (a refusal before moving)."""
 
     ESTOP = "estop"  # the e-stop is engaged (the body's own refusal keeps this code too)
+    ESTOP_RELEASE_REFUSED = "estop_release_refused"  # only the e-stop's authority (the gateway) releases it
     BUSY = "busy"  # another motion skill is running
     NO_MAP = "no_map"
     STALE_MAP = "stale_map"
@@ -112,7 +113,9 @@ class MoveResult(BaseModel):
 
 class StopRequest(BaseModel):
     estop: Literal["engage", "release"] | None = Field(
-        default=None, description="also latch (engage) or release the e-stop for every body and motion skill")
+        default=None, description="also latch (engage) the e-stop for every body and motion skill; release is "
+                                  "refused (estop_release_refused) unless the planner runs without an e-stop "
+                                  "authority (estop_authority = none)")
 
 
 class StopResult(BaseModel):

@@ -48,6 +48,7 @@ from agentvln.shared.skills.errors import (
 from agentvln.shared.skills.protocol import (
     PARAM_CALL_ID,
     PARAM_CANCEL,
+    PARAM_COMMANDER,
     PARAM_DESCRIBE,
     CancelReply,
     ErrorCode,
@@ -125,9 +126,24 @@ class SkillClient:
         self._id_prefix = uuid.uuid4().hex[:16]  # call ids: unique per client, cheap per call
         self._ids = itertools.count()
         self._refs: dict[str, SkillRef] = {}  # "service/skill" -> its ref (a pure function of the name)
+        self._commander_token: Any = None
 
     def _new_call_id(self) -> str:
         return f"{self._id_prefix}-{next(self._ids)}"
+
+    @property
+    def commander(self) -> str:
+        """This client's commander id: a planning skill it calls stops when this client's session goes.
+
+        The liveliness token ``<ns>/<robot>/commander/<id>`` is declared before the first call that
+        names it (and lives as long as the session); a velocity stream command carries the id itself.
+        """
+        if self._commander_token is None:
+            self._commander_token = self.session.liveliness().declare_token(self.keys.commander(self._id_prefix))
+        return self._id_prefix
+
+    def _call_parameters(self, call_id: str) -> str:
+        return f"{PARAM_CALL_ID}={call_id};{PARAM_COMMANDER}={self.commander}"
 
     # -- calling -----------------------------------------------------------------------------
 
@@ -163,7 +179,7 @@ class SkillClient:
                     on_progress: Callable[[ProgressEvent], Any] | None) -> Any:
         progress_sub = self._subscribe_progress(ref, call_id, on_progress) if on_progress else None
         try:
-            replies = await self._get(ref, f"{PARAM_CALL_ID}={call_id}", payload, encoding, timeout)
+            replies = await self._get(ref, self._call_parameters(call_id), payload, encoding, timeout)
         except asyncio.CancelledError:
             await self._cancel_quietly(ref, call_id)
             raise
@@ -208,7 +224,7 @@ class SkillClient:
 
             progress_sub = self.session.declare_subscriber(key, zenoh.handlers.Callback(deliver, indirect=True))
         try:
-            replies = self._get_sync(ref, f"{PARAM_CALL_ID}={call_id}", payload, encoding, timeout)
+            replies = self._get_sync(ref, self._call_parameters(call_id), payload, encoding, timeout)
         except BaseException:  # Ctrl-C in the middle: the skill must not go on for a caller that has gone
             self._cancel_sync_quietly(ref, call_id)
             raise

@@ -47,6 +47,9 @@ class SkillContext:
         self._seq = itertools.count()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._async_cancel: asyncio.Event | None = None
+        self.commander: str | None = None  # the caller's commander id (``?commander=``), watched for planning skills
+        self.commander_lost: str | None = None  # why the call was cancelled for its commander, in words
+        self.unwatch: Callable[[], None] | None = None  # ends the commander watch when the call is done
 
     @property
     def cancelled(self) -> bool:
@@ -57,6 +60,11 @@ class SkillContext:
         self._cancel.set()
         if self._loop is not None and self._async_cancel is not None:
             self._loop.call_soon_threadsafe(self._async_cancel.set)
+
+    def lose_commander(self, why: str) -> None:
+        """The caller is gone: cancel, as its own ``?cancel`` would (thread-safe)."""
+        self.commander_lost = why
+        self.cancel()
 
     def raise_if_cancelled(self) -> None:
         if self._cancel.is_set():

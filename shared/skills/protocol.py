@@ -6,6 +6,8 @@ Selector parameters carry control, so they can be typed into a Zenoh CLI:
 
 - ``?describe``: reply with a ``SkillDescription`` (JSON) instead of running the skill.
 - ``?call_id=<id>``: the caller's id for this call; progress and cancel refer to it.
+- ``?commander=<id>``: the caller's liveliness token ``<ns>/<robot>/commander/<id>``; a planning
+  skill's call is cancelled when that token goes (its caller died or closed its session).
 - ``?cancel=<id>``: cancel that in-flight call (``?cancel`` alone: every in-flight call of the
   skill); replies with ``CancelReply``. The cancelled call then ends as its handler decides
   (planning skills reply with termination reason ``cancelled``).
@@ -24,6 +26,8 @@ from pydantic import BaseModel, Field, JsonValue
 PARAM_DESCRIBE = "describe"
 PARAM_CALL_ID = "call_id"
 PARAM_CANCEL = "cancel"
+PARAM_COMMANDER = "commander"
+"""The caller's commander id: a planning skill stops when ``<ns>/<robot>/commander/<id>`` (liveliness) goes."""
 
 
 class Tau(str, Enum):

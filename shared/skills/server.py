@@ -47,16 +47,19 @@ from agentvln.shared.codec import (
     parse_encoding,
 )
 from agentvln.shared.keys import Keys, check_segment
+from agentvln.shared.skills.commanders import Commanders
 from agentvln.shared.skills.declare import Skill, SkillContext
 from agentvln.shared.skills.errors import SkillError
 from agentvln.shared.skills.protocol import (
     PARAM_CALL_ID,
     PARAM_CANCEL,
+    PARAM_COMMANDER,
     PARAM_DESCRIBE,
     CancelReply,
     ErrorCode,
     ProgressEvent,
     SkillErrorBody,
+    Tau,
 )
 from agentvln.shared.zenoh_session import outgoing
 
@@ -251,12 +254,17 @@ class SkillServer:
         self._tasks: set[asyncio.Task[None]] = set()  # strong refs: the loop only keeps weak ones
         self._closing = False
         self._jobs: dict[concurrent.futures.Future[None], _Reply] = {}  # blocking calls on the workers
+        # planning skills stop with their caller: its commander token is watched while the call runs
+        self.commanders: Commanders | None = (Commanders(session, keys)
+                                              if any(s.tau is Tau.PLANNING for s in self.skills) else None)
 
     # -- lifecycle ---------------------------------------------------------------------------
 
     async def start(self) -> None:
         """Declare every skill's queryable and liveliness token."""
         self._loop = asyncio.get_running_loop()
+        if self.commanders is not None:
+            self.commanders.start()
         for skill in self.skills:
             key = self.keys.skill(skill.service, skill.name)
             handler = zenoh.handlers.Callback(self._on_query_for(skill, key), indirect=False)
@@ -273,6 +281,8 @@ class SkillServer:
             except zenoh.ZError:  # the session may already be closed
                 pass
         self._entities.clear()
+        if self.commanders is not None:
+            self.commanders.close()
         for reply in self._admission.drain():  # waiting for a slot: they never start
             reply.err(ErrorCode.SHUTTING_DOWN.value, "the service is shutting down")
         for ctx in list(self._inflight.values()):
@@ -368,14 +378,14 @@ class SkillServer:
         try:
             loop.call_soon_threadsafe(self._spawn, skill, query, reply, prepared)
         except RuntimeError:  # the loop has closed
-            self._inflight.pop(prepared[2].call_id, None)
+            self._done(prepared[2])
             reply.err(ErrorCode.SHUTTING_DOWN.value, "the service is shutting down")
             reply.release()
 
     def _spawn(self, skill: Skill[Any, Any], query: zenoh.Query, reply: _Reply, prepared: _Prepared | None) -> None:
         if self._closing:  # close() has already gathered the tasks it waits for
             if prepared is not None:
-                self._inflight.pop(prepared[2].call_id, None)
+                self._done(prepared[2])
             reply.err(ErrorCode.SHUTTING_DOWN.value, "the service is shutting down")
             reply.release()
             return
@@ -405,7 +415,7 @@ class SkillServer:
                 result = skill.call(request, ctx)
                 log.debug("%s %s took %.1f ms", skill.qualified_name, ctx.call_id, (time.perf_counter() - started) * 1e3)
             finally:
-                self._inflight.pop(ctx.call_id, None)
+                self._done(ctx)
             self._send(skill, result, encoding, reply)
         except Exception as exc:
             self._fail(skill, reply, exc)
@@ -451,6 +461,11 @@ class SkillServer:
         ctx = SkillContext(skill, call_id, self.state, self._publisher(skill, call_id))
         if self._inflight.setdefault(call_id, ctx) is not ctx:  # setdefault: one atomic step under the GIL
             raise SkillError(ErrorCode.BAD_PARAMETERS.value, f"call_id {call_id!r} is already in flight")
+        try:
+            self._watch_commander(skill, ctx, query.parameters.get(PARAM_COMMANDER))
+        except SkillError:
+            self._inflight.pop(call_id, None)
+            raise
         return encoding, request, ctx
 
     def _send(self, skill: Skill[Any, Any], result: Any, encoding: Encoding, reply: _Reply) -> None:
@@ -464,8 +479,24 @@ class SkillServer:
             result = await skill.invoke(request, ctx, self._run_blocking)
             log.debug("%s %s took %.1f ms", skill.qualified_name, ctx.call_id, (time.perf_counter() - started) * 1e3)
         finally:
-            self._inflight.pop(ctx.call_id, None)
+            self._done(ctx)
         self._send(skill, result, encoding, reply)
+
+    def _done(self, ctx: SkillContext) -> None:
+        self._inflight.pop(ctx.call_id, None)
+        if ctx.unwatch is not None:
+            ctx.unwatch()
+
+    def _watch_commander(self, skill: Skill[Any, Any], ctx: SkillContext, commander: str | None) -> None:
+        """A planning call names its caller's commander token: it is cancelled when that token goes."""
+        if not commander or self.commanders is None or skill.tau is not Tau.PLANNING:
+            return
+        try:
+            check_segment(commander, "commander")
+        except ValueError as exc:
+            raise SkillError(ErrorCode.BAD_PARAMETERS.value, str(exc)) from None
+        ctx.commander = commander
+        ctx.unwatch = self.commanders.watch(commander, ctx.lose_commander)
 
     async def _run_blocking(self, fn: Callable[[], Any]) -> Any:
         return await asyncio.get_running_loop().run_in_executor(self._executor, fn)

@@ -119,3 +119,23 @@ def test_questions_refer_to_the_decisions_frame() -> None:
     assert isinstance(request, MeasureRequest) and request.frame_seq == 41 and output is Answer
     request, _ = perception_request(SkillCall(skill="perception/pixel_to_world", arguments={"u": 1, "v": 2}), 41)
     assert isinstance(request, PixelRequest) and request.frame_seq == 41
+
+
+def test_no_estop_argument_reaches_the_model() -> None:
+    """planner/stop is offered as a plain halt: the model never sees (nor can pass) an e-stop release."""
+    from agentvln.services.brain.dialects.base import View
+    from agentvln.services.brain.dialects.tools import ToolsDialect
+    from agentvln.services.planner.skills import skills as planner_skills
+
+    stop = planner_skills["stop"]
+    described = stop.describe("agentvln/robot0/skill/planner/stop")  # the planner's own, e-stop argument and all
+    assert "estop" in json.dumps(described.input_schema) and "release" in described.description + json.dumps(
+        described.input_schema)
+    tools = openai_tools([described])
+    offered = next(t for t in tools if t["function"]["name"] == "planner__stop")
+    text = json.dumps(tools).lower()
+    assert "estop" not in text and "e-stop" not in text and "release" not in text and "latch" not in text
+    assert offered["function"]["parameters"] == {"type": "object", "properties": {}, "additionalProperties": False}
+    view = View(instruction="go", rgb=None, frame_seq=0, candidates=[], history=[], remaining_steps=5)  # type: ignore[arg-type]
+    plan = ToolsDialect(0).plan(SkillCall(skill="planner/stop", arguments={"estop": "release"}), view)
+    assert plan.request is not None and plan.request.model_dump() == {"estop": None}

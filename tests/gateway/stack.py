@@ -71,13 +71,17 @@ def make_episodes(path: Path, scenes: int = 2, per_scene: int = 2) -> list[Any]:
     return eps
 
 
+AUTHORITY = {"AGENTVLN_ESTOP_AUTHORITY": "gateway"}
+"""The gateway is the e-stop's authority here: the body and the planner release only when it says so."""
+
+
 def start_stack(network: Network, session: zenoh.Session, tmp: Path, episodes_file: Path,
                 brain_env: dict[str, str] | None = None) -> dict[str, Proc]:
     return {
         "sim": start_service(network, session, "sim", "sim", 6, tmp / "sim.log",
-                             env={"AGENTVLN_SIM_EPISODES_FILE": str(episodes_file)}),
+                             env={"AGENTVLN_SIM_EPISODES_FILE": str(episodes_file), **AUTHORITY}),
         "perception": start_service(network, session, "perception", "perception", 5, tmp / "perception.log"),
-        "planner": start_service(network, session, "planner", "planner", 3, tmp / "planner.log"),
+        "planner": start_service(network, session, "planner", "planner", 3, tmp / "planner.log", env=AUTHORITY),
         "brain": start_service(network, session, "brain", "brain", 5, tmp / "brain.log",
                                env={"AGENTVLN_BRAIN_BACKEND": "oracle", **(brain_env or {})}),
     }

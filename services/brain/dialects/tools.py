@@ -67,9 +67,16 @@ _DECISION_FIELDS = frozenset({"frame", "frame_seq"})
 """Request fields the brain fills from the decision itself, hidden from the model's tool schemas."""
 
 
+STOP_TOOL_DESCRIPTION = "Halt now: the running motion ends at its next step."
+"""What the model is told of planner/stop: the skill's own description and its e-stop argument are not
+the model's (it neither latches nor releases the e-stop; only a person, through the gateway, releases it)."""
+
+
 def _parameters(qualified: str, schema: dict[str, Any]) -> dict[str, Any]:
     if qualified == "planner/navigate":
         return NavigateArguments.model_json_schema()
+    if qualified == "planner/stop":
+        return {"type": "object", "properties": {}, "additionalProperties": False}
     properties = {k: v for k, v in (schema.get("properties") or {}).items() if k not in _DECISION_FIELDS}
     return {**schema, "properties": properties}
 
@@ -81,7 +88,8 @@ def openai_tools(descriptions: list[SkillDescription]) -> list[dict[str, Any]]:
         qualified = f"{d.service}/{d.name}"
         if qualified in OFFERED:
             tools.append({"type": "function", "function": {
-                "name": tool_name(qualified), "description": d.description,
+                "name": tool_name(qualified),
+                "description": STOP_TOOL_DESCRIPTION if qualified == "planner/stop" else d.description,
                 "parameters": _parameters(qualified, d.input_schema)}})
     tools.sort(key=lambda t: OFFERED.index(t["function"]["name"].replace("__", "/")))
     return [*tools, DONE_TOOL]

@@ -72,15 +72,13 @@ async def engage_estop(state: StateDep, body: EstopRequest | None = None) -> Est
     """Latch the e-stop: the body stops now and refuses motion until released."""
     body = body or EstopRequest()
     robot = body.robot or state.settings.robot
-    state.hub.publish_estop(robot, True)  # first, before any bookkeeping
-    row = state.store.set_estop(robot, True, body.reason)
-    return EstopStatus(robot=robot, engaged=True, changed=row.changed, reason=row.reason)
+    latched = state.hub.engage(robot, body.reason)  # published first, recorded after
+    return EstopStatus(robot=robot, engaged=True, changed=latched.changed, reason=latched.reason)
 
 
 @router.delete("/estop", dependencies=Mutating, response_model=EstopStatus, responses=ERRORS)
 async def release_estop(state: StateDep, robot: RobotQuery = None) -> EstopStatus:
     """Release the e-stop latch; motion skills work again."""
     name = robot or state.settings.robot
-    state.store.set_estop(name, False, "released")
-    state.hub.publish_estop(name, False)
+    state.hub.release(name)
     return _estop_status(state, name)
