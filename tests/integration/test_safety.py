@@ -21,7 +21,7 @@ import zenoh
 from agentvln.shared.contracts.body import BodyCommand
 from agentvln.shared.messages import BodyState, Task, TaskState
 from agentvln.shared.contracts.brain import StateRecord, TaskEvent
-from agentvln.shared.contracts.planner import StopRequest, StopResult
+from agentvln.shared.contracts.planner import StopRequest, StopResult  # the fake planner's contract
 from agentvln.shared.keys import Keys
 from agentvln.shared.skills import SkillClient, SkillReplyError, SkillServer, SkillSet, Tau
 from agentvln.shared.contracts.brain import TaskRef
@@ -32,6 +32,7 @@ from tests.support import Proc, wait_for
 
 AUTHORITY = {"AGENTVLN_ESTOP_AUTHORITY": "gateway"}
 SIM_ENV = {**AUTHORITY, "AGENTVLN_SIM_DEADMAN_S": "5"}  # a long deadman: only the commander's loss stops a drive
+PLANNER_ENV = {**AUTHORITY, "AGENTVLN_PLANNER_BODY_MODE": "velocity"}  # navigate lasts seconds (real time)
 FAKE_PLANNER = "stopwatch"  # the service the gateway is told to stop (a test session serves it)
 
 
@@ -44,7 +45,7 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def procs(network: Network, session: zenoh.Session, logs: Path) -> dict[str, Proc]:
     return {"sim": start_service(network, session, "sim", "sim", 6, logs / "sim.log", env=SIM_ENV),
             "perception": start_service(network, session, "perception", "perception", 5, logs / "perception.log"),
-            "planner": start_service(network, session, "planner", "planner", 3, logs / "planner.log", env=AUTHORITY)}
+            "planner": start_service(network, session, "planner", "planner", 3, logs / "planner.log", env=PLANNER_ENV)}
 
 
 @pytest.fixture(scope="module")
@@ -91,7 +92,7 @@ async def _moves_again(client: SkillClient) -> None:
 
 def _restart(network: Network, session: zenoh.Session, procs: dict[str, Proc], name: str, logs: Path) -> None:
     procs[name].stop()
-    count, env = {"sim": (6, SIM_ENV), "planner": (3, AUTHORITY)}[name]
+    count, env = {"sim": (6, SIM_ENV), "planner": (3, PLANNER_ENV)}[name]
     procs[name] = start_service(network, session, name, name, count, logs / f"{name}-again.log", env=env)
 
 
@@ -200,25 +201,19 @@ async def test_closing_the_brains_session_mid_navigate_stops_the_planner_and_the
         with pytest.raises(Exception):  # noqa: B017 - whatever a closed session's pending query raises
             await asyncio.wait_for(navigate, 10)
 
-        async def planner_free() -> bool:  # stop finds nothing running once navigate has ended
-            reply = await client.call("planner/stop", StopRequest(), output=StopResult, timeout=10)
-            return not reply.stopped
-
-        while not await planner_free():
-            assert time.monotonic() - closed < 5, "navigate went on after its commander closed its session"
+        while not stamps or time.monotonic() - max(stamps[-1], closed) < 1.5:  # quiet for 1.5 s: it stopped
+            assert time.monotonic() - closed < 6, "the body was still being commanded 6 s after the close"
             await asyncio.sleep(0.05)
-        free_after = time.monotonic() - closed
-        count = len(stamps)
-        await asyncio.sleep(1.5)  # would the body be commanded again? (checking for an absence)
-        assert len(stamps) == count
         last = max((t for t in stamps if t >= closed), default=closed)
+        # the planner is free again: a move is not refused busy (planner/stop would end navigate itself)
+        assert (await client.call("planner/move", {"action": "left"}, timeout=20))["executed"] == 1
     finally:
         sub.undeclare()
     stopped_after = last - closed
-    print(f"\nbrain session closed: last body command {stopped_after:.3f} s later, planner free after "
-          f"{free_after:.3f} s ({len([t for t in stamps if t < closed])} body commands before the close, "
+    print(f"\nbrain session closed: last body command {stopped_after:.3f} s later "
+          f"({len([t for t in stamps if t < closed])} body commands before the close, "
           f"{len([t for t in stamps if t >= closed])} after)")
-    assert stopped_after < 1.0 and free_after < 1.5
+    assert stopped_after < 1.0
 
 
 async def test_a_body_stops_when_the_session_that_drives_it_closes(client: SkillClient, network: Network,
