@@ -11,6 +11,7 @@ id it does not hold cannot keep a motion running either.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import logging
 import threading
@@ -34,7 +35,7 @@ class Commanders:
         self._alive: set[str] = set()
         self._watchers: dict[str, dict[int, OnLost]] = {}
         self._ids = itertools.count()
-        self._subscriber: zenoh.Subscriber | None = None  # type: ignore[type-arg]
+        self._subscriber: zenoh.Subscriber | None = None
 
     def start(self) -> None:
         self._subscriber = self.session.liveliness().declare_subscriber(
@@ -134,7 +135,7 @@ class CommanderFollower:
                 self._unwatch()
             self.commander, self._unwatch = commander, None
             if commander is not None:
-                self._unwatch = self.commanders.watch(commander, lambda why, c=commander: self._lost(c, why))
+                self._unwatch = self.commanders.watch(commander, functools.partial(self._lost, commander))
 
     def _lost(self, commander: str, why: str) -> None:
         with self._lock:

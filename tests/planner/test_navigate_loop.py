@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
+from agentvln.shared.safety import EstopLatch
 from agentvln.services.planner import skills as planner
 from agentvln.services.planner.search import Grid, KeepOut, keepout_mask
 from agentvln.services.planner.settings import PlannerSettings
@@ -88,6 +89,7 @@ class FakePlanner(PlannerState):
                  start: tuple[float, float, float] = (1.0, 3.0, 0.0), clock: Clock | None = None) -> None:
         self.settings = settings
         self.session = None  # type: ignore[assignment]
+        self.latch = EstopLatch(None, settings.keys, lambda engaged: None, authority="none")  # type: ignore[arg-type]
         self.estop = False
         self.motion = asyncio.Lock()
         self.active = None
