@@ -276,12 +276,17 @@ async def test_the_gateway_stops_the_robot_when_a_brain_with_a_running_task_vani
         event = TaskEvent(task_id=task.task_id, seq=0, kind="state", state=TaskState.RUNNING, message="started",
                           data=StateRecord(backend="test"))
 
-        def running() -> bool:
+        async def running() -> bool:
             brain.put(network.keys.task_event(task.task_id), event.model_dump_json())
-            reply = http.get(f"/v1/tasks/{task.task_id}")
+            reply = await asyncio.to_thread(http.get, f"/v1/tasks/{task.task_id}")
             return reply.status_code == 200 and reply.json()["state"] == "running"
 
-        wait_for(running, 10, "the gateway to record the running task", interval=0.2)
+        # polled without blocking the loop: the gateway confirms the unknown task with the fake brain's
+        # `get`, which this loop serves
+        deadline = time.monotonic() + 20
+        while not await running():
+            assert time.monotonic() < deadline, "the gateway never recorded the running task"
+            await asyncio.sleep(0.2)
         await asyncio.sleep(0.5)  # the gateway has seen the brain's token (checking for an absence of stops)
         assert not stops
         await fake.close()
