@@ -8,6 +8,7 @@ to one FORWARD, as the official code does.
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import contextlib
 import math
@@ -73,6 +74,7 @@ class Runner:
         task.state, task.started = TaskState.RUNNING, time.time()
         self.events.publish(task, "state", "started", StateRecord(backend=self.policy.name))
         try:
+            await self._wait_for_services()
             while True:
                 self._check_budgets()
                 await self._decide_once()
@@ -97,6 +99,45 @@ class Runner:
             raise TaskEnded(TaskState.FAILED, "budget: decisions")
         if time.time() - (t.started or time.time()) > self.max_seconds:
             raise TaskEnded(TaskState.FAILED, "budget: time")
+
+    async def _wait_for_services(self) -> None:
+        """Wait, bounded by ``services_wait_s``, until the skills each decision calls are live.
+
+        A task submitted while its body, perception or planner is still starting (or being restarted
+        by `agentvln up` or compose) would otherwise fail at once on its first ``observe``. The wait is
+        told in state events (``waiting_for``, then ``waited_s``); a cancel ends it.
+        """
+        s = self.settings
+        needed = [f"{s.body}/observe", f"{s.perception}/perceive",
+                  *(f"{s.planner}/{name}" for name in ("navigate", "move", "stop"))]
+        started = time.monotonic()
+        missing = await self._not_live(needed)
+        told: list[str] = []
+        while missing:
+            if missing != told:
+                log.info("task %s waits for %s", self.task.task_id, ", ".join(missing))
+                self.events.publish(self.task, "state", f"waiting for {', '.join(missing)}",
+                                    StateRecord(waiting_for=missing))
+                told = missing
+            if self.is_cancelled():
+                raise TaskEnded(TaskState.CANCELLED, "cancelled")
+            if time.monotonic() - started >= s.services_wait_s:
+                raise TaskEnded(TaskState.FAILED, f"error: {', '.join(missing)} not live after "
+                                                  f"{s.services_wait_s:g} s")
+            await asyncio.sleep(_WAIT_POLL_S)
+            missing = await self._not_live(needed)
+        if told:
+            waited = time.monotonic() - started
+            self.events.publish(self.task, "state", f"services live after {waited:.1f} s",
+                                StateRecord(waited_s=waited))
+
+    async def _not_live(self, skills: list[str]) -> list[str]:
+        """Those of ``skills`` without a liveliness token (all of them when the router does not answer)."""
+        try:
+            live = {ref.qualified_name for ref in await self.client.list_skills(timeout=1.0)}
+        except SkillCallError:
+            live = set()
+        return [name for name in skills if name not in live]
 
     async def _call(self, skill: str, request: BaseModel, output: type[ResultT], timeout: float | None = None) -> Any:
         try:
@@ -249,6 +290,8 @@ class Runner:
         return result
 
 
+_WAIT_POLL_S = 0.25
+"""How often a waiting task asks which skills are live (one liveliness query through the router)."""
 _RESULTS: dict[type[BaseModel], type[BaseModel]] = {NavigateRequest: NavigateResult, MoveRequest: MoveResult,
                                                      StopRequest: StopResult}
 """The result model of each planner request the loop sends."""

@@ -39,6 +39,10 @@ class BrainSettings(ServiceSettings):
     max_queued: int = Field(default=16, ge=0, le=1000, description="tasks waiting behind the running one; more are refused")
     history_frames: int = Field(default=8, ge=0, le=32)
     skill_timeout_s: float = Field(default=120.0, gt=0)
+    services_wait_s: float = Field(default=120.0, ge=0, le=3600,
+                                   description="a task waits this long for the body, perception and planner skills "
+                                               "to be live before its first observe (a service still starting or "
+                                               "restarting), then fails; 0: fail at once")
     keep_finished: int = Field(default=1000, ge=1, description="finished tasks kept for `get`")
     keep_event_tasks: int = Field(default=64, ge=1, le=10_000, description="tasks whose events `events` can replay")
     event_frame_width: int = Field(default=320, ge=0, le=1920,

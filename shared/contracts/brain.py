@@ -246,10 +246,17 @@ class DecisionRecord(BaseModel):
                                                             "stores apart")
 
 
+SkillName = Annotated[str, Field(min_length=1, max_length=200)]
+
+
 class StateRecord(BaseModel):
-    """The data of a ``state`` event: the backend when a task starts, its totals when it ends."""
+    """The data of a ``state`` event: the backend when a task starts, what it waits for before its first
+    decision (services still starting), its totals when it ends."""
 
     backend: str | None = None
+    waiting_for: list[SkillName] | None = Field(default=None, max_length=64, description="skills (service/skill) "
+                                                "the task waits for before its first observe: not live yet")
+    waited_s: FiniteFloat | None = Field(default=None, ge=0, description="how long the task waited for them")
     steps: Count | None = None
     decisions: Count | None = None
     seconds: FiniteFloat | None = None
