@@ -61,7 +61,11 @@ async def create_task(body: TaskCreate, state: StateDep, response: Response) -> 
         raise HTTPException(422, f"instruction is longer than {s.max_instruction_chars} characters")
     robot = body.robot or s.robot
     if not await state.hub.brain_alive(robot):
-        raise HTTPException(404 if robot not in state.hub.brains else 503, f"no brain serves robot {robot!r}")
+        if robot not in state.hub.brains:
+            raise HTTPException(404, f"no brain serves robot {robot!r}")
+        # a brain that was there and is gone is usually being restarted (agentvln up, compose): try again soon
+        raise HTTPException(503, f"no brain serves robot {robot!r} (it is gone: restarting?)",
+                            headers={"Retry-After": "2"})
     try:
         request = SubmitRequest(instruction=body.instruction, episode_id=body.episode_id, options=body.options)
     except ValidationError as exc:  # the brain's own limits, where they are tighter than the gateway's
