@@ -86,6 +86,18 @@ def test_compose_runs_what_agentvln_up_runs() -> None:
     assert "agentvln-data:/data" in compose["services"]["gateway"]["volumes"]
 
 
+def test_every_container_restarts_when_it_dies() -> None:
+    """One crash must not take the system down: compose restarts every container, the router, the bridge
+    and the profiles' services included, as `agentvln up` restarts its children."""
+    for path in (COMPOSE, REPO / "docker-compose.offline.yml"):
+        compose = yaml.safe_load(path.read_text())
+        for name, service in compose["services"].items():
+            if path == COMPOSE:
+                assert service.get("restart") == "unless-stopped", f"{name} has no restart policy"
+            else:  # an override: what it sets must not weaken the base file's
+                assert service.get("restart", "unless-stopped") == "unless-stopped", name
+
+
 def test_compose_file_validates() -> None:
     tool = shutil.which("docker-compose")
     if tool is None:

@@ -3,6 +3,7 @@ other services, with the frame number carried from `observe` to the motion call.
 
 from __future__ import annotations
 
+import asyncio
 import json
 from typing import Any
 
@@ -25,7 +26,8 @@ from agentvln.shared.contracts.planner import (MoveRequest, MoveResult, Navigate
 from agentvln.shared.messages import (BodyState, CameraIntrinsics, CameraView, CandidateWaypoint, Pose, RGBDFrame, SkillCall,
                                       Task,
                                       TaskState)
-from agentvln.shared.skills import SkillDescription, SkillReplyError, Tau
+from agentvln.shared.skills import SkillDescription, SkillReplyError, SkillUnavailable, Tau
+from agentvln.shared.skills.client import SkillRef
 
 K = CameraIntrinsics.from_hfov(64, 48, 110.0)
 CANDIDATES = [CandidateWaypoint(id=i, pixel=(10.0 + 20 * i, 40.0), world=(1.0 + i, 0.5, 0.0), distance=1.0 + i,
@@ -40,9 +42,17 @@ class FakeServices:
         self.calls: list[tuple[str, BaseModel]] = []
         self.seq = 99
         self.refusals: list[str] = []
+        self.down: set[str] = set()  # services not serving (yet): no liveliness token, calls unanswered
+
+    async def list_skills(self, timeout: float = 1.0) -> list[SkillRef]:
+        skills = ("sim/observe", "perception/perceive", "perception/measure", "planner/navigate", "planner/move",
+                  "planner/stop")
+        return [SkillRef(*name.split("/"), key=f"k/{name}") for name in skills if name.split("/")[0] not in self.down]
 
     async def call(self, skill: str, request: BaseModel, *, output: type[BaseModel] | None = None,
                    timeout: float = 0) -> Any:
+        if skill.split("/")[0] in self.down:
+            raise SkillUnavailable(f"no live skill {skill}")
         self.calls.append((skill, request))
         if skill == "sim/observe":
             assert isinstance(request, ObserveRequest)
@@ -204,3 +214,60 @@ async def test_every_event_is_its_kinds_record() -> None:
     assert isinstance(last, DecisionRecord) and last.stage == "stop" and last.call is None and last.result is None
     for event in events:  # what a subscriber reads is what the brain held, record types included
         assert TaskEvent.model_validate_json(event.wire()) == event
+
+
+async def test_a_task_waits_for_services_still_starting_then_runs() -> None:
+    """A task submitted while the body and planner are not serving yet waits for them (and says so) instead
+    of failing on its first observe."""
+    services = FakeServices()
+    services.down = {"sim", "planner"}
+    settings = BrainSettings(_env_file=None, robot="unit", event_frame_width=0)  # type: ignore[call-arg]
+    task = Task(task_id="t1", instruction="Stop.")
+    events = EventPublisher(None, settings.keys)
+    runner = Runner(task, ReplayPolicy(["STOP"]), services, settings, events, PromptBuilder(),  # type: ignore[arg-type]
+                    is_cancelled=lambda: False)
+    running = asyncio.create_task(runner.run())
+    await wait_until(lambda: len(events.log.get("t1", [])) >= 2)
+    services.down.discard("sim")  # the body comes first, the planner later
+    await wait_until(lambda: len(events.log["t1"]) >= 3)
+    assert not running.done() and task.state is TaskState.RUNNING
+    services.down.clear()
+    await asyncio.wait_for(running, 10)
+    assert task.state is TaskState.SUCCEEDED, task.reason
+    messages = [e.message for e in events.log["t1"]]
+    assert messages[:3] == ["started", "waiting for sim/observe, planner/navigate, planner/move, planner/stop",
+                            "waiting for planner/navigate, planner/move, planner/stop"]
+    assert messages[3].startswith("services live after") and events.log["t1"][3].data.waited_s > 0
+    assert [e.data.waiting_for for e in events.log["t1"][1:3]] == [
+        ["sim/observe", "planner/navigate", "planner/move", "planner/stop"],
+        ["planner/navigate", "planner/move", "planner/stop"]]
+
+
+async def test_the_wait_is_bounded_and_a_cancel_ends_it() -> None:
+    services = FakeServices()
+    services.down = {"perception"}
+    settings = BrainSettings(_env_file=None, robot="unit", event_frame_width=0,  # type: ignore[call-arg]
+                             services_wait_s=0.5)
+    task, events = await run(["STOP"], services, services_wait_s=0.5)
+    assert task.state is TaskState.FAILED and task.reason == "error: perception/perceive not live after 0.5 s"
+    assert [e.message for e in events][1] == "waiting for perception/perceive"
+    assert not services.calls  # never observed: nothing was asked of a body with nobody to map it
+
+    cancelled = False
+    task = Task(task_id="t2", instruction="Stop.")
+    publisher = EventPublisher(None, settings.keys)
+    runner = Runner(task, ReplayPolicy(["STOP"]), services, settings.model_copy(update={"services_wait_s": 60.0}),
+                    publisher, PromptBuilder(), is_cancelled=lambda: cancelled)  # type: ignore[arg-type]
+    running = asyncio.create_task(runner.run())
+    await wait_until(lambda: len(publisher.log.get("t2", [])) >= 2)
+    cancelled = True
+    await asyncio.wait_for(running, 5)
+    assert task.state is TaskState.CANCELLED and task.reason == "cancelled"
+
+
+async def wait_until(predicate: Any, timeout: float = 10.0) -> None:
+    """Poll ``predicate`` on the event loop until it holds (the runner runs beside it)."""
+    deadline = asyncio.get_running_loop().time() + timeout
+    while not predicate():
+        assert asyncio.get_running_loop().time() < deadline, "timed out"
+        await asyncio.sleep(0.01)
