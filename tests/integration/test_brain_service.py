@@ -125,16 +125,30 @@ async def test_a_skill_dying_mid_task_ends_it_and_the_brain_serves_on(client: Sk
     while (await client.call("brain/get", {"task_id": task["task_id"]}, timeout=10))["decisions"] < 2:
         await asyncio.sleep(0.1)  # killed mid-task: after the brain has moved the body through the planner
     stack["planner"].popen.send_signal(signal.SIGKILL)
+    from tests.conftest import live_skill_count
+    from tests.support import wait_for
+
+    def new_planner() -> None:
+        stack["planner"].stop()
+        wait_for(lambda: live_skill_count(session, network.keys, "planner") == 0, 20, "the killed planner to leave")
+        stack["planner"] = start_service(network, session, "planner", "planner", 3, tmp_path / "planner.log")
+
     try:
         done = await wait_task(client, task["task_id"], timeout=60)
         assert done["state"] == "failed" and "planner/move" in done["reason"] and "did not answer" in done["reason"]
         after = await client.call("brain/submit", {"instruction": "stop", "options": {"replay": ["STOP"]}}, timeout=10)
+
+        async def told() -> list[str]:
+            got = await client.call("brain/events", {"task_id": after["task_id"]}, timeout=10)
+            return [e["message"] for e in got["events"]]
+
+        async with asyncio.timeout(30):  # no planner: the next task waits for one instead of failing at once
+            while not any(m.startswith("waiting for planner/navigate") for m in await told()):
+                await asyncio.sleep(0.1)
+        new_planner()
         assert (await wait_task(client, after["task_id"]))["state"] == "succeeded"
+        assert any(m.startswith("services live after") for m in await told())
         assert stack["brain"].alive()
     finally:  # a planner again for the module's other tests, whichever run after this one
-        from tests.conftest import live_skill_count
-        from tests.support import wait_for
-
-        stack["planner"].stop()
-        wait_for(lambda: live_skill_count(session, network.keys, "planner") == 0, 20, "the killed planner to leave")
-        stack["planner"] = start_service(network, session, "planner", "planner", 3, tmp_path / "planner.log")
+        if not stack["planner"].alive():
+            new_planner()
