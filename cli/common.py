@@ -37,12 +37,14 @@ def zenoh_settings(connect: str | None, robot: str | None, namespace: str | None
 
 def open_cli_session(settings: ZenohSettings) -> zenoh.Session:
     """A client session that fails fast (no retry) with a hint when no router answers."""
-    from agentvln.shared.zenoh_session import open_session
+    from agentvln.shared.zenoh_session import endpoints, open_session
 
     try:
         return open_session(settings.model_copy(update={"zenoh_connect_retry": False}))
+    except ValueError as exc:  # an unreadable AGENTVLN_ZENOH_CONFIG_FILE
+        fail(str(exc), code=2)
     except zenoh.ZError as exc:
-        fail(f"cannot reach a Zenoh router at {', '.join(settings.zenoh_connect)} ({exc}); "
+        fail(f"cannot reach a Zenoh router at {', '.join(endpoints(settings))} ({exc}); "
              "start one with `agentvln router`", code=2)
 
 

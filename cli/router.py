@@ -12,25 +12,29 @@ import zenoh
 from agentvln.cli.common import fail, setup_logging
 from agentvln.shared.config import DEFAULT_ROUTER, ZenohSettings
 from agentvln.shared.service import install_stop_signals
-from agentvln.shared.zenoh_session import open_session
+from agentvln.shared.zenoh_session import endpoints, open_session
 
 log = logging.getLogger("agentvln.router")
 
 
 def router(
-    listen: Annotated[str, typer.Option("--listen", "-l", help="endpoint(s) to listen on, comma separated",
-                                        envvar="AGENTVLN_ROUTER_LISTEN")] = DEFAULT_ROUTER,
+    listen: Annotated[str | None, typer.Option(
+        "--listen", "-l", envvar="AGENTVLN_ROUTER_LISTEN",
+        help=f"endpoint(s) to listen on, comma separated [default: the config file's "
+             f"(AGENTVLN_ZENOH_CONFIG_FILE), else {DEFAULT_ROUTER}]")] = None,
     admin: Annotated[bool, typer.Option(help="answer admin-space queries (@/*/router)")] = False,
 ) -> None:
     """Run a Zenoh router until SIGTERM / SIGINT."""
     setup_logging()
-    settings = ZenohSettings(zenoh_mode="router", zenoh_listen=listen, zenoh_connect=[], zenoh_admin=admin)
+    given: dict[str, object] = {"zenoh_listen": listen} if listen is not None else {}
     try:
+        settings = ZenohSettings(zenoh_mode="router", zenoh_admin=admin, **given)  # type: ignore[arg-type]
+        where = ", ".join(endpoints(settings))
         session = open_session(settings)
-    except zenoh.ZError as exc:
-        fail(f"cannot listen on {listen}: {exc}")
+    except (zenoh.ZError, ValueError) as exc:
+        fail(f"cannot listen on {listen or 'the configured endpoints'}: {exc}")
     try:
-        log.info("router %s listening on %s", session.zid(), ", ".join(settings.zenoh_listen))
+        log.info("router %s listening on %s", session.zid(), where)
 
         async def wait() -> None:
             stop = asyncio.Event()

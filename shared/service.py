@@ -25,7 +25,7 @@ import zenoh
 from agentvln.shared.config import ServiceSettings, ZenohSettings
 from agentvln.shared.skills.declare import SkillSet
 from agentvln.shared.skills.server import SkillServer
-from agentvln.shared.zenoh_session import open_session
+from agentvln.shared.zenoh_session import endpoints, open_session
 
 log = logging.getLogger(__name__)
 
@@ -141,7 +141,7 @@ async def serve(service: Service, settings: ServiceSettings, stop: asyncio.Event
     """Serve ``service`` until ``stop`` is set (also while still waiting for the router)."""
     session = await open_session_or_stop(settings, stop)
     if session is None:
-        log.info("service %s stopped before connecting to %s", service.name, ", ".join(settings.zenoh_connect))
+        log.info("service %s stopped before connecting to %s", service.name, ", ".join(endpoints(settings)))
         return
     try:
         async with service.lifespan(settings, session) as state:

@@ -14,6 +14,7 @@ import resource
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -25,22 +26,38 @@ log = logging.getLogger(__name__)
 _logging_ready = False
 
 
+TLS_FILES = ("root_ca_certificate", "listen_certificate", "listen_private_key", "connect_certificate",
+             "connect_private_key")
+"""The ``transport/link/tls`` settings that name files: relative ones are read beside the config file."""
+
+
 def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
-    """Build a ``zenoh.Config`` from settings (a JSON5 file, if given, is the starting point)."""
+    """Build a ``zenoh.Config`` from settings (a JSON5 file, if given, is the starting point).
+
+    A file's own endpoints stand unless ``zenoh_connect`` / ``zenoh_listen`` were set explicitly
+    (by variable, YAML or code): a TLS endpoint in the file is not replaced by the tcp default.
+    """
+    from_file = settings.zenoh_config_file is not None
     if settings.zenoh_config_file is not None:
         try:
             config = zenoh.Config.from_file(str(settings.zenoh_config_file))
         except Exception as exc:  # zenoh raises ZError with the parser's message
             raise ValueError(f"cannot load zenoh config {settings.zenoh_config_file}: {exc}") from None
+        _resolve_tls_files(config, settings.zenoh_config_file.parent)
     else:
         config = zenoh.Config()
     config.insert_json5("mode", json.dumps(settings.zenoh_mode))
+    connect = settings.zenoh_connect if not from_file or "zenoh_connect" in settings.model_fields_set else None
+    listen = settings.zenoh_listen if not from_file or "zenoh_listen" in settings.model_fields_set else None
     if settings.zenoh_mode == "router":
-        config.insert_json5("listen/endpoints", json.dumps(settings.zenoh_listen or settings.zenoh_connect))
+        if listen or connect is not None:
+            config.insert_json5("listen/endpoints", json.dumps(listen or connect))
         config.insert_json5("connect/endpoints", "[]")
     else:
-        config.insert_json5("connect/endpoints", json.dumps(settings.zenoh_connect))
-        config.insert_json5("listen/endpoints", json.dumps(settings.zenoh_listen))
+        if connect is not None:
+            config.insert_json5("connect/endpoints", json.dumps(connect))
+        if listen is not None:
+            config.insert_json5("listen/endpoints", json.dumps(listen))
     config.insert_json5("scouting/multicast/enabled", json.dumps(settings.zenoh_multicast))
     config.insert_json5("transport/link/tx/lease", json.dumps(settings.zenoh_lease_ms))
     # zenoh reassembles a fragmented message up to this size and drops a larger one unread (the
@@ -55,6 +72,23 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
         config.insert_json5("connect/timeout_ms", "-1")
         config.insert_json5("connect/exit_on_failure", "false")
     return config
+
+
+def _resolve_tls_files(config: zenoh.Config, folder: Path) -> None:
+    for name in TLS_FILES:
+        value = json.loads(config.get_json(f"transport/link/tls/{name}"))
+        if isinstance(value, str) and value and not Path(value).is_absolute():
+            config.insert_json5(f"transport/link/tls/{name}", json.dumps(str((folder / value).resolve())))
+
+
+def endpoints(settings: ZenohSettings) -> list[str]:
+    """The endpoints this process connects to (or, a router, listens on), for messages."""
+    config = zenoh_config(settings)
+    key = "listen/endpoints" if settings.zenoh_mode == "router" else "connect/endpoints"
+    value = json.loads(config.get_json(key))
+    if isinstance(value, dict):  # zenoh's per-mode form {router: [...], peer: [...], client: [...]}
+        value = value.get(settings.zenoh_mode, [])
+    return [str(v) for v in value] if isinstance(value, list) else []
 
 
 def open_session(settings: ZenohSettings) -> zenoh.Session:
