@@ -6,7 +6,19 @@ from typing import Annotated
 
 import typer
 
-from agentvln.cli import dataset, episodes, eval, navigate, record, router, serve, skills, train, up  # noqa: A004
+from agentvln.cli import (  # noqa: A004
+    dataset,
+    episodes,
+    eval,
+    navigate,
+    record,
+    router,
+    secure,
+    serve,
+    skills,
+    train,
+    up,
+)
 from agentvln.shared import __version__
 
 app = typer.Typer(
@@ -24,6 +36,7 @@ app.add_typer(skills.app, name="skills")
 app.add_typer(episodes.app, name="episodes")
 app.add_typer(eval.app, name="eval")
 app.add_typer(dataset.app, name="dataset")
+app.add_typer(secure.app, name="secure")
 
 
 def _version(value: bool) -> None:

@@ -31,6 +31,9 @@ def up(
     backend: Annotated[str | None, typer.Option(help="brain backend [env AGENTVLN_BRAIN_BACKEND, default rules]")] = None,
     data_dir: Annotated[Path | None, typer.Option(envvar="AGENTVLN_GATEWAY_DATA_DIR", help="database, token and logs")] = None,
     ready_timeout: Annotated[float, typer.Option(help="seconds to wait for every service")] = 180.0,
+    secure: Annotated[Path | None, typer.Option(
+        envvar="AGENTVLN_SECURE_DIR", help="a folder from `agentvln secure init`: mutual TLS and the router's "
+                                           "access control, each process with its own certificate")] = None,
 ) -> None:
     """Start router, sim, perception, planner, brain and gateway; print the dashboard URL; stop on Ctrl-C."""
     from agentvln.services.gateway.settings import GatewaySettings, private_dir
@@ -52,10 +55,16 @@ def up(
     logs = settings.data_dir / "logs"
     private_dir(logs)  # the logs hold instructions and answers, like the database
     exe = [sys.executable, "-m", "agentvln.cli"]
-    children = [ChildProcess("router", [*exe, "router", "--listen", f"tcp/127.0.0.1:{router_port}"], env,
-                             logs / "router.log")]
-    children += [ChildProcess(name, [*exe, "serve", name], {**env, "AGENTVLN_GATEWAY_TOKEN": token}
-                              if name == "gateway" else env, logs / f"{name}.log") for name in SERVICES]
+    scheme = "tls" if secure is not None else "tcp"
+    try:
+        envs = {name: {**env, **(secure_env(secure, name, router_port) if secure is not None else {})}
+                for name in ("router", *SERVICES)}
+    except ValueError as exc:
+        fail(str(exc), code=2)
+    children = [ChildProcess("router", [*exe, "router", "--listen", f"{scheme}/127.0.0.1:{router_port}"],
+                             envs["router"], logs / "router.log")]
+    children += [ChildProcess(name, [*exe, "serve", name], {**envs[name], "AGENTVLN_GATEWAY_TOKEN": token}
+                              if name == "gateway" else envs[name], logs / f"{name}.log") for name in SERVICES]
 
     stopping = False
 
@@ -93,6 +102,15 @@ def up(
             child.stop(timeout=10)
         err_console.print("stopped")
     raise typer.Exit(code)
+
+
+def secure_env(folder: Path, name: str, router_port: int) -> dict[str, str]:
+    """What one child of ``up --secure`` adds to its environment: its own identity's zenoh config
+    (certificate and, for the router, the ACL) and the router's TLS endpoint."""
+    config = folder.resolve() / f"{name}.json5"
+    if not config.is_file():
+        raise ValueError(f"{folder} has no such identity's config ({config.name}): run `agentvln secure init {folder}`")
+    return {"AGENTVLN_ZENOH_CONFIG_FILE": str(config), "AGENTVLN_ZENOH_CONNECT": f"tls/localhost:{router_port}"}
 
 
 def _wait_ready(children: list[ChildProcess], base: str, timeout: float, stopping: object) -> int:

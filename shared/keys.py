@@ -33,8 +33,14 @@ class Keys:
     def skill(self, service: str, skill: str) -> str:
         return f"{self.prefix}/skill/{service}/{skill}"
 
-    def alive(self, service: str, skill: str) -> str:
-        return f"{self.prefix}/alive/{service}/{skill}"
+    def alive(self, service: str, skill: str, zid: str) -> str:
+        """A skill's liveliness token, held by the session serving it: ``zid`` is that session's zenoh
+        id, so a caller can tell the skill's own replies from anyone else's (zenoh names a reply's
+        sender but not a token's)."""
+        return f"{self.prefix}/alive/{service}/{skill}/{check_segment(zid, 'zid')}"
+
+    def alive_holders(self, service: str, skill: str) -> str:
+        return f"{self.prefix}/alive/{service}/{skill}/*"
 
     def progress(self, service: str, skill: str, call_id: str) -> str:
         """Progress of one call of a planning skill (pub/sub)."""
@@ -83,13 +89,13 @@ class Keys:
     def all_task_events(self) -> str:
         return f"{self.prefix}/task/*/event"
 
-    def parse_alive(self, key: str) -> tuple[str, str] | None:
-        """``<prefix>/alive/<service>/<skill>`` -> (service, skill), else None."""
+    def parse_alive(self, key: str) -> tuple[str, str, str] | None:
+        """``<prefix>/alive/<service>/<skill>/<zid>`` -> (service, skill, zid), else None."""
         head = f"{self.prefix}/alive/"
         if not key.startswith(head):
             return None
         parts = key[len(head):].split("/")
-        return (parts[0], parts[1]) if len(parts) == 2 else None
+        return (parts[0], parts[1], parts[2]) if len(parts) == 3 else None
 
     def parse_skill(self, key: str) -> tuple[str, str] | None:
         head = f"{self.prefix}/skill/"

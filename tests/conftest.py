@@ -44,7 +44,7 @@ class Network:
 
 
 def live_skill_count(session: zenoh.Session, keys: Keys, service: str) -> int:
-    replies = session.liveliness().get(f"{keys.prefix}/alive/{service}/*", timeout=1.0)
+    replies = session.liveliness().get(f"{keys.prefix}/alive/{service}/**", timeout=1.0)
     return sum(1 for r in replies if r.ok is not None)
 
 

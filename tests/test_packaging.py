@@ -125,3 +125,30 @@ def test_ci_runs_the_readme_install_and_test_commands() -> None:
     assert re.search(rf"^{re.escape(install.group(1))}$", ci, re.M), install.group(1)
     assert re.search(r"^\.venv/bin/python -m pytest$", readme, re.M) and re.search(r"^\.venv/bin/python -m pytest$", ci, re.M)
     assert "-c constraints.txt" in install.group(1) and (REPO / "constraints.txt").is_file()
+
+
+def test_the_secure_compose_override_gives_each_container_its_identity(tmp_path: Path) -> None:
+    """docker-compose.secure.yml: every process reads its own identity's config from the profile folder
+    and reaches the router over TLS (docs/security.md, "Zenoh: who may speak")."""
+    from agentvln.shared.secure import IDENTITIES
+
+    tool = shutil.which("docker-compose")
+    if tool is None:
+        if os.environ.get("CI"):
+            pytest.fail("docker-compose is missing; .ci/run installs it")
+        pytest.skip("docker-compose (Debian package) is not installed here")
+    env = {**os.environ, "AGENTVLN_GATEWAY_TOKEN": "a-token", "AGENTVLN_SECURE_DIR": str(tmp_path)}
+    rendered = subprocess.run([tool, "-f", str(COMPOSE), "-f", str(REPO / "docker-compose.secure.yml"),
+                               "--profile", "robot", "--profile", "demo", "config"], capture_output=True, text=True,
+                              timeout=60, cwd=REPO, env=env)
+    assert rendered.returncode == 0, rendered.stderr
+    services = yaml.safe_load(rendered.stdout)["services"]
+    for name, service in services.items():
+        assert any(str(v).startswith(f"{tmp_path}:/etc/agentvln/zenoh") or
+                   (isinstance(v, dict) and v.get("source") == str(tmp_path)) for v in service["volumes"]), name
+        if name in ("router", "ros-bridge"):
+            assert service["working_dir"] == "/etc/agentvln/zenoh" and "-c" in service["command"], name
+            continue
+        assert name in IDENTITIES, name
+        assert service["environment"]["AGENTVLN_ZENOH_CONFIG_FILE"] == f"/etc/agentvln/zenoh/{name}.json5"
+        assert service["environment"]["AGENTVLN_ZENOH_CONNECT"] == "tls/router:7447"

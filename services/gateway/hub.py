@@ -50,6 +50,7 @@ class EventHub:
         self.ns = settings.namespace
         self.body_states: dict[str, BodyState] = {}
         self.brains: dict[str, bool] = {}  # robot -> brain alive
+        self._brain_tokens: dict[str, set[str]] = {}  # robot -> zids of the brain sessions holding its token
         self._brain_lost: dict[str, float] = {}
         self._signals: dict[str, asyncio.Event] = {}
         self._clients: dict[str, SkillClient] = {}
@@ -70,7 +71,7 @@ class EventHub:
         self._declared = [
             self.session.declare_subscriber(f"{self.ns}/*/task/*/event", cb(self._on_event_sample, indirect=False)),
             self.session.declare_subscriber(f"{self.ns}/*/body/state", cb(self._on_body_sample, indirect=False)),
-            self.session.liveliness().declare_subscriber(f"{self.ns}/*/alive/brain/submit",
+            self.session.liveliness().declare_subscriber(f"{self.ns}/*/alive/brain/submit/*",
                                                          cb(self._on_brain_sample, indirect=False), history=True),
         ]
         for row in self.store.estops():  # the latch survives a gateway restart
@@ -116,10 +117,10 @@ class EventHub:
         self.body_states[robot] = state
 
     def _on_brain_sample(self, sample: zenoh.Sample) -> None:
-        robot = str(sample.key_expr).split("/")[1]
+        parts = str(sample.key_expr).split("/")  # <ns>/<robot>/alive/brain/submit/<zid>
         alive = sample.kind == zenoh.SampleKind.PUT
         assert self.loop is not None
-        self.loop.call_soon_threadsafe(self._brain_changed, robot, alive)
+        self.loop.call_soon_threadsafe(self._brain_token, parts[1], parts[-1], alive)
 
     # -- events ----------------------------------------------------------------------------------
 
@@ -322,6 +323,14 @@ class EventHub:
         if alive:
             self.brains[robot] = True
         return alive
+
+    def _brain_token(self, robot: str, zid: str, alive: bool) -> None:
+        """One brain session's token came or went: a restarted brain's new token may arrive before
+        the old one's lease ends, so the robot's brain is alive while any of its tokens is."""
+        tokens = self._brain_tokens.setdefault(robot, set())
+        (tokens.add if alive else tokens.discard)(zid)
+        if bool(tokens) != bool(self.brains.get(robot)):
+            self._brain_changed(robot, bool(tokens))
 
     def _brain_changed(self, robot: str, alive: bool) -> None:
         self.brains[robot] = alive

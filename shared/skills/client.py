@@ -10,7 +10,9 @@ call id, so a planning skill does not keep driving the robot for a caller that h
 Large payloads go through zenoh as they are; a skill stages a large reply in zenoh's shared memory
 when zenoh SHM is on (``AGENTVLN_ZENOH_SHM``), so a caller on the same host maps it, not copies it.
 A reply is decoded with bounded work too (``max_reply_bytes``, ``max_reply_items``): whatever
-answers on a skill's key is not trusted to be the skill (docs/security.md).
+answers on a skill's key is not trusted to be the skill (docs/security.md). Only a reply from the
+session holding the skill's liveliness token counts: its zenoh id is the token's last key segment,
+and zenoh tells each reply's sender (``Reply.replier_id``); replies from anyone else are dropped.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import asyncio
 import itertools
 import json
 import logging
+import time
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -67,6 +70,11 @@ DEFAULT_MAX_REPLY_BYTES = 256 * 1024 * 1024
 DEFAULT_MAX_REPLY_ITEMS = 2_000_000
 """Most items a reply may hold (twenty times what a request may: replies carry event and task lists)."""
 _ZENOH_ENCODING = {e: zenoh.Encoding(e.value) for e in Encoding}
+_REFRESH_S = 0.5  # at most this often per skill, a reply from an unknown sender looks the holders up again
+_WARN_S = 10.0  # one warning per skill this often about replies from others
+_HOLDERS_TIMEOUT_S = 1.0
+_MAX_HOLDERS = 64  # zids remembered per skill (restarts add one each)
+_EVERY_REPLY = zenoh.ConsolidationMode.NONE  # zenoh's default keeps one reply per key: maybe not the skill's
 
 
 @dataclass(frozen=True)
@@ -125,6 +133,9 @@ class SkillClient:
         self._id_prefix = uuid.uuid4().hex[:16]  # call ids: unique per client, cheap per call
         self._ids = itertools.count()
         self._refs: dict[str, SkillRef] = {}  # "service/skill" -> its ref (a pure function of the name)
+        self._holders: dict[str, tuple[frozenset[str], float]] = {}  # skill key -> token holders' zids, when seen
+        self._warned: dict[str, float] = {}
+        self._own = str(session.zid())
 
     def _new_call_id(self) -> str:
         return f"{self._id_prefix}-{next(self._ids)}"
@@ -161,6 +172,7 @@ class SkillClient:
     async def _call(self, ref: SkillRef, payload: bytes | zenoh.ZBytes, output: type[ModelT] | None,
                     timeout: float, encoding: Encoding, call_id: str,
                     on_progress: Callable[[ProgressEvent], Any] | None) -> Any:
+        await self._ensure_holders(ref)
         progress_sub = self._subscribe_progress(ref, call_id, on_progress) if on_progress else None
         try:
             replies = await self._get(ref, f"{PARAM_CALL_ID}={call_id}", payload, encoding, timeout)
@@ -174,7 +186,7 @@ class SkillClient:
             if progress_sub is not None:
                 progress_sub.undeclare()
         try:
-            return self._result(ref, replies, output, timeout)
+            return self._result(ref, await self._from_holder(ref, replies), output, timeout)
         except SkillTimeout:
             await self._cancel_quietly(ref, call_id)
             raise
@@ -199,6 +211,7 @@ class SkillClient:
     def _call_sync(self, ref: SkillRef, payload: bytes | zenoh.ZBytes, output: type[ModelT] | None,
                    timeout: float, encoding: Encoding, call_id: str,
                    on_progress: Callable[[ProgressEvent], Any] | None) -> Any:
+        self._ensure_holders_sync(ref)
         progress_sub = None
         if on_progress is not None:
             key = self.keys.progress(ref.service, ref.name, call_id)
@@ -216,7 +229,7 @@ class SkillClient:
             if progress_sub is not None:
                 progress_sub.undeclare()
         try:
-            return self._result(ref, replies, output, timeout)
+            return self._result(ref, self._from_holder_sync(ref, replies), output, timeout)
         except SkillTimeout:
             self._cancel_sync_quietly(ref, call_id)
             raise
@@ -225,13 +238,15 @@ class SkillClient:
         """Cancel one in-flight call of a skill (or all of them); returns the call ids cancelled."""
         ref = await self.resolve(skill)
         selector = f"{PARAM_CANCEL}={call_id}" if call_id else PARAM_CANCEL
+        await self._ensure_holders(ref)
         replies = await self._get(ref, selector, None, Encoding.JSON, timeout)
-        return self._result(ref, replies, CancelReply, timeout).cancelled
+        return self._result(ref, await self._from_holder(ref, replies), CancelReply, timeout).cancelled
 
     async def describe(self, skill: str, timeout: float = 3.0) -> SkillDescription:
         ref = await self.resolve(skill)
+        await self._ensure_holders(ref)
         replies = await self._get(ref, PARAM_DESCRIBE, None, Encoding.JSON, timeout)
-        return self._result(ref, replies, SkillDescription, timeout)
+        return self._result(ref, await self._from_holder(ref, replies), SkillDescription, timeout)
 
     # -- discovery ---------------------------------------------------------------------------
 
@@ -242,11 +257,16 @@ class SkillClient:
         return self._refs_from(replies)
 
     def _refs_from(self, replies: list[Any]) -> list[SkillRef]:
-        refs = set()
+        """Skills from liveliness replies; their holders are noted for the calls that follow."""
+        holders: dict[SkillRef, set[str]] = {}
         for reply in replies:
             if reply.ok is not None and (parsed := self.keys.parse_alive(str(reply.ok.key_expr))):
-                refs.add(SkillRef(parsed[0], parsed[1], self.keys.skill(*parsed)))
-        return sorted(refs, key=lambda r: r.qualified_name)
+                service, name, zid = parsed
+                holders.setdefault(SkillRef(service, name, self.keys.skill(service, name)), set()).add(zid)
+        now = time.monotonic()
+        for ref, zids in holders.items():
+            self._holders[ref.key] = (frozenset(zids), now)
+        return sorted(holders, key=lambda r: r.qualified_name)
 
     async def describe_all(self, timeout: float = 3.0) -> list[SkillDescription]:
         """Descriptions of every live skill (the brain's tool list)."""
@@ -286,11 +306,93 @@ class SkillClient:
             raise SkillNotFound(skill, f"need exactly one live skill of that name ({have})")
         return matches[0]
 
+    # -- whose replies count -----------------------------------------------------------------
+
+    async def _ensure_holders(self, ref: SkillRef) -> None:
+        """Look the skill's token holders up before its first call: a service that stops withdraws its
+        token before it answers what is in flight (``shutting_down``)."""
+        if ref.key not in self._holders:
+            await self._lookup_holders(ref)
+
+    def _ensure_holders_sync(self, ref: SkillRef) -> None:
+        if ref.key not in self._holders:
+            self._lookup_holders_sync(ref)
+
+    def _lookup_holders_sync(self, ref: SkillRef) -> None:
+        self._note_holders(ref, list(self.session.liveliness().get(
+            self.keys.alive_holders(ref.service, ref.name), timeout=_HOLDERS_TIMEOUT_S)))
+
+    async def _lookup_holders(self, ref: SkillRef) -> None:
+        key = self.keys.alive_holders(ref.service, ref.name)
+        self._note_holders(ref, await gather_replies(
+            lambda h: self.session.liveliness().get(key, h, timeout=_HOLDERS_TIMEOUT_S), _HOLDERS_TIMEOUT_S))
+
+    async def _from_holder(self, ref: SkillRef, replies: list[zenoh.Reply]) -> list[zenoh.Reply]:
+        """The replies sent by the session holding ``ref``'s liveliness token (looked up again when
+        someone else answered: the service may have restarted under a new zid)."""
+        if replies and self._needs_lookup(ref, replies):
+            await self._lookup_holders(ref)
+        return self._keep_holders(ref, replies)
+
+    def _from_holder_sync(self, ref: SkillRef, replies: list[zenoh.Reply]) -> list[zenoh.Reply]:
+        if replies and self._needs_lookup(ref, replies):
+            self._lookup_holders_sync(ref)
+        return self._keep_holders(ref, replies)
+
+    def _needs_lookup(self, ref: SkillRef, replies: list[zenoh.Reply]) -> bool:
+        holders, seen = self._holders.get(ref.key, (frozenset(), 0.0))
+        strangers = any((zid := _sender(r)) not in holders and not _is_timeout(r) for r in replies)
+        return strangers and time.monotonic() - seen >= _REFRESH_S
+
+    def _routers(self) -> set[str]:
+        try:
+            return {str(zid) for zid in self.session.info.routers_zid()}
+        except zenoh.ZError:  # the session is closed
+            return set()
+
+    def _note_holders(self, ref: SkillRef, found: list[Any]) -> None:
+        """Holders seen now, with those seen before (one that is stopping has withdrawn its token but
+        still answers its calls); a long list of them starts again."""
+        zids = set()
+        for reply in found:
+            if reply.ok is not None and (parsed := self.keys.parse_alive(str(reply.ok.key_expr))):
+                if parsed[:2] == (ref.service, ref.name):
+                    zids.add(parsed[2])
+        before = self._holders.get(ref.key, (frozenset(), 0.0))[0]
+        if len(before) + len(zids) <= _MAX_HOLDERS:
+            zids |= before
+        self._holders[ref.key] = (frozenset(zids), time.monotonic())
+
+    def _keep_holders(self, ref: SkillRef, replies: list[zenoh.Reply]) -> list[zenoh.Reply]:
+        """The holders' replies, then zenoh's own timeout errors (this session's or its router's); the
+        rest dropped."""
+        holders = self._holders.get(ref.key, (frozenset(), 0.0))[0]
+        kept, timeouts, dropped = [], [], []
+        for reply in replies:
+            zid = _sender(reply)
+            if zid is not None and zid in holders:
+                kept.append(reply)
+            elif _is_timeout(reply) and (zid in (None, self._own) or zid in self._routers()):
+                timeouts.append(reply)  # zenoh's own, from this session or its router
+            else:
+                dropped.append(zid or "unknown")
+        if dropped:
+            now = time.monotonic()
+            if now - self._warned.get(ref.key, -_WARN_S) >= _WARN_S:
+                self._warned[ref.key] = now
+                log.warning("ignored %d reply(ies) to %s from %s: not the session holding its liveliness token "
+                            "(%s)", len(dropped), ref.qualified_name, ", ".join(sorted(set(dropped))),
+                            ", ".join(sorted(holders)) or "none is live")
+            if not kept and not timeouts:
+                raise SkillUnavailable(ref.qualified_name, f"no reply from the session serving it ({len(dropped)} "
+                                       "from others ignored)")
+        return kept + timeouts
+
     # -- plumbing ----------------------------------------------------------------------------
 
     async def _get(self, ref: SkillRef, parameters: str, payload: bytes | zenoh.ZBytes | None, encoding: Encoding,
                    timeout: float) -> list[zenoh.Reply]:
-        kwargs: dict[str, Any] = {"timeout": timeout}
+        kwargs: dict[str, Any] = {"timeout": timeout, "consolidation": _EVERY_REPLY}
         if payload is not None:
             kwargs.update(payload=payload, encoding=_ZENOH_ENCODING[encoding])
         selector = f"{ref.key}?{parameters}" if parameters else ref.key
@@ -299,7 +401,7 @@ class SkillClient:
     def _get_sync(self, ref: SkillRef, parameters: str, payload: bytes | zenoh.ZBytes | None, encoding: Encoding,
                   timeout: float) -> list[zenoh.Reply]:
         """Blocking get: zenoh's own timeout finalises the query, so the iteration always ends."""
-        kwargs: dict[str, Any] = {"timeout": timeout}
+        kwargs: dict[str, Any] = {"timeout": timeout, "consolidation": _EVERY_REPLY}
         if payload is not None:
             kwargs.update(payload=payload, encoding=_ZENOH_ENCODING[encoding])
         selector = f"{ref.key}?{parameters}" if parameters else ref.key
@@ -345,6 +447,15 @@ class SkillClient:
 
         key = self.keys.progress(ref.service, ref.name, call_id)
         return self.session.declare_subscriber(key, zenoh.handlers.Callback(deliver, indirect=False))
+
+
+def _sender(reply: zenoh.Reply) -> str | None:
+    replier = reply.replier_id
+    return str(replier.zid) if replier is not None else None
+
+
+def _is_timeout(reply: zenoh.Reply) -> bool:
+    return reply.err is not None and reply.err.payload.to_bytes().strip() == b"Timeout"
 
 
 def _deliver_progress(sample: zenoh.Sample, to: Callable[[ProgressEvent], Any]) -> None:

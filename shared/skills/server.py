@@ -257,11 +257,12 @@ class SkillServer:
     async def start(self) -> None:
         """Declare every skill's queryable and liveliness token."""
         self._loop = asyncio.get_running_loop()
+        zid = str(self.session.zid())
         for skill in self.skills:
             key = self.keys.skill(skill.service, skill.name)
             handler = zenoh.handlers.Callback(self._on_query_for(skill, key), indirect=False)
             self._entities.append(self.session.declare_queryable(key, handler))
-            self._entities.append(self.session.liveliness().declare_token(self.keys.alive(skill.service, skill.name)))
+            self._entities.append(self.session.liveliness().declare_token(self.keys.alive(skill.service, skill.name, zid)))
             log.info("serving %s at %s", skill.qualified_name, key)
 
     async def close(self, grace: float = 2.0) -> None:

@@ -92,7 +92,7 @@ async def test_a_recorded_episode_replays_with_the_same_decisions(network: Netwo
 
 
 def _live(session: zenoh.Session, network: Network, service: str) -> int:
-    replies = session.liveliness().get(f"{network.keys.prefix}/alive/{service}/*", timeout=1.0)
+    replies = session.liveliness().get(f"{network.keys.prefix}/alive/{service}/**", timeout=1.0)
     return sum(1 for r in replies if r.ok is not None)
 
 

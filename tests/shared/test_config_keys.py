@@ -69,13 +69,15 @@ def test_robot_ids_must_be_key_safe(monkeypatch: pytest.MonkeyPatch, robot: str)
 def test_keys_follow_the_design() -> None:
     keys = Keys("agentvln", "robot0")
     assert keys.skill("perception", "measure") == "agentvln/robot0/skill/perception/measure"
-    assert keys.alive("planner", "navigate") == "agentvln/robot0/alive/planner/navigate"
+    assert keys.alive("planner", "navigate", "ab12") == "agentvln/robot0/alive/planner/navigate/ab12"
+    assert keys.alive_holders("planner", "navigate") == "agentvln/robot0/alive/planner/navigate/*"
     assert keys.rgbd == "agentvln/robot0/sensor/rgbd"
     assert keys.body_state == "agentvln/robot0/body/state"
     assert keys.estop == "agentvln/robot0/safety/estop"
     assert keys.task_event("t-1") == "agentvln/robot0/task/t-1/event"
-    assert keys.parse_alive("agentvln/robot0/alive/sim/reset") == ("sim", "reset")
-    assert keys.parse_alive("agentvln/robot1/alive/sim/reset") is None
+    assert keys.parse_alive("agentvln/robot0/alive/sim/reset/ab12") == ("sim", "reset", "ab12")
+    assert keys.parse_alive("agentvln/robot0/alive/sim/reset") is None  # a token without its holder's zid
+    assert keys.parse_alive("agentvln/robot1/alive/sim/reset/ab12") is None
     assert keys.parse_skill("agentvln/robot0/skill/sim/reset") == ("sim", "reset")
     with pytest.raises(ValueError):
         keys.task_event("../x")
