@@ -341,7 +341,7 @@ class SkillClient:
 
     def _needs_lookup(self, ref: SkillRef, replies: list[zenoh.Reply]) -> bool:
         holders, seen = self._holders.get(ref.key, (frozenset(), 0.0))
-        strangers = any((zid := _sender(r)) not in holders and not _is_timeout(r) for r in replies)
+        strangers = any(_sender(r) not in holders and not _is_timeout(r) for r in replies)
         return strangers and time.monotonic() - seen >= _REFRESH_S
 
     def _routers(self) -> set[str]:
