@@ -94,8 +94,13 @@ def acl(profile: SecureProfile) -> dict[str, Any]:
         {"id": "deliver", "permission": "allow", "flows": ["egress"], "messages": list(ALL_MESSAGES),
          "key_exprs": ["**"]},
     ]
+    # any caller may hold a commander token: a planning skill it calls stops when that token goes
+    # (shared/skills/commanders.py); holding one keeps alive only the motions that name it
+    rules.append({"id": "commander", "permission": "allow", "flows": ["ingress"], "messages": ["liveliness_token"],
+                  "key_exprs": [f"{prefix}/commander/*"]})
     subjects: list[dict[str, Any]] = [{"id": "anyone", "cert_common_names": list(IDENTITIES)}]
-    policies: list[dict[str, Any]] = [{"id": "anyone", "rules": ["read", "deliver"], "subjects": ["anyone"]}]
+    policies: list[dict[str, Any]] = [{"id": "anyone", "rules": ["read", "deliver", "commander"],
+                                       "subjects": ["anyone"]}]
     for name in (*SERVING, "gateway"):
         own: list[str] = []
         if name in SERVING:
@@ -103,6 +108,12 @@ def acl(profile: SecureProfile) -> dict[str, Any]:
                           "messages": ["declare_queryable", "liveliness_token", "reply"],
                           "key_exprs": [f"{prefix}/skill/{name}/**", f"{prefix}/alive/{name}/**"]})
             own.append(f"{name}-serve")
+        if name == "gateway":  # the e-stop's authority: the latched state bodies and the planner check
+            # (one gateway serves every robot of its namespace: it declares the queryable for all of them)
+            rules.append({"id": "gateway-authority", "permission": "allow", "flows": ["ingress"],
+                          "messages": ["declare_queryable", "reply"],
+                          "key_exprs": [f"{profile.namespace}/*/safety/estop/state"]})
+            own.append("gateway-authority")
         puts = [f"{prefix}/{topic}" for topic in PUTS.get(name, ())]
         if name in SERVING:
             puts.append(f"{prefix}/progress/{name}/**")

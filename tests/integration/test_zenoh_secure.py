@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import signal
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -190,6 +191,7 @@ def test_the_acl_refuses_a_rogue_while_the_services_work(secure: tuple[Secure, N
         assert [json.loads(r.ok.payload.to_bytes())["sum"] for r in replies if r.ok is not None] == [42]
         observed = client.call_sync("sim/observe", {"depth": False}, timeout=30)
         assert observed["state"]["estop"] is False
+        client.call_sync("sim/act", {"turn": 1}, timeout=30)  # a motion: the sim publishes its state after it
         wait_for(lambda: any(k == keys.body_state for k, _ in seen), 10, "the sim's body state")
 
         assert hits == []  # no query was routed to a rogue queryable
@@ -221,3 +223,29 @@ def test_agentvln_up_secure_passes_the_profile(tmp_path: Path) -> None:
         secure_env(folder, "nobody", 7447)
     assert os.stat(folder).st_mode & 0o777 == 0o700
     assert os.stat(folder / "ca.key").st_mode & 0o777 == 0o600
+
+
+def test_a_task_moves_the_robot_under_agentvln_up_secure(tmp_path: Path) -> None:
+    """The whole profile at work: the gateway serves the e-stop authority's state, callers hold commander
+    tokens, the brain drives the body; a rule missing from the ACL shows as a task ended by the e-stop."""
+    from tests.support import run_cli
+
+    port, router_port = free_port(), free_port()
+    robot = f"sec-{uuid.uuid4().hex[:6]}"
+    init = run_cli("secure", "init", str(tmp_path / "p"), "--robot", robot, "--port", str(router_port))
+    assert init.returncode == 0, init.stdout + init.stderr
+    env = {"AGENTVLN_ROBOT": robot, "AGENTVLN_GATEWAY_TOKEN": "", "XDG_DATA_HOME": str(tmp_path / "xdg")}
+    proc = Proc([AGENTVLN, "up", "--secure", str(tmp_path / "p"), "--port", str(port), "--router-port", str(router_port),
+                 "--backend", "rules", "--data-dir", str(tmp_path / "data")], env=env, log=tmp_path / "up.log")
+    try:
+        wait_for(lambda: "AgentVLN is up" in proc.output() or not proc.alive(), 180, "agentvln up --secure")
+        assert proc.alive(), proc.output()
+        done = run_cli("navigate", "walk forward and stop", "--gateway", f"http://127.0.0.1:{port}", "--max-steps", "8",
+                       env={**env, "AGENTVLN_GATEWAY_DATA_DIR": str(tmp_path / "data")}, timeout=120)
+        said = done.stdout + done.stderr
+        assert "estop" not in said and "#1 " in said, said  # it decided and moved, never stopped by the e-stop
+        assert done.returncode in (0, 1), said  # stop, or the 8-step budget
+    finally:
+        proc.stop(signal.SIGINT, timeout=30)
+    logs = "".join(p.read_text() for p in (tmp_path / "data" / "logs").glob("*.log"))
+    assert "ERROR" not in logs and "Traceback" not in logs, logs[-3000:]
