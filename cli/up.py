@@ -57,6 +57,9 @@ def up(
     on_give_up: Annotated[GiveUp, typer.Option(envvar="AGENTVLN_UP_ON_GIVE_UP",
                                                help="past the limit: the rest stays up, or everything stops")]
     = GiveUp.STAY,
+    episodes_dir: Annotated[Path | None, typer.Option(
+        help="the folder whose episode files a task may name (`navigate --episodes-file`, sim/reset) "
+             "[env AGENTVLN_SIM_EPISODES_DIRS; default: the folder agentvln up starts in]")] = None,
     secure: Annotated[Path | None, typer.Option(
         envvar="AGENTVLN_SECURE_DIR", help="a folder from `agentvln secure init`: mutual TLS and the router's "
                                            "access control, each process with its own certificate")] = None,
@@ -85,6 +88,10 @@ def up(
     env.update(AGENTVLN_ZENOH_CONNECT=f"tcp/127.0.0.1:{router_port}", AGENTVLN_GATEWAY_PORT=str(port),
                AGENTVLN_GATEWAY_HOST=host, AGENTVLN_GATEWAY_DATA_DIR=str(settings.data_dir))
     env["AGENTVLN_BRAIN_BACKEND"] = backend or env.get("AGENTVLN_BRAIN_BACKEND", "rules")
+    # the sim opens only episode files under these folders (a peer names them); the README's flow
+    # writes its episodes where agentvln up runs
+    if episodes_dir is not None or "AGENTVLN_SIM_EPISODES_DIRS" not in env:
+        env["AGENTVLN_SIM_EPISODES_DIRS"] = str((episodes_dir or Path.cwd()).resolve())
     logs = settings.data_dir / "logs"
     private_dir(logs)  # the logs hold instructions and answers, like the database
     exe = [sys.executable, "-m", "agentvln.cli"]

@@ -37,8 +37,10 @@ def up(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Up]:
     port, router_port = free_port(), free_port()
     env = {"AGENTVLN_SIM_EPISODES_FILE": str(episodes), "AGENTVLN_ROBOT": f"up-{uuid.uuid4().hex[:6]}",
            "AGENTVLN_GATEWAY_TOKEN": "", "XDG_DATA_HOME": str(tmp / "xdg")}
+    (tmp / "episodes").mkdir()
+    make_episodes(tmp / "episodes" / "mine.json.gz", scenes=1, per_scene=1)  # a file a user names per task
     proc = Proc([AGENTVLN, "up", "--port", str(port), "--router-port", str(router_port), "--backend", "oracle",
-                 "--data-dir", str(tmp / "data")], env=env, log=tmp / "up.log")
+                 "--data-dir", str(tmp / "data"), "--episodes-dir", str(tmp / "episodes")], env=env, log=tmp / "up.log")
     state = Up(proc, port, router_port, tmp / "data", env)
     try:
         wait_for(lambda: "AgentVLN is up" in proc.output() or not proc.alive(), 120, "agentvln up")
@@ -94,6 +96,14 @@ def test_navigate_follows_an_episode_to_success(up: Up) -> None:
     code, out = navigate(up, "--episode", "0")
     assert code == 0, out
     assert "sim: episode 0" in out and "succeeded: stop" in out and "#1 " in out
+
+
+def test_navigate_names_an_episode_file_in_the_episodes_dir(up: Up) -> None:
+    mine = up.data_dir.parent / "episodes" / "mine.json.gz"
+    code, out = navigate(up, "--episode", "0", "--episodes-file", str(mine))
+    assert code == 0 and "sim: episode 0" in out and "succeeded: stop" in out, out
+    code, out = navigate(up, "--episode", "0", "--episodes-file", str(up.data_dir.parent / "elsewhere.json.gz"))
+    assert code == 2 and "episodes_file_refused" in out, out  # outside the folder: refused, whether it exists or not
 
 
 def test_navigate_exits_1_when_the_task_fails(up: Up) -> None:
