@@ -13,11 +13,14 @@ from __future__ import annotations
 
 import asyncio
 import json
+import signal
 import statistics
+import sys
 import threading
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -33,9 +36,9 @@ from agentvln.shared.contracts.sim import SimError
 from agentvln.shared.skills import SkillClient
 from agentvln.shared.skills.protocol import ErrorCode, SkillDescription, Tau
 from tests.conftest import Network, start_service
-from tests.gateway.stack import AUTH, Gateway, make_episodes, running_gateway
+from tests.gateway.stack import TOKEN, Gateway, make_episodes, running_gateway
 from tests.skill_strategies import Limits, RawQuery, raw_queries
-from tests.support import Proc
+from tests.support import Proc, wait_for
 
 EXAMPLES = 40  # per skill: about 3 minutes for the whole stack on a busy 2-core machine
 REPLY_TIMEOUT_S = 30.0  # far above any answer here; reaching it is the "no reply" failure
@@ -55,6 +58,7 @@ VALID_CALLS = {"sim": ("sim/observe", {"depth": False}), "perception": ("percept
 class Stack:
     procs: dict[str, Proc]
     gateway: Gateway
+    tmp: Path
 
 
 @pytest.fixture(scope="module")
@@ -68,73 +72,25 @@ def stack(network: Network, session: zenoh.Session, tmp_path_factory: pytest.Tem
     procs = {name: start_service(network, session, name, name, count, tmp / f"{name}.log",
                                  env={**AUTHORITY, **envs.get(name, {})}) for name, count in SERVICES.items()}
     with running_gateway(network, tmp) as gw:
-        yield Stack(procs=procs, gateway=gw)
+        yield Stack(procs=procs, gateway=gw, tmp=tmp)
 
 
 # -- the e-stop timer ---------------------------------------------------------------------------
 
 
-@dataclass
-class EstopTimer:
-    """Engages the e-stop on its topic and times the body's state showing it; releases through the gateway."""
+def start_timer(network: Network, gateway: Gateway, log: Path) -> Proc:
+    """The timer (tests/estop_timer.py) in a process of its own: the fuzzer's GIL, busy building
+    megabyte payloads, must not delay the timer's own clock and callbacks."""
+    return network.start([sys.executable, "-m", "tests.estop_timer", "--connect", network.endpoint, "--robot",
+                          network.robot, "--gateway", gateway.url, "--token", TOKEN, "--ready", str(log) + ".ready"],
+                         log)
 
-    session: zenoh.Session
-    network: Network
-    gateway: Gateway
-    latencies: list[float] = field(default_factory=list)
-    failures: list[str] = field(default_factory=list)
-    _stop: threading.Event = field(default_factory=threading.Event)
-    _changed: threading.Condition = field(default_factory=threading.Condition)
-    _states: list[tuple[float, bool]] = field(default_factory=list)
 
-    def _on_state(self, sample: zenoh.Sample) -> None:
-        engaged = bool(json.loads(sample.payload.to_bytes()).get("estop"))
-        with self._changed:
-            self._states.append((time.monotonic(), engaged))
-            self._changed.notify_all()
-
-    def _wait_state(self, engaged: bool, after: float, timeout: float) -> float | None:
-        """Arrival time of the first body state at or after ``after`` showing ``engaged``."""
-        deadline = time.monotonic() + timeout
-        with self._changed:
-            while True:
-                hit = next((t for t, e in self._states if t >= after and e is engaged), None)
-                if hit is not None:
-                    return hit
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return None
-                self._changed.wait(left)
-
-    def run(self) -> None:
-        sub = self.session.declare_subscriber(self.network.keys.body_state, self._on_state)
-        try:
-            with httpx.Client(base_url=self.gateway.url, timeout=10) as http:
-                while not self._stop.is_set():
-                    sent = time.monotonic()
-                    self.session.put(self.network.keys.estop, json.dumps({"engaged": True}),
-                                     encoding=zenoh.Encoding.APPLICATION_JSON)
-                    seen = self._wait_state(True, sent, 5)
-                    if seen is None:
-                        self.failures.append("the body never showed the engage within 5 s")
-                    else:
-                        self.latencies.append(seen - sent)
-                    if self._stop.wait(0.3):  # pacing: engaged for a while, motion fuzz is refused
-                        break
-                    asked = time.monotonic()
-                    if http.delete("/v1/estop", headers=AUTH).status_code != 200:
-                        self.failures.append("the gateway refused the release")
-                    if self._wait_state(False, asked, 10) is None:
-                        self.failures.append("the body never showed the release within 10 s")
-                    with self._changed:
-                        self._states.clear()
-                    self._stop.wait(0.3)  # pacing: released for a while, motion fuzz may move
-                http.delete("/v1/estop", headers=AUTH)
-        finally:
-            sub.undeclare()
-
-    def stop(self) -> None:
-        self._stop.set()
+def stop_timer(timer: Proc, log: Path) -> dict[str, Any]:
+    timer.stop(signal.SIGINT, timeout=30)
+    lines = [line for line in timer.output().splitlines() if line.startswith("{")]
+    assert lines, f"the e-stop timer reported nothing:\n{timer.output()[-3000:]}"
+    return json.loads(lines[-1])
 
 
 # -- sending ------------------------------------------------------------------------------------
@@ -206,6 +162,32 @@ def _not_the_timers_estop(skill: str) -> Any:
     return lambda v: isinstance(v, dict) and v.get("estop") in ("engage", b"engage")
 
 
+def fuzz_skill(session: zenoh.Session, network: Network, description: SkillDescription,
+               failures: list[str]) -> dict[str, int]:
+    """``EXAMPLES`` raw queries to one skill; returns how many got each answer (ok or a code)."""
+    name = f"{description.service}/{description.name}"
+    key = network.keys.skill(description.service, description.name)
+    counts: dict[str, int] = {}
+    strategy = raw_queries(description.input_schema, LIMITS, description.tau is Tau.PLANNING,
+                           _not_the_timers_estop(name))
+
+    @settings(max_examples=EXAMPLES, deadline=None, database=None, derandomize=True,
+              phases=[Phase.explicit, Phase.generate],  # no shrinking: every query costs a round trip
+              suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
+                                     HealthCheck.large_base_example])
+    @given(query=strategy)
+    def fuzz(query: RawQuery) -> None:
+        t0 = time.monotonic()
+        replies = send(session, network, key, query)
+        outcome, failure = judge(replies, name, query, time.monotonic() - t0)
+        counts[outcome] = counts.get(outcome, 0) + 1
+        if failure is not None:
+            failures.append(failure)
+
+    fuzz()
+    return counts
+
+
 @pytest.mark.timeout(1200)
 def test_fuzzing_every_skill_from_the_network_keeps_the_stack_answering_and_the_estop_fast(
         stack: Stack, network: Network, session: zenoh.Session) -> None:
@@ -213,47 +195,27 @@ def test_fuzzing_every_skill_from_the_network_keeps_the_stack_answering_and_the_
     names = [f"{d.service}/{d.name}" for d in skills]
     assert len(skills) == sum(SERVICES.values()), names
     _wait_released(network, session)  # the timer's first engage must change the body's state
-    timer = EstopTimer(session, network, stack.gateway)
-    thread = threading.Thread(target=timer.run, name="estop-timer", daemon=True)
+    timer_log = stack.tmp / "estop-timer.log"
+    timer = start_timer(network, stack.gateway, timer_log)
+    wait_for(lambda: Path(str(timer_log) + ".ready").exists() or not timer.alive(), 30, "the e-stop timer")
     failures: list[str] = []
     seen: dict[str, dict[str, int]] = {}
     started = time.monotonic()
-    thread.start()
     try:
         for description in skills:
-            name = f"{description.service}/{description.name}"
-            key = network.keys.skill(description.service, description.name)
-            counts = seen.setdefault(name, {})
-            strategy = raw_queries(description.input_schema, LIMITS, description.tau is Tau.PLANNING,
-                                   _not_the_timers_estop(name))
-
-            @settings(max_examples=EXAMPLES, deadline=None, database=None, derandomize=True,
-                      phases=[Phase.explicit, Phase.generate],  # no shrinking: every query costs a round trip
-                      suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
-                                             HealthCheck.large_base_example])
-            @given(query=strategy)
-            def fuzz(query: RawQuery) -> None:
-                t0 = time.monotonic()
-                replies = send(session, network, key, query)
-                outcome, failure = judge(replies, name, query, time.monotonic() - t0)
-                counts[outcome] = counts.get(outcome, 0) + 1
-                if failure is not None:
-                    failures.append(failure)
-
-            fuzz()
+            seen[f"{description.service}/{description.name}"] = fuzz_skill(session, network, description, failures)
     finally:
-        timer.stop()
-        thread.join(30)
+        report = stop_timer(timer, timer_log)
     took = time.monotonic() - started
     for name, counts in seen.items():
         print(f"{name}: {dict(sorted(counts.items()))}")
-    lat = sorted(timer.latencies)
+    lat = sorted(report["latencies"])
     if lat:
         print(f"\n{sum(sum(c.values()) for c in seen.values())} queries to {len(skills)} skills in {took:.0f} s; "
               f"e-stop engage -> body/state: {len(lat)} times, median {statistics.median(lat) * 1e3:.1f} ms, "
               f"max {lat[-1] * 1e3:.1f} ms")
     assert not failures, f"{len(failures)} bad answers:\n" + "\n".join(failures[:20])
-    assert not timer.failures, timer.failures[:5]
+    assert not report["failures"], report["failures"][:5]
     assert len(lat) >= 10 and lat[-1] <= ESTOP_LIMIT_S, [round(x * 1e3, 1) for x in lat]
     assert all(sum(counts.values()) >= EXAMPLES // 2 for counts in seen.values()), seen
     assert any(counts.get("ok") for counts in seen.values())
