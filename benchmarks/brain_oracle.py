@@ -94,7 +94,8 @@ def main() -> None:
     save_episodes(path, episodes)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     agentvln = str(Path(sys.executable).parent / "agentvln")
-    env = {**os.environ, "AGENTVLN_ZENOH_CONNECT": endpoint, "AGENTVLN_ROBOT": "bench", "AGENTVLN_LOG_LEVEL": "WARNING",
+    env = {**os.environ, "AGENTVLN_ESTOP_AUTHORITY": "none",  # no gateway here: the services run standalone
+           "AGENTVLN_ZENOH_CONNECT": endpoint, "AGENTVLN_ROBOT": "bench", "AGENTVLN_LOG_LEVEL": "WARNING",
            "AGENTVLN_SIM_EPISODES_FILE": str(path), "AGENTVLN_BRAIN_BACKEND": args.backend}
     procs = [subprocess.Popen([agentvln, "router", "--listen", endpoint], env=env)]
     time.sleep(1.0)

@@ -52,7 +52,8 @@ class Stack:
         self.robot = f"bench-{os.getpid()}"
         self.endpoint = f"tcp/127.0.0.1:{port}"
         self.logs = Path(tempfile.mkdtemp(prefix="velocity-ticks-"))
-        self.env = {**os.environ, "AGENTVLN_ZENOH_CONNECT": self.endpoint, "AGENTVLN_ROBOT": self.robot,
+        self.env = {**os.environ, "AGENTVLN_ESTOP_AUTHORITY": "none",  # no gateway here: standalone services
+                    "AGENTVLN_ZENOH_CONNECT": self.endpoint, "AGENTVLN_ROBOT": self.robot,
                     "AGENTVLN_PLANNER_BODY_MODE": "velocity", "AGENTVLN_PLANNER_CONTROL_HZ": str(hz)}
         self.procs = [self._start(["router", "--listen", self.endpoint], "router")]
         self.session = open_session(ZenohSettings(zenoh_connect=[self.endpoint], robot=self.robot))
