@@ -42,7 +42,7 @@ def free_port() -> int:
 
 
 async def run(endpoint: str, episodes: list) -> tuple[list[dict], list[float]]:
-    settings = ZenohSettings(zenoh_connect=[endpoint], robot="bench", zenoh_connect_retry=False)
+    settings = ZenohSettings(zenoh_connect=[endpoint], robot="bench")  # retries until the router listens
     session = open_session(settings)
     client = SkillClient(session, settings.keys)
     overhead: list[float] = []
@@ -53,6 +53,12 @@ async def run(endpoint: str, episodes: list) -> tuple[list[dict], list[float]]:
             overhead.append(latency.brain_s)
 
     sub = session.declare_subscriber(settings.keys.all_task_events, on_event)
+    needed = {"sim/reset", "sim/truth", "perception/perceive", "planner/navigate", "brain/submit", "brain/get"}
+    deadline = time.monotonic() + 180
+    while not needed <= {ref.qualified_name for ref in await client.list_skills(timeout=1.0)}:
+        if time.monotonic() > deadline:  # readiness, not a fixed wait: a loaded machine starts slowly
+            raise SystemExit("the services did not come up within 180 s")
+        await asyncio.sleep(0.5)
     records = []
     try:
         with Progress() as progress:
@@ -101,7 +107,6 @@ def main() -> None:
     time.sleep(1.0)
     procs += [subprocess.Popen([agentvln, "serve", name], env=env) for name in ("sim", "perception", "planner", "brain")]
     try:
-        time.sleep(6.0)
         started = time.perf_counter()
         records, overhead = asyncio.run(run(endpoint, episodes))
         wall = time.perf_counter() - started

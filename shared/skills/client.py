@@ -121,6 +121,13 @@ async def gather_replies(start: Callable[[zenoh.handlers.Callback], Any], timeou
     return replies
 
 
+_KEPT_TOKENS: list[Any] = []
+"""Every commander token declared, kept until the process ends (zenoh undeclares them when their
+session closes). A token dropped by the garbage collector undeclares itself on whatever thread
+collects it, and a collection on a zenoh callback thread, which holds the session's lock, then
+deadlocks that thread and the session: a whole test run once hung on it."""
+
+
 class SkillClient:
     """Calls, describes and discovers the skills of one robot over a session it does not own."""
 
@@ -151,6 +158,7 @@ class SkillClient:
         """
         if self._commander_token is None:
             self._commander_token = self.session.liveliness().declare_token(self.keys.commander(self._id_prefix))
+            _KEPT_TOKENS.append(self._commander_token)
         return self._id_prefix
 
     def _call_parameters(self, call_id: str) -> str:
