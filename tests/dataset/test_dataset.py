@@ -18,6 +18,10 @@ from agentvln.services.brain.dialects.agentvln import parse
 from agentvln.services.brain.dialects.tools import parse_tool_call
 from tests.support import run_cli
 
+# the module's dataset is built in the first test's setup (up to its own 300 s bound): on a loaded
+# machine that outlasts the suite's 120 s per test
+pytestmark = pytest.mark.timeout(420)
+
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
