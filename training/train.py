@@ -1,11 +1,16 @@
 """Fine-tunes Qwen2.5-VL (or Qwen3-VL) on the chat export of AgentVLN-Instruct.
 
-The paper's recipe: the vision encoder and the multimodal projector (merger) frozen, AdamW, cosine
-schedule, peak lr 2e-5, warmup ratio 0.03, effective batch 128 by gradient accumulation, 8 history
-frames (the export's). Where the paper is silent, the official code's choices: weight decay only
-on matrices (not biases or norms), a separate lr for the embeddings/LM head, loss only on the
-assistant response. bf16 and gradient checkpointing on a GPU, fp32 on the CPU; resumable;
-multi-GPU by ``accelerate launch`` (the loop runs under an ``Accelerator``); optional LoRA (peft).
+Defaults follow the paper; where it is silent, the official code; where both are, ours (each field
+says which; training/README.md has the table). The paper: vision encoder and multimodal projector
+(merger) frozen, AdamW, cosine schedule, peak lr 2e-5, warmup ratio 0.03, batch 128, 8 history
+frames (the export's), LLaVA-Video-178K mixed in (``cotrain_data``). The official code: weight
+decay 0.01 on every parameter, no separate embedding lr, 3 epochs, gradient clip 1.0, seed 42,
+loss only on the assistant response. bf16 and gradient checkpointing on a GPU, fp32 on the CPU;
+resumable; optional LoRA (peft, ours).
+
+Data parallel under ``accelerate launch --num_processes N``: the batch is global, each rank trains
+its own ``batch_size / N`` samples of every step (``sampling.SamplePlan``) with gradient
+accumulation inside the rank, and the schedule steps once per optimizer step.
 
 The model is loaded and prompted exactly as the brain's transformers backend does (same loader,
 same image budgets, same chat template), and saved as a folder that backend loads as is.
@@ -13,15 +18,18 @@ same image budgets, same chat template), and saved as a folder that backend load
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
-import random
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel, Field
+
+from agentvln.training.cotrain import LlavaRecord, cotrain_messages, read_cotrain
+from agentvln.training.sampling import SamplePlan
 
 log = logging.getLogger(__name__)
 
@@ -30,21 +38,33 @@ class TrainConfig(BaseModel):
     model: Path = Field(description="a local Qwen2.5-VL / Qwen3-VL folder (never a hub id)")
     data: Path = Field(description="an `agentvln dataset export --format qwen` folder (train.jsonl + images/)")
     out: Path
-    lr: float = Field(default=2e-5, gt=0)
-    embedding_lr: float | None = Field(default=None, gt=0, description="embeddings and LM head (default: lr)")
-    weight_decay: float = Field(default=0.0, ge=0)
-    warmup_ratio: float = Field(default=0.03, ge=0, lt=1)
-    batch_size: int = Field(default=128, ge=1, description="effective batch (gradient accumulation)")
-    micro_batch: int = Field(default=1, ge=1, le=1, description="samples per forward (1: no padding)")
-    epochs: float = Field(default=1.0, gt=0)
+    lr: float = Field(default=2e-5, gt=0, description="peak lr (paper)")
+    embedding_lr: float | None = Field(default=None, gt=0,
+                                       description="a separate lr for embeddings and LM head (ours; default: "
+                                                   "none, as in the official code)")
+    weight_decay: float = Field(default=0.01, ge=0, description="AdamW decay (official code)")
+    decay_norms_and_biases: bool = Field(default=True,
+                                         description="decay every parameter (official code); False: matrices only")
+    warmup_ratio: float = Field(default=0.03, ge=0, lt=1, description="linear warmup, then cosine (paper)")
+    batch_size: int = Field(default=128, ge=1,
+                            description="global batch over all processes (paper); accumulation makes up the rest")
+    micro_batch: int = Field(default=1, ge=1, le=1, description="samples per forward (1: no padding; ours)")
+    epochs: float = Field(default=3.0, gt=0, description="official code (the paper does not say)")
     max_steps: int | None = Field(default=None, ge=1, description="optimizer steps (overrides epochs)")
-    grad_clip: float = Field(default=1.0, gt=0)
-    seed: int = 0
-    save_every: int = Field(default=50, ge=1, description="optimizer steps between resumable checkpoints")
-    current_max_pixels: int = 640 * 480
-    history_max_pixels: int = 128 * 28 * 28
-    lora_rank: int | None = Field(default=None, ge=1, le=256, description="train LoRA adapters instead (merged at save)")
+    grad_clip: float = Field(default=1.0, gt=0, description="official code")
+    seed: int = Field(default=42, description="sample order and co-training draw (official code's seed)")
+    save_every: int = Field(default=50, ge=1, description="optimizer steps between resumable states (ours)")
+    current_max_pixels: int = Field(default=640 * 480, description="the brain's budget for the current frame")
+    history_max_pixels: int = Field(default=128 * 28 * 28, description="the brain's budget per history frame")
+    lora_rank: int | None = Field(default=None, ge=1, le=256, description="train LoRA adapters instead (merged at "
+                                                                           "save; ours: paper and code fine-tune fully)")
     gradient_checkpointing: bool | None = Field(default=None, description="default: on for GPUs")
+    cotrain_data: Path | None = Field(default=None, description="LLaVA-format JSON / JSONL of image or video QA")
+    cotrain_media: Path | None = Field(default=None, description="root of its image/video paths (default: its folder)")
+    cotrain_ratio: float | None = Field(default=None, ge=0, lt=1,
+                                        description="fraction of each epoch's samples drawn from it; None: all of it "
+                                                    "once per epoch (the official code concatenates)")
+    cotrain_video_frames: int = Field(default=8, ge=1, description="frames per video, as images (official code)")
 
 
 def read_samples(data: Path) -> list[dict[str, Any]]:
@@ -130,98 +150,145 @@ def trainable(model: Any, config: TrainConfig) -> Any:
 
 
 def param_groups(model: Any, config: TrainConfig) -> list[dict[str, Any]]:
+    """One group by default (the official code decays everything at one lr); the optional groups are ours."""
     decay, no_decay, embed = [], [], []
     for name, p in model.named_parameters():
         if not p.requires_grad:
             continue
-        if "embed_tokens" in name or "lm_head" in name:
+        if config.embedding_lr is not None and ("embed_tokens" in name or "lm_head" in name):
             embed.append(p)
-        elif p.ndim < 2:
+        elif p.ndim < 2 and not config.decay_norms_and_biases:
             no_decay.append(p)
         else:
             decay.append(p)
     groups = [{"params": decay, "weight_decay": config.weight_decay, "lr": config.lr},
               {"params": no_decay, "weight_decay": 0.0, "lr": config.lr},
-              {"params": embed, "weight_decay": 0.0, "lr": config.embedding_lr or config.lr}]
+              {"params": embed, "weight_decay": config.weight_decay, "lr": config.embedding_lr}]
     return [g for g in groups if g["params"]]
 
 
+class Data:
+    """The navigation samples and the optional co-training samples, in ``SamplePlan``'s index space."""
+
+    def __init__(self, config: TrainConfig) -> None:
+        self.config = config
+        self.nav = read_samples(config.data)
+        self.cotrain: list[LlavaRecord] = read_cotrain(config.cotrain_data) if config.cotrain_data else []
+        if config.cotrain_ratio and not self.cotrain:
+            raise ValueError("--cotrain-ratio needs --cotrain-data")
+        self.media = config.cotrain_media or (config.cotrain_data.parent if config.cotrain_data else Path())
+
+    def plan(self) -> SamplePlan:
+        return SamplePlan(n_nav=len(self.nav), n_cotrain=len(self.cotrain), cotrain_ratio=self.config.cotrain_ratio,
+                          batch_size=self.config.batch_size, seed=self.config.seed)
+
+    def sample_id(self, index: int) -> str:
+        if index < len(self.nav):
+            return str(self.nav[index].get("id", index))
+        return f"cotrain:{self.cotrain[index - len(self.nav)].id}"
+
+    def messages(self, index: int) -> list[dict[str, Any]]:
+        c = self.config
+        if index < len(self.nav):
+            return model_messages(self.nav[index], c.data, c.current_max_pixels, c.history_max_pixels)
+        return cotrain_messages(self.cotrain[index - len(self.nav)], self.media, c.current_max_pixels,
+                                c.history_max_pixels, c.cotrain_video_frames)
+
+
+def load_sample(data: Data, processor: Any, index: int) -> dict[str, Any]:
+    """One encoded sample (the seam tests watch to see which rank trains on what)."""
+    return encode(processor, data.messages(index))
+
+
+def accumulation(config: TrainConfig, world: int) -> int:
+    """Forwards per rank per optimizer step, so that the global batch is ``batch_size`` for any ``world``."""
+    per_step = world * config.micro_batch
+    if config.batch_size % per_step:
+        raise ValueError(f"the batch of {config.batch_size} does not split into {world} processes x "
+                         f"{config.micro_batch} samples per forward; choose a multiple of {per_step}")
+    return config.batch_size // per_step
+
+
 def train(config: TrainConfig, on_step: Callable[[int, int, float], None] | None = None) -> dict[str, Any]:
-    """Runs to the end (or resumes); returns the loss history and where the checkpoint is."""
+    """Runs to the end (or resumes); returns the loss and lr history and where the checkpoint is.
+
+    The scheduler is not handed to ``accelerator.prepare``: its wrapper steps once per process per
+    optimizer step (it assumes per-process batches), which would run the warmup and cosine N times
+    too fast. It is stepped here once per optimizer step and saved with the state.
+    """
     import torch
     from accelerate import Accelerator
     from transformers import get_cosine_schedule_with_warmup
 
     from agentvln.services.brain.vlm.loader import load_model, load_processor
 
-    records = read_samples(config.data)
-    accum = max(1, config.batch_size // config.micro_batch)
-    accelerator = Accelerator(gradient_accumulation_steps=accum)
+    data = Data(config)
+    plan = data.plan()
+    accelerator = Accelerator()
+    world, rank = accelerator.num_processes, accelerator.process_index
+    accum = accumulation(config, world)
+    log.info("batch %d = %d processes x %d forwards", config.batch_size, world, accum)
     device = "cuda" if accelerator.device.type == "cuda" else "cpu"
     processor = load_processor(config.model)
     model, _ = load_model(config.model, device)
     model.train()
     if config.gradient_checkpointing if config.gradient_checkpointing is not None else device == "cuda":
-        model.gradient_checkpointing_enable()
+        model.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
     model = trainable(model, config)
-    total = config.max_steps or max(1, math.ceil(len(records) * config.epochs / accum))
+    total = config.max_steps or plan.total_steps(config.epochs)
     optimizer = torch.optim.AdamW(param_groups(model, config), lr=config.lr)
     scheduler = get_cosine_schedule_with_warmup(optimizer, math.ceil(config.warmup_ratio * total), total)
-    model, optimizer, scheduler = accelerator.prepare(model, optimizer, scheduler)
+    model, optimizer = accelerator.prepare(model, optimizer)
+    accelerator.register_for_checkpointing(scheduler)
     state_dir = config.out / "trainer-state"
-    step, history = 0, []
+    start, history, lrs = 0, [], []
     if (state_dir / "progress.json").exists():
         accelerator.load_state(str(state_dir))
         progress = json.loads((state_dir / "progress.json").read_text())
-        step, history = progress["step"], progress["losses"]
-        log.info("resuming at step %d of %d", step, total)
-    for batch_losses in _batches(records, config, processor, accum, step, total):
-        losses = []
-        for inputs in batch_losses:
-            with accelerator.accumulate(model):
-                inputs = {k: v.to(accelerator.device) for k, v in inputs.items()}
-                loss = model(**inputs).loss
-                accelerator.backward(loss)
-                if accelerator.sync_gradients:
-                    accelerator.clip_grad_norm_(model.parameters(), config.grad_clip)
-                optimizer.step()
-                scheduler.step()
-                optimizer.zero_grad()
-                losses.append(float(loss.detach()))
-        step += 1
-        history.append(sum(losses) / len(losses))
-        if on_step is not None:
-            on_step(step, total, history[-1])
-        if step % config.save_every == 0 and step < total:
-            _save_state(accelerator, state_dir, step, history)
+        start, history, lrs = progress["step"], progress["losses"], progress.get("lrs", [])
+        log.info("resuming at step %d of %d", start, total)
+    for step, indices in plan.steps(start, total, rank, world):
+        lrs.append(scheduler.get_last_lr()[0])
+        loss_sum = _accumulate(accelerator, model, (load_sample(data, processor, i) for i in indices), accum)
+        accelerator.clip_grad_norm_(model.parameters(), config.grad_clip)
+        optimizer.step()
+        scheduler.step()
+        optimizer.zero_grad()
+        history.append(float(accelerator.reduce(loss_sum, reduction="sum")) / config.batch_size)
+        if on_step is not None and accelerator.is_main_process:
+            on_step(step + 1, total, history[-1])
+        if (step + 1) % config.save_every == 0 and step + 1 < total:
+            _save_state(accelerator, state_dir, step + 1, history, lrs)
     _save(accelerator, model, processor, config)
-    _save_state(accelerator, state_dir, step, history)
-    return {"steps": step, "losses": history, "checkpoint": str(config.out)}
+    _save_state(accelerator, state_dir, total, history, lrs)
+    return {"steps": total, "losses": history, "lrs": lrs, "checkpoint": str(config.out),
+            "main": accelerator.is_main_process}
 
 
-def _batches(records: list[dict[str, Any]], config: TrainConfig, processor: Any, accum: int, start: int,
-             total: int) -> Iterator[list[dict[str, Any]]]:
-    """Optimizer step ``start`` .. ``total``: each a list of ``accum`` encoded samples (a seeded order per epoch)."""
-    order: list[int] = []
-    epoch = 0
-    for step in range(total):
-        batch = []
-        while len(batch) < accum:
-            if not order:
-                order = list(range(len(records)))
-                random.Random(config.seed + epoch).shuffle(order)
-                epoch += 1
-            batch.append(order.pop())
-        if step < start:
-            continue
-        yield [encode(processor, model_messages(records[i], config.data, config.current_max_pixels,
-                                                config.history_max_pixels)) for i in batch]
+def _accumulate(accelerator: Any, model: Any, samples: Iterator[dict[str, Any]], count: int) -> Any:
+    """Backward over this rank's samples of the step; returns the summed loss (a tensor, for ``reduce``).
+
+    Each loss is divided by the rank's count and DDP averages over ranks, so the gradient is the mean
+    over the global batch, as in one process; it is all-reduced only on the last backward.
+    """
+    import torch
+
+    total = torch.zeros((), device=accelerator.device)
+    for k, sample in enumerate(samples):  # encoded one at a time: a step's images need not fit in memory
+        inputs = {key: v.to(accelerator.device) for key, v in sample.items()}
+        with accelerator.no_sync(model) if k < count - 1 else contextlib.nullcontext():
+            loss = model(**inputs).loss
+            accelerator.backward(loss / count)
+        total += loss.detach().float()
+    return total
 
 
-def _save_state(accelerator: Any, state_dir: Path, step: int, history: list[float]) -> None:
+def _save_state(accelerator: Any, state_dir: Path, step: int, history: list[float], lrs: list[float]) -> None:
     state_dir.mkdir(parents=True, exist_ok=True)
     accelerator.save_state(str(state_dir))
-    (state_dir / "progress.json").write_text(json.dumps({"step": step, "losses": history}))
+    if accelerator.is_main_process:
+        (state_dir / "progress.json").write_text(json.dumps({"step": step, "losses": history, "lrs": lrs}))
+    accelerator.wait_for_everyone()
 
 
 def _save(accelerator: Any, model: Any, processor: Any, config: TrainConfig) -> None:
