@@ -224,6 +224,10 @@ def train(config: TrainConfig, on_step: Callable[[int, int, float], None] | None
 
     data = Data(config)
     plan = data.plan()
+    state_dir = config.out / "trainer-state"
+    if (state_dir / "progress.json").exists() and not (state_dir / "custom_checkpoint_0.pkl").exists():
+        raise ValueError(f"{state_dir} was saved by an earlier trainer (it holds no scheduler state); "
+                         "remove it to start over")
     accelerator = Accelerator()
     world, rank = accelerator.num_processes, accelerator.process_index
     accum = accumulation(config, world)
@@ -239,8 +243,7 @@ def train(config: TrainConfig, on_step: Callable[[int, int, float], None] | None
     optimizer = torch.optim.AdamW(param_groups(model, config), lr=config.lr)
     scheduler = get_cosine_schedule_with_warmup(optimizer, math.ceil(config.warmup_ratio * total), total)
     model, optimizer = accelerator.prepare(model, optimizer)
-    accelerator.register_for_checkpointing(scheduler)
-    state_dir = config.out / "trainer-state"
+    accelerator.register_for_checkpointing(scheduler)  # saved as custom_checkpoint_0.pkl
     start, history, lrs = 0, [], []
     if (state_dir / "progress.json").exists():
         accelerator.load_state(str(state_dir))

@@ -49,3 +49,19 @@ def test_the_batch_is_global() -> None:
     assert accumulation(_config(), 1) == 128 and accumulation(_config(), 8) == 16
     with pytest.raises(ValueError, match="does not split into 3 processes"):
         accumulation(_config(batch_size=128), 3)
+
+
+def test_a_state_from_the_earlier_trainer_is_refused_before_the_model_loads(tmp_path: Path) -> None:
+    from tests.support import run_cli
+    from tests.training.synthetic import chat_export
+
+    chat = chat_export(tmp_path / "chat", 2)
+    (tmp_path / "model").mkdir()
+    (tmp_path / "model" / "config.json").write_text("{}")  # never loaded: the refusal comes first
+    state = tmp_path / "out" / "trainer-state"
+    state.mkdir(parents=True)
+    (state / "progress.json").write_text('{"step": 3, "losses": [1, 1, 1]}')
+    (state / "scheduler.bin").write_bytes(b"")  # what accelerate wrote for a prepared scheduler
+    done = run_cli("train", "--model", str(tmp_path / "model"), "--data", str(chat), "--out", str(tmp_path / "out"),
+                   "--batch-size", "2", timeout=120)
+    assert done.returncode == 1 and "earlier trainer" in done.stderr, done.stderr[-2000:]
