@@ -3,7 +3,9 @@
 Stages follow the paper: a waypoint choice is global path navigation (`navigate` to a candidate),
 a target pixel is local target localization (`navigate` to the pixel, resolved by `pixel_to_world`),
 fine-grained actions are self-correction (`move`), STOP ends the task. Unparseable output falls back
-to one FORWARD, as the official code does.
+to one FORWARD, as the official code does. How an output of the official grammar becomes planner
+calls - the paper's one motion run to its termination, or the official evaluation's execution - is
+``execution.Executor``'s (the ``execution`` setting).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from agentvln.services.brain.backends.base import DecisionInput, Outcome, Policy
 from agentvln.services.brain.dialects import agentvln
 from agentvln.services.brain.dialects.base import Dialect, Plan, Question, View
 from agentvln.services.brain.dialects.tools import ToolsDialect
+from agentvln.services.brain.execution import Executor
 from agentvln.services.brain.settings import BrainSettings
 from agentvln.services.brain.tasks import EventPublisher, Task
 from agentvln.shared.contracts.body import BodyError, Observation, ObserveRequest
@@ -68,6 +71,9 @@ class Runner:
         self.policy_call: PolicyCallInfo | None = None  # the latest reply's, for the decision event
         self.last_dispatch_s = self.skill_s = self.policy_s = 0.0
         self.geometry = DEFAULT_GEOMETRY  # the body's, from each observation
+        # the official grammar's outputs, executed in the paper's or the official way (stop rule state included)
+        self.executor = Executor(settings, self._dispatch, self._remaining_steps, is_cancelled)
+        self.stopping = False  # the decision's motion ended the task with STOP (the official stop rule)
 
     async def run(self) -> None:
         task = self.task
@@ -179,7 +185,7 @@ class Runner:
         record.pose, record.image_size = _planar_pose(frame), (frame.intrinsics.width, frame.intrinsics.height)
         record.frame_jpeg = _thumbnail(frame.rgb, s.event_frame_width)
         self.events.publish(self.task, "decision", record.stage, record)
-        if record.stage == "stop":
+        if record.stage == "stop" or self.stopping:
             raise TaskEnded(TaskState.SUCCEEDED, "stop")
 
     async def _ask(self, inp: DecisionInput) -> str:
@@ -204,6 +210,7 @@ class Runner:
         The dialect says what to ask and which planner request follows; this makes the calls.
         """
         d = self.dialect
+        self.last_dispatch_s = 0.0
         view = View(instruction=self.task.instruction, rgb=frame.rgb, frame_seq=frame.seq, candidates=candidates,
                     history=history, remaining_steps=max(1, self.max_steps - self.task.steps))
         tools, images = await self._tool_list(), d.images(view)
@@ -219,13 +226,24 @@ class Runner:
             answer = await self._answer(question)
             answers.append(answer)
             queries.append(PerceptionQuery(call=question.asked, answer=answer))
-        plan = d.plan(parsed, view)
-        call, result = await self._follow(plan)
-        record = DecisionRecord(decision=self.task.decisions, stage=plan.stage, prompt=prompt[:300], raw=raw)
+        if isinstance(d, agentvln.AgentVLNDialect):
+            executed = await self.executor.execute(parsed, view, frame, self.geometry.camera_height)
+            self.stopping = executed.stop
+            first = executed.record.calls[0] if executed.record.calls else None
+            record = DecisionRecord(decision=self.task.decisions, stage=executed.stage, prompt=prompt[:300], raw=raw,
+                                    execution=executed.record)
+            call, result = (first.call, first.result) if first else (None, None)
+        else:
+            plan = d.plan(parsed, view)
+            call, result = await self._follow(plan)
+            record = DecisionRecord(decision=self.task.decisions, stage=plan.stage, prompt=prompt[:300], raw=raw)
         if d.asks_questions:
             record.queries = queries
         record.parsed, record.call, record.result = d.described(parsed), call, result
         return record
+
+    def _remaining_steps(self) -> int:
+        return max(0, self.max_steps - self.task.steps)
 
     async def _answer(self, question: Question) -> str:
         """A QD-PCoT question answered in words; a pixel in it refers to this decision's frame."""
@@ -253,13 +271,15 @@ class Runner:
 
     async def _follow(self, plan: Plan) -> tuple[PlannerCall | None, PlannerOutcome | None]:
         """The planner call a plan names (none for STOP), as the decision event records it, and its result."""
-        self.last_dispatch_s = 0.0
         if plan.refused is not None:
             self.results.append(plan.refused)
             log.info("task %s: %s; moving forward", self.task.task_id, plan.note)
         if plan.request is None:
             return None, None
-        request = plan.request
+        return await self._dispatch(plan.request)
+
+    async def _dispatch(self, request: NavigateRequest | MoveRequest | StopRequest) -> tuple[PlannerCall, PlannerOutcome]:
+        """One planner call, as the decision event records it, and its result."""
         skill = f"{self.settings.planner}/{_SKILLS[type(request)]}"
         call: PlannerCall = (NavigateCall(skill=skill, arguments=request) if isinstance(request, NavigateRequest) else
                              MoveCall(skill=skill, arguments=request) if isinstance(request, MoveRequest) else
@@ -273,12 +293,12 @@ class Runner:
         try:
             result: NavigateResult | MoveResult | StopResult = await self._call(skill, request, output)
         except SkillReplyError as exc:
-            self.last_dispatch_s = time.perf_counter() - started
+            self.last_dispatch_s += time.perf_counter() - started
             if exc.code == BodyError.ESTOP:
                 raise TaskEnded(TaskState.CANCELLED, "estop") from None
             self.results.append(Outcome(skill=skill, error=exc.code))
             return Refusal(error=exc.code, detail=exc.detail)
-        self.last_dispatch_s = time.perf_counter() - started
+        self.last_dispatch_s += time.perf_counter() - started
         if isinstance(result, StopResult):
             steps, reason = 0, "stopped"
         else:

@@ -38,6 +38,20 @@ class BrainSettings(ServiceSettings):
     max_decisions: int = Field(default=200, ge=1, le=10_000)
     max_queued: int = Field(default=16, ge=0, le=1000, description="tasks waiting behind the running one; more are refused")
     history_frames: int = Field(default=8, ge=0, le=32)
+    execution: Literal["paper", "official"] = Field(
+        default="paper", description="agentvln dialect: paper - one motion per output, run to its own termination; "
+                                     "official - as the official evaluation executes it (whole action sequences, "
+                                     "re-asked every plan_interval primitives, any coordinate snapped, the "
+                                     "consecutive-target stop rule)")
+    plan_interval: int = Field(default=4, ge=1, le=100, description="official: primitives per model call")
+    snap_px: float = Field(default=10.0, ge=0, le=100, description="a coordinate this near a candidate (px) is that "
+                                                                   "candidate (paper: waypoints; official: any)")
+    official_goal_radius: float = Field(default=0.5, gt=0.05, le=3.0, description="official: the navigate goal "
+                                                                                  "radius (the follower's), metres")
+    stop_rule_count: int = Field(default=3, ge=0, le=20, description="official: consecutive <target> outputs that "
+                                                                     "stop the task on arrival (0: no rule)")
+    stop_rule_distance: float = Field(default=1.0, gt=0, le=10.0, description="official: metres each of those may "
+                                                                              "lie from the previous one")
     skill_timeout_s: float = Field(default=120.0, gt=0)
     services_wait_s: float = Field(default=120.0, ge=0, le=3600,
                                    description="a task waits this long for the body, perception and planner skills "

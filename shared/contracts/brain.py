@@ -35,7 +35,8 @@ it keeps every such number inside SQLite's 64-bit integers, ``last_seq + 1`` inc
 Count = Annotated[int, Field(ge=0, le=MAX_SEQ)]
 
 __all__ = ["MAX_SEQ", "BrainError", "Count",
-           "DecisionLatency", "DecisionRecord", "EventKind", "EventList", "EventsRequest", "ListRequest",
+           "DecisionLatency", "DecisionRecord", "EventKind", "EventList", "EventsRequest", "ExecutedCall",
+           "ExecutionRecord", "ListRequest", "StopRuleState",
            "MoveCall", "NavigateCall", "OfficialOutput", "ParsedOutput", "PerceptionQuery", "PlanarPose", "PlannerCall",
            "PlannerOutcome", "PolicyCallInfo", "Refusal", "StateRecord", "StopCall", "SubmitRequest", "Task", "TaskEvent",
            "TaskList", "TaskOptions", "TaskRef", "VisionCacheStats"]
@@ -215,6 +216,55 @@ class PolicyCallInfo(BaseModel):
         return self
 
 
+class ExecutedCall(BaseModel):
+    """One planner call of a decision, in order, and why it was made."""
+
+    why: Literal["output", "sequence", "fallback", "stop_rule"] = Field(
+        description="output: what the output asked for; sequence: a later run of an action sequence; fallback: "
+                    "after the output's goal could not be used; stop_rule: the stop rule's drive to its point")
+    call: PlannerCall
+    result: PlannerOutcome
+
+
+class StopRuleState(BaseModel):
+    """The official consecutive-target stop rule after a decision (execution ``official``)."""
+
+    points: list[tuple[FiniteFloat, FiniteFloat]] = Field(default_factory=list, max_length=64,
+                                                          description="world (x, y) of the consecutive <target> "
+                                                                      "outputs held, oldest first")
+    fired: bool = Field(default=False, description="this decision's target made the rule fire")
+    arrived: bool = Field(default=False, description="the drive to the rule's point ended: the task stops")
+
+
+Fallback = Literal["unparseable", "out_of_image", "refused", "no_motion"]
+
+
+class ExecutionRecord(BaseModel):
+    """How a decision's output in the official grammar was executed (``agentvln`` dialect).
+
+    ``paper``: one motion per decision, run to its own termination; ``official``: what the official
+    evaluation does (services/brain/README.md, "Execution modes").
+    """
+
+    mode: Literal["paper", "official"]
+    step_limit: int | None = Field(default=None, ge=1, description="the primitive budget the motion had "
+                                                                   "(official: plan_interval)")
+    actions: list[Literal["forward", "left", "right"]] | None = Field(
+        default=None, description="the primitives executed from an action output, in order (the whole sequence, "
+                                  "or its first step_limit)")
+    snapped: int | None = Field(default=None, description="the candidate id the coordinate snapped to")
+    snap_px: FiniteFloat | None = Field(default=None, ge=0, description="its distance from the output's pixel")
+    goal_source: Literal["candidate", "pixel", "floor_ray"] | None = Field(
+        default=None, description="how the coordinate became a goal: a candidate's waypoint, the pixel resolved "
+                                  "by perception, or the brain's own floor-ray for a pixel outside the image")
+    goal: tuple[FiniteFloat, FiniteFloat] | None = Field(default=None, description="the world goal driven to")
+    fallback: Fallback | None = Field(default=None, description="why the motion is not what the output asked")
+    fallback_detail: str | None = None
+    stop_rule: StopRuleState | None = None
+    calls: list[ExecutedCall] = Field(default_factory=list, max_length=1000,
+                                      description="every planner call of the decision (``call`` is the first)")
+
+
 class DecisionRecord(BaseModel):
     """The data of a ``decision`` event: the frame it was made on, what the policy said, what followed.
 
@@ -244,6 +294,8 @@ class DecisionRecord(BaseModel):
                                                                          "images encoded, cache hits, phases)")
     frame_url: str | None = Field(default=None, description="the gateway's: where it serves frame_jpeg, which it "
                                                             "stores apart")
+    execution: ExecutionRecord | None = Field(default=None, description="agentvln dialect: how the output was "
+                                                                        "executed (calls, snap, fallback, stop rule)")
 
 
 SkillName = Annotated[str, Field(min_length=1, max_length=200)]

@@ -107,11 +107,12 @@ async def test_each_motion_names_what_it_refers_to_and_the_frame_number_goes_thr
     task, events = await run([waypoint_text(CANDIDATES[1].pixel), target_text((30, 20)),
                               actions_text(["left", "left", "forward"]), "STOP"], services)
     assert task.state is TaskState.SUCCEEDED and task.reason == "stop" and task.decisions == 4
-    waypoint, target, turn = services.motions()
+    waypoint, target, turn, forward = services.motions()
     assert waypoint == NavigateRequest(waypoint=CANDIDATES[1], max_steps=500)  # the candidate itself, not an id
     assert target.pixel == (30, 20) and target.frame_seq == 101  # the pixel of the second decision's frame
-    assert turn == MoveRequest(action="left", count=2)
-    assert task.steps == 4 + 4 + 2
+    assert turn == MoveRequest(action="left", count=2)  # the whole sequence, one move per run
+    assert forward == MoveRequest(action="forward", count=1)
+    assert task.steps == 4 + 4 + 2 + 1
     decisions = [e for e in events if e.kind == "decision"]
     records = [e.data for e in decisions]
     assert all(isinstance(d, DecisionRecord) for d in records)
@@ -122,13 +123,18 @@ async def test_each_motion_names_what_it_refers_to_and_the_frame_number_goes_thr
     assert [d.stage for d in records] == ["global", "local", "correction", "stop"]
 
 
-async def test_a_refusal_is_recorded_for_the_next_decision_and_an_estop_ends_the_task() -> None:
+async def test_a_refusal_is_recorded_with_its_fallback_and_an_estop_ends_the_task() -> None:
     services = FakeServices()
-    services.refusals = ["goal_in_obstacle", "estop"]
-    task, events = await run([target_text((30, 20)), waypoint_text(CANDIDATES[0].pixel), "STOP"], services)
-    assert task.state is TaskState.CANCELLED and task.reason == "estop" and task.decisions == 1
+    services.refusals = ["goal_in_obstacle"]
+    task, events = await run([target_text((30, 20)), "STOP"], services)
     first = next(e for e in events if e.kind == "decision")
     assert first.data.result == Refusal(error="goal_in_obstacle", detail="refused: goal_in_obstacle")
+    assert first.data.execution.fallback == "refused"  # the nearest candidate instead: the robot does not stand still
+    assert services.motions()[1] == NavigateRequest(waypoint=CANDIDATES[1], max_steps=500)
+    services = FakeServices()
+    services.refusals = ["estop"]
+    task, events = await run([waypoint_text(CANDIDATES[0].pixel), "STOP"], services)
+    assert task.state is TaskState.CANCELLED and task.reason == "estop" and task.decisions == 0
 
 
 @pytest.mark.parametrize("raw", ["no grammar at all", "<frontiers_coord> (9999, 9999)"])
@@ -136,8 +142,8 @@ async def test_unusable_outputs_fall_back_as_the_official_code_does(raw: str) ->
     services = FakeServices()
     task, _ = await run([raw, "STOP"], services)
     (motion,) = services.motions()
-    if raw.startswith("<frontiers"):  # a waypoint pixel no candidate is near: navigate to the pixel itself
-        assert isinstance(motion, NavigateRequest) and motion.pixel == (9999, 9999) and motion.frame_seq == 100
+    if raw.startswith("<frontiers"):  # a pixel outside the image: the candidate nearest it (not a refused navigate)
+        assert motion == NavigateRequest(waypoint=CANDIDATES[2], max_steps=500)
     else:
         assert motion == MoveRequest(action="forward", count=1)
     assert task.state is TaskState.SUCCEEDED

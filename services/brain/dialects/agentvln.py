@@ -8,6 +8,7 @@ AgentVLN-Instruct reads and writes exactly what it was trained on.
 
 from __future__ import annotations
 
+import math
 import random
 import re
 from dataclasses import dataclass, field
@@ -142,13 +143,13 @@ def _actions(text: str) -> tuple[str, ...]:
 
 
 def snap(pixel: tuple[float, float], candidates: list[tuple[float, float]], radius: float = SNAP_PX) -> int | None:
-    """The index of the nearest candidate within ``radius`` px (the official 10 px snap), or None."""
-    best, best_d = None, radius
+    """The index of the nearest candidate nearer than ``radius`` px (the official 10 px snap, strict), or None."""
+    best, best_d = None, math.inf
     for i, (u, v) in enumerate(candidates):
         d = ((u - pixel[0]) ** 2 + (v - pixel[1]) ** 2) ** 0.5
-        if d <= best_d:
+        if d < best_d:
             best, best_d = i, d
-    return best
+    return best if best_d < radius else None
 
 
 def waypoint_text(pixel: tuple[float, float]) -> str:
@@ -199,7 +200,9 @@ class AgentVLNDialect:
         raise NotImplementedError("the official grammar asks no questions")
 
     def plan(self, parsed: Parsed, view: View) -> Plan:
-        """A waypoint snapped to its candidate, a target pixel in its frame, the actions' first run, or STOP."""
+        """The output's first planner request: a waypoint snapped to its candidate, a target pixel in its frame,
+        the actions' first run, or STOP. The loop executes the whole output with ``execution.Executor``
+        (both execution modes, their fallbacks and the stop rule); this is the protocol's one-call view."""
         stage = STAGES[parsed.kind]
         if parsed.kind == "stop":
             return Plan(stage, None)
