@@ -6,10 +6,11 @@ official AgentVLN code proposes them, built from depth and pose instead of a nav
   obstacles and unknown space (nothing unseen can be under the waypoint).
 - Path points: along a fan of bearings in view, the farthest safe free cell before the map stops
   being free - so a corridor or doorway with nothing unknown behind it still yields a candidate.
+- Visibility first, as the official code does: a proposal is kept only if it projects into the
+  image (equation 4) and the depth there is not nearer than it by more than the occlusion tolerance.
+  Only then are they ordered and spaced, so a hidden proposal never suppresses a visible one.
 - Order: frontiers by length (longest first), then by distance; path points after them, nearest
   first. Greedy spacing, at most K.
-- Visibility: a candidate is kept only if it projects into the image (equation 4) and the depth
-  there is not nearer than the candidate by more than the occlusion tolerance.
 """
 
 from __future__ import annotations
@@ -135,15 +136,14 @@ def order_and_space(proposals: list[Proposal], agent: tuple[float, float], confi
     return chosen
 
 
-def visible_candidates(proposals: list[Proposal], frame: RGBDFrame, floor_z: float,
-                       config: CandidateConfig) -> list[CandidateWaypoint]:
-    """Project floor points into the image; keep those in view and not hidden behind something nearer."""
+def _visible(proposals: list[Proposal], frame: RGBDFrame, floor_z: float,
+             config: CandidateConfig) -> list[tuple[Proposal, tuple[float, float]]]:
+    """The proposals in view and not hidden behind something nearer, in their order, with their pixels."""
     if not proposals:
         return []
     world = np.array([(p.x, p.y, floor_z) for p in proposals])
     proj = project_to_image(frame.intrinsics, frame.pose, world)
-    out: list[CandidateWaypoint] = []
-    h, w = frame.depth.shape
+    out = []
     rad = config.depth_patch_radius
     for i, p in enumerate(proposals):
         if not proj.in_image[i]:
@@ -154,12 +154,35 @@ def visible_candidates(proposals: list[Proposal], frame: RGBDFrame, floor_z: flo
         valid = patch[np.isfinite(patch) & (patch > 0)]
         if len(valid) == 0 or float(np.median(valid)) + config.occlusion_tolerance < proj.depth[i]:
             continue
-        distance, bearing = floor_distance_and_bearing(frame.pose, world[i])
-        out.append(CandidateWaypoint(id=len(out), pixel=(float(u), float(v)), world=tuple(world[i]),  # type: ignore[arg-type]
-                                     distance=distance, bearing=bearing, source=p.source))
-        if len(out) >= config.max_candidates:
-            break
+        out.append((p, (float(u), float(v))))
     return out
+
+
+def _as_candidates(seen: list[tuple[Proposal, tuple[float, float]]], frame: RGBDFrame, floor_z: float,
+                   config: CandidateConfig) -> list[CandidateWaypoint]:
+    out: list[CandidateWaypoint] = []
+    for p, pixel in seen[:config.max_candidates]:
+        world = (p.x, p.y, floor_z)
+        distance, bearing = floor_distance_and_bearing(frame.pose, np.array(world))
+        out.append(CandidateWaypoint(id=len(out), pixel=pixel, world=world, distance=distance, bearing=bearing,
+                                     source=p.source))
+    return out
+
+
+def visible_candidates(proposals: list[Proposal], frame: RGBDFrame, floor_z: float,
+                       config: CandidateConfig) -> list[CandidateWaypoint]:
+    """Project floor points into the image; keep those in view and not hidden behind something nearer."""
+    return _as_candidates(_visible(proposals, frame, floor_z, config), frame, floor_z, config)
+
+
+def select_candidates(proposals: list[Proposal], frame: RGBDFrame, floor_z: float, agent: tuple[float, float],
+                      config: CandidateConfig) -> list[CandidateWaypoint]:
+    """Visibility and occlusion first, then order and spacing (the official order): a proposal hidden
+    behind a wall cannot push a visible one within ``min_spacing`` of it out of the list."""
+    seen = _visible(proposals, frame, floor_z, config)
+    pixels = {id(p): pixel for p, pixel in seen}
+    ordered = order_and_space([p for p, _ in seen], agent, config)
+    return _as_candidates([(p, pixels[id(p)]) for p in ordered], frame, floor_z, config)
 
 
 def candidates_from_map(omap: OccupancyMap, frame: RGBDFrame, config: CandidateConfig,
@@ -187,9 +210,8 @@ def candidates_from_map(omap: OccupancyMap, frame: RGBDFrame, config: CandidateC
     sub = _SubMap(omap, r0, c0)
     proposals = frontier_proposals(window, unknown, safe, sub, config, source)  # type: ignore[arg-type]
     proposals += path_proposals(window, safe, sub, agent, heading, half_fov, config)  # type: ignore[arg-type]
-    ordered = order_and_space(proposals, agent, config)
     floor = floor_z if floor_z is not None else (omap.floor_z if omap.floor_z is not None else cam[2] - omap.config.camera_height)
-    return visible_candidates(ordered, frame, floor, config)
+    return select_candidates(proposals, frame, floor, agent, config)
 
 
 def _window(omap: OccupancyMap, classes: np.ndarray, agent: tuple[float, float],

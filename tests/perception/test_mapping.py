@@ -7,11 +7,13 @@ import math
 import numpy as np
 import pytest
 
-from agentvln.services.perception.candidates import CandidateConfig, Proposal, candidates_from_map, visible_candidates
+from agentvln.services.perception.candidates import (CandidateConfig, Proposal, candidates_from_map, order_and_space,
+                                                     select_candidates, visible_candidates)
 from agentvln.services.perception.occupancy import FREE, OCCUPIED, MapConfig, OccupancyMap
 from agentvln.services.sim.navigation import NavGrid
 from agentvln.services.sim.world import SimWorld
-from agentvln.shared.geometry import project_to_image
+from agentvln.shared.geometry import camera_pose, project_to_image
+from agentvln.shared.messages import CameraIntrinsics, Pose, RGBDFrame
 from tests.perception.helpers import box_room, depth_points, explored_iou, scan, seen_pixel
 
 
@@ -146,3 +148,17 @@ def test_a_fully_explored_room_still_offers_open_directions(world: SimWorld) -> 
     candidates = candidates_from_map(omap, frame, CandidateConfig())
     assert candidates and all(c.source == "path" for c in candidates)
     assert max(c.distance for c in candidates) > 2.5  # toward the far wall, not just at the feet
+
+
+def test_a_hidden_proposal_does_not_suppress_a_visible_one_within_the_spacing() -> None:
+    """Visibility first (the official order): a long frontier behind a wall 2 m ahead, 0.4 m from a shorter one
+    in front of it, used to win the spacing and then be dropped as hidden, taking the visible one with it."""
+    k = CameraIntrinsics.from_hfov(64, 48, 110.0)
+    frame = RGBDFrame(seq=1, stamp=0.0, intrinsics=k, pose=camera_pose(Pose.from_planar(0.0, 0.0, 0.0), 1.25),
+                      rgb=np.zeros((48, 64, 3), np.uint8), depth=np.full((48, 64), 2.0, np.float32))
+    config = CandidateConfig()
+    hidden, visible = Proposal(2.3, 0.0, "frontier", length=3.0), Proposal(1.9, 0.05, "frontier", length=1.0)
+    assert math.dist((hidden.x, hidden.y), (visible.x, visible.y)) < config.min_spacing
+    assert visible_candidates(order_and_space([hidden, visible], (0.0, 0.0), config), frame, 0.0, config) == []  # old
+    (kept,) = select_candidates([hidden, visible], frame, 0.0, (0.0, 0.0), config)
+    assert kept.world[:2] == (1.9, 0.05) and kept.id == 0
