@@ -10,8 +10,10 @@ instead of a cancel), any coordinate snapped to a candidate within ``snap_px``, 
 fallbacks (a pixel outside the image back-projected on the floor, the nearest candidate when a goal
 cannot be used, one FORWARD when nothing moves), and the consecutive-target stop rule.
 
-Both modes share the fallbacks that keep a robot from standing still decision after decision on an
-output it cannot use (a pixel outside the image, a pixel goal the planner refuses). Each decision's
+Neither mode stands still decision after decision on a pixel outside the image (paper: the nearest
+candidate, else one FORWARD; official: the floor ray). A goal the planner refuses is, in the paper's
+mode, the policy's to answer (the refusal is in its ``results``, as any skill's); the official mode
+falls back to the nearest candidate, else one FORWARD, as the official code does. Each decision's
 ``ExecutionRecord`` says what was sent and why (services/brain/README.md, "Execution modes").
 """
 
@@ -144,9 +146,9 @@ class Executor:
         todo = actions[:min(limit, self.remaining())]
         if not todo:  # the task's steps are spent: its budget ends it
             return
-        record.actions = [*(record.actions or []), *todo]  # type: ignore[list-item]
+        record.actions = [*(record.actions or []), *todo]
         for action, count in runs(todo):
-            _, result = await self._send(MoveRequest(action=action, count=count), record,  # type: ignore[arg-type]
+            _, result = await self._send(MoveRequest(action=action, count=count), record,
                                          why if not record.calls else ("sequence" if why == "output" else why))
             if not (isinstance(result, MoveResult) and result.reason == "done"):
                 break
@@ -178,10 +180,12 @@ class Executor:
         if request is not None:
             _, result = await self._send(request, record, "output")
             if isinstance(result, NavigateResult):
-                goal, record.goal_source = result, source  # type: ignore[assignment]
-            else:
+                goal, record.goal_source = result, source
+            elif self.official:  # paper: the refusal is the policy's to answer (``results``), as any skill's
                 assert isinstance(result, Refusal)
                 record.fallback, record.fallback_detail = "refused", f"{result.error}: {result.detail}"
+            else:
+                return Executed(STAGES[parsed.kind], record)
         if goal is None:
             goal = await self._fallback(pixel, candidates, index, record)
         if goal is not None:
@@ -251,5 +255,5 @@ class Executor:
     async def _send(self, request: NavigateRequest | MoveRequest, record: ExecutionRecord,
                     why: str) -> tuple[PlannerCall, PlannerOutcome]:
         call, result = await self.dispatch(request)
-        record.calls = [*record.calls, ExecutedCall(why=why, call=call, result=result)]  # type: ignore[arg-type]
+        record.calls = [*record.calls, ExecutedCall(why=why, call=call, result=result)]
         return call, result

@@ -179,8 +179,17 @@ async def test_official_an_out_of_image_pixel_is_back_projected_on_the_floor() -
     assert record.goal_source == "floor_ray" and record.fallback is None and record.goal == pytest.approx(nav.point)
 
 
-@pytest.mark.parametrize("execution", ["paper", "official"])
-async def test_a_refused_goal_falls_back_to_the_nearest_other_candidate_then_forward(execution: str) -> None:
+async def test_paper_a_refused_goal_is_the_policys_to_answer() -> None:
+    services = Planner()
+    services.refusals = ["goal_in_obstacle"]
+    _, events = await run(["<target> (28, 20)", "STOP"], services)
+    assert len(navigates(services)) == 1 and services.motions() == navigates(services)  # nothing else was sent
+    record = decisions(events)[0].execution
+    assert record.fallback is None and len(record.calls) == 1 and record.goal is None
+
+
+async def test_official_a_refused_goal_falls_back_to_the_nearest_other_candidate_then_forward() -> None:
+    execution = "official"
     services = Planner()
     services.refusals = ["goal_in_obstacle"]
     _, events = await run(["<target> (28, 20)", "STOP"], services, execution=execution)

@@ -123,18 +123,13 @@ async def test_each_motion_names_what_it_refers_to_and_the_frame_number_goes_thr
     assert [d.stage for d in records] == ["global", "local", "correction", "stop"]
 
 
-async def test_a_refusal_is_recorded_with_its_fallback_and_an_estop_ends_the_task() -> None:
+async def test_a_refusal_is_recorded_for_the_next_decision_and_an_estop_ends_the_task() -> None:
     services = FakeServices()
-    services.refusals = ["goal_in_obstacle"]
-    task, events = await run([target_text((30, 20)), "STOP"], services)
+    services.refusals = ["goal_in_obstacle", "estop"]
+    task, events = await run([target_text((30, 20)), waypoint_text(CANDIDATES[0].pixel), "STOP"], services)
+    assert task.state is TaskState.CANCELLED and task.reason == "estop" and task.decisions == 1
     first = next(e for e in events if e.kind == "decision")
     assert first.data.result == Refusal(error="goal_in_obstacle", detail="refused: goal_in_obstacle")
-    assert first.data.execution.fallback == "refused"  # the nearest candidate instead: the robot does not stand still
-    assert services.motions()[1] == NavigateRequest(waypoint=CANDIDATES[1], max_steps=500)
-    services = FakeServices()
-    services.refusals = ["estop"]
-    task, events = await run([waypoint_text(CANDIDATES[0].pixel), "STOP"], services)
-    assert task.state is TaskState.CANCELLED and task.reason == "estop" and task.decisions == 0
 
 
 @pytest.mark.parametrize("raw", ["no grammar at all", "<frontiers_coord> (9999, 9999)"])
