@@ -163,7 +163,7 @@ async def _decisions(client: SkillClient, task_id: str, record: EpisodeRecord) -
                                                               and d.parsed.kind == "fail"))
             record.decision_log.append(d.model_dump(mode="json", include={
                 "decision", "stage", "raw", "parsed", "call", "queries", "latency", "pose", "steps"}) |
-                {"result": _short(d.result)})
+                {"result": _short(d.result), "execution": _short_execution(d)})
         if not reply.more:
             return
 
@@ -174,6 +174,16 @@ def _short(result: PlannerOutcome | None) -> dict[str, Any] | None:
         return None
     return result.model_dump(mode="json", exclude_none=True, include={
         "reason", "steps", "error", "detail", "final_distance", "executed", "collisions"})
+
+
+def _short_execution(d: DecisionRecord) -> dict[str, Any] | None:
+    """How the output was executed (brain README, "Execution modes"), its calls as ``why: skill reason``."""
+    if d.execution is None:
+        return None
+    out = d.execution.model_dump(mode="json", exclude_none=True, exclude={"calls"})
+    out["calls"] = [f"{c.why}: {c.call.skill} {getattr(c.result, 'reason', None) or getattr(c.result, 'error', '')}"
+                    for c in d.execution.calls]
+    return out
 
 
 async def _geodesics(client: SkillClient, points: list[tuple[float, float]]) -> list[float | None]:

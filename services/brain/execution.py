@@ -255,5 +255,15 @@ class Executor:
     async def _send(self, request: NavigateRequest | MoveRequest, record: ExecutionRecord,
                     why: str) -> tuple[PlannerCall, PlannerOutcome]:
         call, result = await self.dispatch(request)
-        record.calls = [*record.calls, ExecutedCall(why=why, call=call, result=result)]
+        record.calls = [*record.calls, ExecutedCall(why=why, call=call, result=_slim(result))]
         return call, result
+
+
+def _slim(result: PlannerOutcome) -> PlannerOutcome:
+    """A result as ``calls`` keeps it: without the plan followed and the body state (the event's ``result``
+    keeps the first call's whole), so a decision of several calls stays a small event."""
+    if isinstance(result, NavigateResult):
+        return result.model_copy(update={"plan": None})
+    if isinstance(result, MoveResult):
+        return result.model_copy(update={"state": None})
+    return result

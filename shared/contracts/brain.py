@@ -223,7 +223,7 @@ class ExecutedCall(BaseModel):
         description="output: what the output asked for; sequence: a later run of an action sequence; fallback: "
                     "after the output's goal could not be used; stop_rule: the stop rule's drive to its point")
     call: PlannerCall
-    result: PlannerOutcome
+    result: PlannerOutcome = Field(description="without the navigate's plan and the move's body state")
 
 
 class StopRuleState(BaseModel):

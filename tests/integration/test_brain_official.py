@@ -58,3 +58,5 @@ async def test_official_execution_of_sequences_out_of_image_pixels_and_the_stop_
     assert [len(r.execution.stop_rule.points) for r in records] == [0, 0, 1, 2, 3]  # a waypoint is no target
     assert [r.execution.stop_rule.fired for r in records] == [False] * 4 + [True]
     assert records[-1].execution.calls[-1].why == "stop_rule"
+    assert all(getattr(c.result, "plan", None) is None and getattr(c.result, "state", None) is None
+               for r in records for c in r.execution.calls)  # slim: the event's result keeps the first whole
