@@ -107,11 +107,12 @@ async def test_each_motion_names_what_it_refers_to_and_the_frame_number_goes_thr
     task, events = await run([waypoint_text(CANDIDATES[1].pixel), target_text((30, 20)),
                               actions_text(["left", "left", "forward"]), "STOP"], services)
     assert task.state is TaskState.SUCCEEDED and task.reason == "stop" and task.decisions == 4
-    waypoint, target, turn = services.motions()
+    waypoint, target, turn, forward = services.motions()
     assert waypoint == NavigateRequest(waypoint=CANDIDATES[1], max_steps=500)  # the candidate itself, not an id
     assert target.pixel == (30, 20) and target.frame_seq == 101  # the pixel of the second decision's frame
-    assert turn == MoveRequest(action="left", count=2)
-    assert task.steps == 4 + 4 + 2
+    assert turn == MoveRequest(action="left", count=2)  # the whole sequence, one move per run
+    assert forward == MoveRequest(action="forward", count=1)
+    assert task.steps == 4 + 4 + 2 + 1
     decisions = [e for e in events if e.kind == "decision"]
     records = [e.data for e in decisions]
     assert all(isinstance(d, DecisionRecord) for d in records)
@@ -136,8 +137,8 @@ async def test_unusable_outputs_fall_back_as_the_official_code_does(raw: str) ->
     services = FakeServices()
     task, _ = await run([raw, "STOP"], services)
     (motion,) = services.motions()
-    if raw.startswith("<frontiers"):  # a waypoint pixel no candidate is near: navigate to the pixel itself
-        assert isinstance(motion, NavigateRequest) and motion.pixel == (9999, 9999) and motion.frame_seq == 100
+    if raw.startswith("<frontiers"):  # a pixel outside the image: the candidate nearest it (not a refused navigate)
+        assert motion == NavigateRequest(waypoint=CANDIDATES[2], max_steps=500)
     else:
         assert motion == MoveRequest(action="forward", count=1)
     assert task.state is TaskState.SUCCEEDED
