@@ -55,6 +55,7 @@ class SimState:
         self._frame_task: asyncio.Task[None] | None = None  # the one drive-mode frame render in flight
         self._frame_at = 0.0  # monotonic time the last drive-mode frame was started
         self._rest_frame_due = False  # the body moved since the last frame: one more when it stops
+        self._published_moving = False  # the last body/state said v or omega: publish the stop too
         self._loop: asyncio.AbstractEventLoop | None = None
 
     async def run(self, fn: Callable[[], T]) -> T:
@@ -128,6 +129,8 @@ class SimState:
             now = time.monotonic()
             elapsed, last = min(now - last, 3 * dt), now
             if self.v == 0.0 and self.omega == 0.0:
+                if self._published_moving:  # a command stopped it: the last state said it moves
+                    await self.publish_state()
                 if self._rest_frame_due:
                     self._rest_frame_due = not self._frame_soon(force=True)
                 continue
@@ -180,6 +183,7 @@ class SimState:
         return self.world.state(self.v, self.omega, self.estop)
 
     async def publish_state(self) -> None:
+        self._published_moving = bool(self.v or self.omega)
         if self.session is not None:
             self.session.put(self.keys.body_state, self.body_state().model_dump_json(), encoding="application/json")
 

@@ -208,6 +208,28 @@ async def test_velocity_mode_clamps_and_the_deadman_stops_it(client: SkillClient
     assert math.dist(start, (await client.call("sim/truth", {}, timeout=20))["position"]) == pytest.approx(moved)
 
 
+async def test_a_drive_to_zero_publishes_the_stopped_state(client: SkillClient, session: zenoh.Session,
+                                                           network: Network) -> None:
+    """Whoever watches body/state (the dashboard, a remote operator) must not be left with "moving"."""
+    await client.call("sim/reset", {"scene_id": "apt1-000003"}, timeout=20)
+    states: list[BodyState] = []
+    sub = session.declare_subscriber(network.keys.body_state,
+                                     lambda s: states.append(BodyState.model_validate_json(s.payload.to_bytes())))
+    try:
+        deadline = time.monotonic() + 10
+        while not any(s.v > 0 for s in states) and time.monotonic() < deadline:  # until the subscription is live
+            await client.call("sim/drive", {"v": 0.2, "omega": 0.0}, timeout=20)
+            await asyncio.sleep(0.05)
+        assert any(s.v > 0 for s in states), "no moving state seen"
+        await client.call("sim/drive", {"v": 0.0, "omega": 0.0}, timeout=20)
+        stopped = time.monotonic()
+        while time.monotonic() < stopped + 3 and not (states[-1].v == 0.0 and states[-1].omega == 0.0):
+            await asyncio.sleep(0.01)  # the body is at rest: only this fix publishes anything more
+    finally:
+        sub.undeclare()
+    assert states[-1].v == 0.0 and states[-1].omega == 0.0, states[-1]
+
+
 async def test_frames_and_state_are_published(client: SkillClient, session: zenoh.Session, network: Network) -> None:
     await client.call("sim/reset", {"scene_id": "apt1-000003"}, timeout=20)  # whichever scene a test left
     frames, states = [], []
