@@ -48,6 +48,10 @@ class ZenohSettings(BaseSettings):
         description="router endpoints, comma separated in the environment",
     )
     zenoh_listen: Annotated[list[str], NoDecode] = Field(default_factory=list, validation_alias=_common("zenoh_listen"))
+    zenoh_router_connect: Annotated[list[str], NoDecode] = Field(
+        default_factory=list, validation_alias=_common("zenoh_router_connect"),
+        description="router mode only: the other routers this one connects to (one per host of a multi-host "
+                    "deployment, docs/deployment.md), comma separated in the environment; kept retrying")
     zenoh_multicast: bool = Field(default=False, validation_alias=_common("zenoh_multicast"),
                                   description="multicast scouting (off: LANs with many robots stay quiet)")
     zenoh_lease_ms: int = Field(default=2000, ge=500, le=60000, validation_alias=_common("zenoh_lease_ms"),
@@ -73,7 +77,7 @@ class ZenohSettings(BaseSettings):
     namespace: str = Field(default="agentvln", validation_alias=_common("namespace"))
     robot: str = Field(default="robot0", validation_alias=_common("robot"))
 
-    _split_connect = field_validator("zenoh_connect", "zenoh_listen", mode="before")(_split_endpoints)
+    _split_connect = field_validator("zenoh_connect", "zenoh_listen", "zenoh_router_connect", mode="before")(_split_endpoints)
 
     @field_validator("namespace", "robot")
     @classmethod

@@ -52,7 +52,9 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     if settings.zenoh_mode == "router":
         if listen or connect is not None:
             config.insert_json5("listen/endpoints", json.dumps(listen or connect))
-        config.insert_json5("connect/endpoints", "[]")
+        # a router connects only to other routers: the file's list, unless they were set explicitly
+        if not from_file or "zenoh_router_connect" in settings.model_fields_set:
+            config.insert_json5("connect/endpoints", json.dumps(settings.zenoh_router_connect))
     else:
         if connect is not None:
             config.insert_json5("connect/endpoints", json.dumps(connect))

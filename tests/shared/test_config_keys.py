@@ -81,3 +81,28 @@ def test_keys_follow_the_design() -> None:
     assert keys.parse_skill("agentvln/robot0/skill/sim/reset") == ("sim", "reset")
     with pytest.raises(ValueError):
         keys.task_event("../x")
+
+
+def test_a_router_connects_to_the_routers_it_is_given(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """A router connected to nobody before (its connect endpoints were always emptied): a multi-host
+    deployment's second router could not join the first (docs/deployment.md, "Two hosts")."""
+    import json
+
+    from agentvln.shared.zenoh_session import zenoh_config
+
+    for var in ("AGENTVLN_ZENOH_CONNECT", "AGENTVLN_ZENOH_ROUTER_CONNECT", "AGENTVLN_CONFIG"):
+        monkeypatch.delenv(var, raising=False)
+
+    def connects(settings: ZenohSettings) -> list[str]:
+        return json.loads(zenoh_config(settings).get_json("connect/endpoints"))
+
+    assert connects(ZenohSettings(zenoh_mode="router")) == []
+    monkeypatch.setenv("AGENTVLN_ZENOH_ROUTER_CONNECT", "tcp/10.0.0.2:7447, tcp/10.0.0.3:7447")
+    assert connects(ZenohSettings(zenoh_mode="router")) == ["tcp/10.0.0.2:7447", "tcp/10.0.0.3:7447"]
+    assert connects(ZenohSettings(zenoh_mode="client")) == ["tcp/127.0.0.1:7447"]  # clients: zenoh_connect only
+    monkeypatch.delenv("AGENTVLN_ZENOH_ROUTER_CONNECT")
+    path = tmp_path / "router.json5"
+    path.write_text('{connect: {endpoints: ["tcp/jetson.lan:7447"]}}')
+    assert connects(ZenohSettings(zenoh_mode="router", zenoh_config_file=path)) == ["tcp/jetson.lan:7447"]
+    assert connects(ZenohSettings(zenoh_mode="router", zenoh_config_file=path,
+                                  zenoh_router_connect=["tcp/10.0.0.9:7447"])) == ["tcp/10.0.0.9:7447"]
