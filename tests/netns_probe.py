@@ -4,6 +4,7 @@
     python -m tests.netns_probe watch                               # body/state as JSON lines
     python -m tests.netns_probe task  --gateway URL --token T "go to the sofa"
     python -m tests.netns_probe rtt   --skill sim/observe -n 20   # call times across the link
+    python -m tests.netns_probe answers --skill planner/navigate      # until it answers a describe
 
 The Zenoh connection comes from the environment (``AGENTVLN_ZENOH_CONNECT``, ``AGENTVLN_ROBOT``)
 as for every service. Times are ``time.monotonic()``, which every namespace shares with the test.
@@ -101,6 +102,34 @@ def rtt(skill: str, n: int, describe: bool) -> int:
     return 0
 
 
+def answers(skills: list[str], timeout: float) -> int:
+    """Exit 0 once every one of ``skills`` answers a describe query from here (routed through the routers)."""
+    import asyncio
+
+    from agentvln.shared.skills import SkillCallError, SkillClient, SkillError
+
+    settings = ZenohSettings()
+
+    async def ask(session: zenoh.Session) -> list[str]:
+        client = SkillClient(session, settings.keys)
+        deadline, waiting = time.monotonic() + timeout, list(skills)
+        while waiting and time.monotonic() < deadline:
+            for skill in list(waiting):
+                try:
+                    await client.describe(skill, timeout=2.0)
+                    waiting.remove(skill)
+                except (SkillCallError, SkillError):  # not there yet, or not answering yet
+                    pass
+            if waiting:
+                await asyncio.sleep(0.2)
+        return waiting
+
+    with open_session(settings) as session:
+        silent = asyncio.run(ask(session))
+    _emit(answered=[s for s in skills if s not in silent], silent=silent)
+    return 1 if silent else 0
+
+
 def reset(episode: str) -> None:
     """Put the body at the start of ``episode`` (what ``agentvln navigate --episode`` does first)."""
     import asyncio
@@ -175,6 +204,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--skill", required=True)
     p.add_argument("-n", type=int, default=20)
     p.add_argument("--describe", action="store_true")
+    p = sub.add_parser("answers")
+    p.add_argument("--skill", action="append", required=True)
+    p.add_argument("--timeout", type=float, default=60.0)
     p = sub.add_parser("ready")
     p.add_argument("--gateway", required=True)
     p.add_argument("--timeout", type=float, default=60.0)
@@ -185,6 +217,8 @@ def main(argv: list[str] | None = None) -> int:
         return watch()
     if args.what == "task":
         return task(args.gateway, args.token, args.instruction, args.timeout, args.episode)
+    if args.what == "answers":
+        return answers(args.skill, args.timeout)
     if args.what == "rtt":
         return rtt(args.skill, args.n, args.describe)
     return ready(args.gateway, args.timeout)

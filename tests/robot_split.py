@@ -146,10 +146,15 @@ class Split:
         self.probe(server, "ready", "--gateway", self.gateway_url, "--timeout", "60")
 
     def wait_across(self, timeout: float = 60.0) -> None:
-        """Until each side sees the other's services through the link (after a start, a cut, a restart)."""
-        self.wait_live(self.server, "planner", 3, timeout)
-        self.wait_live(self.server, "sim", 6, timeout)
+        """Until each side sees the other's services through the link (after a start, a cut, a restart):
+        their liveliness tokens, and an answer to a query routed across (a token and a queryable are
+        separate declarations, and a router can pass on one before the other)."""
+        for service, count in (("sim", 6), ("perception", 5), ("planner", 3)):
+            self.wait_live(self.server, service, count, timeout)
         self.wait_live(self.robot, "brain", 5, timeout)
+        skills = ("sim/observe", "sim/act", "perception/perceive", "perception/detect", "planner/navigate")
+        self.probe(self.server, "answers", *(f"--skill={skill}" for skill in skills), "--timeout", str(timeout),
+                   timeout=timeout + 30)
 
     def task_args(self, timeout: float) -> list[str]:
         """The probe's task: the body reset to the episode's start, then its instruction."""
