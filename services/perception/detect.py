@@ -1,9 +1,9 @@
 """Objects in view. The simulator stand-in reads instance ids from the renderer; a real detector
 plugs in behind the same ``Detector`` interface.
 
-No open-vocabulary detector with weights installable offline exists for these machines (every
-maintained one - Grounding DINO, OWL-ViT, YOLO-World - downloads weights from a hub), so only the
-simulator backend ships; ``Detector`` is the documented slot for one.
+Two ship: ``sim-instances`` (the simulator's exact masks) and ``owlv2`` (``openvocab.py``: OWLv2, an
+open-vocabulary detector, from a local model folder - for real robots, where no instance ids exist).
+Others plug in as ``module:Class`` or through the ``agentvln.detectors`` entry points.
 
 Each detection also carries colour names estimated from its mask's RGB pixels (``colour_fractions``),
 so "the green armchair" can be told from a blue one with any detector that yields masks.
@@ -45,6 +45,12 @@ class Detection:
     source: str
     colour: str | None = None  # the most frequent colour name of the mask's pixels
     colours: dict[str, float] = field(default_factory=dict)  # name -> fraction of the mask, largest first
+    score: float | None = None  # a learned detector's confidence (0..1); None: the simulator's exact masks
+
+
+class QueryRejected(ValueError):
+    """A label an open-vocabulary detector cannot take as a text query (empty, too long, too many):
+    the request's fault, answered ``invalid_input``, not a detector failure."""
 
 
 class Detector(ABC):
@@ -62,6 +68,8 @@ class Detector(ABC):
       mask statistics ``measure_mask(frame, mask, label, None, name)`` computes from a boolean mask.
       ``labels`` are the words asked for (``measure`` by label passes one): an open-vocabulary detector
       uses them as its text prompt, any detector may skip other objects; the service filters the result by label either way.
+      A label it cannot take as a query raises ``QueryRejected`` (answered ``invalid_input``); another
+      ``ValueError`` means it cannot run on this frame (``no_detector``); anything else is ``detector_failed``.
     """
 
     name: str
@@ -127,7 +135,7 @@ MAX_STAT_PIXELS = 8192  # a mask's median depth, world point and colours use at 
 
 
 def _measure_mask(frame: RGBDFrame, mask: np.ndarray, label: str, instance: int | None, source: str,
-                  window: tuple[slice, slice] | None = None) -> Detection:
+                  window: tuple[slice, slice] | None = None, score: float | None = None) -> Detection:
     """A detection from a boolean mask: the whole image's, or the part inside ``window`` (row, column slices).
 
     Box, centroid and pixel count use every valid pixel; the medians and colour fractions use at most
@@ -149,7 +157,7 @@ def _measure_mask(frame: RGBDFrame, mask: np.ndarray, label: str, instance: int 
     return Detection(label=label, instance=instance, box=(int(us.min()), int(vs.min()), int(us.max()), int(vs.max())),
                      pixel=(float(us.mean()), float(vs.mean())), pixels=int(len(us)), depth=float(np.median(sd)),
                      world=tuple(float(c) for c in world), distance=distance, bearing=bearing, source=source,  # type: ignore[arg-type]
-                     colour=next(iter(colours), None), colours=colours)
+                     colour=next(iter(colours), None), colours=colours, score=score)
 
 
 measure_mask = _measure_mask  # the public name, for detector backends
@@ -211,14 +219,26 @@ DetectorFactory = Callable[[], "Detector | None"]
 """A detector class, or any callable that makes one with no arguments (None: no detector)."""
 
 
-def _factory(obj: Any) -> DetectorFactory:
+@dataclass(frozen=True)
+class SettingsFactory:
+    """A detector made from the perception settings (a model folder, thresholds), not from nothing:
+    ``state.load_detector`` calls ``make(settings)``. Plug-ins named ``module:Class`` stay argument-free."""
+
+    make: Callable[[Any], Detector | None]
+
+    def __call__(self, settings: Any) -> Detector | None:
+        return self.make(settings)
+
+
+def _factory(obj: Any) -> DetectorFactory | SettingsFactory:
     if not callable(obj):
         raise TypeError("is not a detector class or factory (called with no arguments)")
-    return obj
+    return obj  # type: ignore[no-any-return]
 
 
-detectors: Registry[DetectorFactory] = Registry("detector", _factory, group="agentvln.detectors",
-                                                 reference="module:Class")
+detectors: Registry[DetectorFactory | SettingsFactory] = Registry("detector", _factory, group="agentvln.detectors",
+                                                                   reference="module:Class")
 """The detectors the ``detector`` setting can name; ``module:Class`` and installed entry points add others."""
 detectors.add("sim-instances", lambda: SimInstanceDetector(min_pixels=1))  # the skills filter by each request's min_pixels
 detectors.add("none", lambda: None)  # detect replies no_detector, measure by label is not answered
+detectors.lazy("owlv2", "agentvln.services.perception.openvocab:owlv2")  # torch imported only when chosen

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
-from pydantic import Field, field_validator
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import SettingsConfigDict
 
 from agentvln.services.perception.detect import detectors
+from agentvln.services.perception.openvocab import check_model_folder
 from agentvln.shared.config import ServiceSettings
 from agentvln.shared.registry import RegistryError
 
@@ -33,8 +37,27 @@ class PerceptionSettings(ServiceSettings):
     detector: str = Field(
         default="sim-instances",
         description="object detector behind detect and measure-by-label: sim-instances (the simulator's instance "
-                    "ids, a stand-in), none (detect replies no_detector, measure by label is not answered), or "
-                    "module:Class, a class implementing detect.Detector (e.g. an open-vocabulary detector)")
+                    "ids, a stand-in), owlv2 (open-vocabulary, from detector_model_path: for a real robot), none "
+                    "(detect replies no_detector, measure by label is not answered), or module:Class, a class "
+                    "implementing detect.Detector")
+    detector_model_path: Path | None = Field(
+        default=None, description="owlv2: a local OWLv2 folder (config.json, weights, tokenizer, "
+                                  "preprocessor_config.json); never a hub id")
+    detector_device: str = Field(default="auto", description="owlv2: auto, cpu, cuda, cuda:1, ...")
+    detector_threshold: float = Field(default=0.2, ge=0.0, le=1.0, description="owlv2: least score of a detection")
+    detector_nms_iou: float = Field(default=0.3, gt=0.0, le=1.0,
+                                    description="owlv2: a box overlapping a better one of its label by more is "
+                                                "dropped (1: none dropped)")
+    detector_max_objects: int = Field(default=20, ge=1, le=200, description="owlv2: detections per call, best first")
+    detector_mask: Literal["depth", "box"] = Field(
+        default="depth", description="owlv2: how a box becomes a mask: depth (the box's pixels near the depth of its "
+                                     "centre) or box (every pixel of the box)")
+    detector_depth_band: float = Field(default=0.5, gt=0.0, le=5.0,
+                                       description="owlv2, depth masks: metres either side of the centre's depth")
+    detector_prompt: str = Field(default="a photo of a {}", description="owlv2: the text query, {} the label")
+    detector_labels: list[str] | None = Field(
+        default=None, description="owlv2: the queries when detect asks for every object; default: the category "
+                                  "vocabulary (shared/contracts/vocabulary.py)")
 
     @field_validator("detector")
     @classmethod
@@ -44,3 +67,20 @@ class PerceptionSettings(ServiceSettings):
             return detectors.check(value.strip())
         except RegistryError as exc:
             raise ValueError(str(exc)) from None
+
+    @field_validator("detector_prompt")
+    @classmethod
+    def _one_slot(cls, value: str) -> str:
+        if value.count("{}") != 1 or value.replace("{}", "").count("{") or value.replace("{}", "").count("}"):
+            raise ValueError(f"detector_prompt must hold exactly one {{}} (where the label goes), got {value!r}")
+        return value
+
+    @model_validator(mode="after")
+    def _model_folder(self) -> PerceptionSettings:
+        """owlv2 needs its folder, checked now (no torch imported) so a wrong one stops the service at start-up."""
+        if self.detector == "owlv2":
+            if self.detector_model_path is None:
+                raise ValueError("detector owlv2 needs detector_model_path (AGENTVLN_PERCEPTION_DETECTOR_MODEL_PATH): "
+                                 "a local OWLv2 folder")
+            check_model_folder(self.detector_model_path)
+        return self

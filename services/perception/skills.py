@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from agentvln.services.perception.candidates import candidates_from_map
-from agentvln.services.perception.detect import Detection, label_matches
+from agentvln.services.perception.detect import Detection, QueryRejected, label_matches
 from agentvln.services.perception.measure import HELP, answer_free_space, answer_object, answer_pixel, parse_question
 from agentvln.services.perception.occupancy import FREE, OCCUPIED, UNKNOWN
 from agentvln.shared.visual_prompt import MarkerStyle, draw_candidates, encode_image
@@ -20,7 +20,7 @@ from agentvln.shared.contracts.perception import (Answer, DetectedObject, Detect
                                                   PerceptionError, PixelRequest, PixelResult)
 from agentvln.shared.contracts.vocabulary import Cost
 from agentvln.shared.messages import RGBDFrame
-from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
+from agentvln.shared.skills import ErrorCode, SkillContext, SkillError, SkillSet, Tau
 
 skills = SkillSet("perception")
 
@@ -109,7 +109,8 @@ async def _detections(state: PerceptionState, min_pixels: int,
     """The configured detector on the body's latest frame, filtered by size and label.
 
     No detector (setting ``none``), a simulator detector on a body without instance ids, or a
-    detector that fails: a ``no_detector`` / ``detector_failed`` SkillError, never a bare exception.
+    detector that fails: a ``no_detector`` / ``detector_failed`` SkillError, never a bare exception;
+    labels an open-vocabulary detector cannot take as queries: ``invalid_input``.
     """
     detector = state.detector
     if detector is None:
@@ -127,6 +128,8 @@ async def _detections(state: PerceptionState, min_pixels: int,
                                         "configure a real detector (module:Class) or none") from None
     try:
         found = await asyncio.to_thread(detector.detect, frame, categories, labels)
+    except QueryRejected as exc:
+        raise SkillError(ErrorCode.INVALID_INPUT, f"the {detector.name} detector cannot take these labels: {exc}") from None
     except ValueError as exc:
         raise SkillError(PerceptionError.NO_DETECTOR, f"the {detector.name} detector cannot run on this frame: {exc}") from None
     except Exception as exc:  # a plug-in's failure is reported, not raised through the skill framework
@@ -177,7 +180,7 @@ async def measure(request: MeasureRequest, ctx: SkillContext) -> Answer:
     try:
         found, _ = await _detections(state, 60, [label])
     except SkillError as exc:
-        if exc.code not in (PerceptionError.NO_DETECTOR, PerceptionError.DETECTOR_FAILED):
+        if exc.code not in (PerceptionError.NO_DETECTOR, PerceptionError.DETECTOR_FAILED, ErrorCode.INVALID_INPUT):
             raise
         return Answer(answered=False, answer=f"I cannot answer: {exc.detail.rstrip('.')}.", kind="object", label=label)
     return answer_object(found, label)

@@ -16,7 +16,7 @@ import zenoh
 from pydantic import ValidationError
 
 from agentvln.services.perception.candidates import CandidateConfig
-from agentvln.services.perception.detect import Detector, detectors
+from agentvln.services.perception.detect import Detector, SettingsFactory, detectors
 from agentvln.services.perception.occupancy import MapConfig, OccupancyMap
 from agentvln.services.perception.settings import PerceptionSettings
 from agentvln.services.perception.truthmap import TruthMap
@@ -50,7 +50,7 @@ class PerceptionState:
         self.latest_at = 0.0
         self.current: RGBDFrame | None = None  # the last frame mapped (the background mapping's too)
         self.perceived: OrderedDict[int, RGBDFrame] = OrderedDict()  # frame_seq -> frame, the last perceives'
-        self.detector = load_detector(settings.detector)
+        self.detector = load_detector(settings.detector, settings)
         self.integrated: set[tuple[int, float]] = set()
         self.trajectory: list[tuple[float, float]] = []
         self.context: tuple[str | None, str | None] = (None, None)  # scene, episode of the body
@@ -245,17 +245,28 @@ def check_frame(frame: RGBDFrame) -> None:
                                       f"cx={k.cx} cy={k.cy}")
 
 
-def load_detector(spec: str) -> Detector | None:
+def load_detector(spec: str, settings: PerceptionSettings | None = None) -> Detector | None:
     """The detector the ``detector`` setting names (a registered name or module:Class), created now.
 
-    A ``module:Class`` is imported and created once with no arguments; what it is missing is said at
-    start-up, not at the first detect call.
+    A ``module:Class`` is imported and created once with no arguments; a built-in made from the
+    settings (``owlv2``: its model folder, thresholds) gets them. What it is missing - an import, a
+    model that does not load - is said at start-up, not at the first detect call.
     """
     try:
         factory = detectors.resolve(spec)
     except RegistryError as exc:
         raise ValueError(str(exc)) from None
-    detector = factory()
+    if isinstance(factory, SettingsFactory):
+        if settings is None:
+            raise ValueError(f"detector {spec!r} is made from the perception settings; none were given")
+        try:
+            detector = factory(settings)
+        except ValueError:
+            raise
+        except Exception as exc:  # transformers' own errors (OSError, KeyError, ...) for a folder that will not load
+            raise ValueError(f"detector {spec!r} cannot be loaded: {type(exc).__name__}: {exc}") from None
+    else:
+        detector = factory()
     if detector is None:
         return None
     if not callable(getattr(detector, "detect", None)) or not isinstance(getattr(detector, "name", None), str):

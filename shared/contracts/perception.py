@@ -92,6 +92,8 @@ class DetectedObject(BaseModel):
     colour: str | None = Field(default=None, description="the most frequent colour name of the mask's RGB pixels")
     colours: dict[str, float] = Field(default_factory=dict, description="colour name -> fraction of the mask (>= 0.05), "
                                                                          "largest first; names: vocabulary.COLOUR_NAMES")
+    score: float | None = Field(default=None, description="a learned detector's confidence, 0..1 (owlv2: its sigmoid "
+                                                          "score); None for the simulator's exact masks")
 
 
 class DetectResult(BaseModel):
