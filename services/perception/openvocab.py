@@ -84,8 +84,12 @@ def load_owlv2(folder: Path, device: str = "auto") -> tuple[Any, Any, str]:
     is the PIL one where torchvision does not work (these machines), the torchvision one where it does.
     """
     os.environ.setdefault("HF_HUB_OFFLINE", "1")  # before transformers is first imported: no hub lookups at all
-    import torch
-    from transformers import Owlv2ForObjectDetection, Owlv2Processor
+    try:
+        import torch
+        from transformers import Owlv2ForObjectDetection, Owlv2Processor
+    except ImportError as exc:
+        raise ValueError(f"the owlv2 detector needs torch and transformers (pip install '.[vlm]'; the Jetson image "
+                         f"has them): {exc}") from None
 
     folder = check_model_folder(folder)
     if device == "auto":
