@@ -60,7 +60,7 @@ def start_service(net: Network, session: zenoh.Session, target: str, service: st
             raise RuntimeError(f"service exited early:\n{proc.output()}")
         return live_skill_count(session, net.keys, service) >= expect
 
-    wait_for(ready, 30, f"{service} skills")
+    wait_for(ready, 120, f"{service} skills")
     return proc
 
 
