@@ -169,11 +169,12 @@ async def _decisions(client: SkillClient, task_id: str, record: EpisodeRecord) -
 
 
 def _short(result: PlannerOutcome | None) -> dict[str, Any] | None:
-    """A result's outcome without its plan and state (results.json stays readable)."""
+    """A result's outcome without its plan and state (results.json stays readable); recovery behaviours
+    the planner ran are kept."""
     if result is None:
         return None
     return result.model_dump(mode="json", exclude_none=True, include={
-        "reason", "steps", "error", "detail", "final_distance", "executed", "collisions"})
+        "reason", "steps", "error", "detail", "final_distance", "executed", "collisions", "recoveries"})
 
 
 async def _geodesics(client: SkillClient, points: list[tuple[float, float]]) -> list[float | None]:

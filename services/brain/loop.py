@@ -282,7 +282,8 @@ class Runner:
         if isinstance(result, StopResult):
             steps, reason = 0, "stopped"
         else:
-            steps, reason = (result.steps if isinstance(result, NavigateResult) else result.executed), result.reason
+            steps, reason = (result.steps if isinstance(result, NavigateResult)  # its recoveries' included
+                             else result.executed + sum(r.steps for r in result.recoveries or ())), result.reason
         self.task.steps += steps
         if reason == "estop":
             raise TaskEnded(TaskState.CANCELLED, "estop")

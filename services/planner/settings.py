@@ -8,6 +8,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import NoDecode, SettingsConfigDict
 
 from agentvln.shared.config import ServiceSettings, estop_authority_field
+from agentvln.shared.contracts.planner import RecoveryBehaviour
 
 
 class PlannerSettings(ServiceSettings):
@@ -55,6 +56,41 @@ class PlannerSettings(ServiceSettings):
                                        description="the disc keep-out zones are grown by, metres; default: the body's")
     keepout_margin: float = Field(default=0.1, ge=0, le=1.0,
                                   description="plans keep the disc this much further from keep-out zones")
+
+    recovery_enabled: bool = Field(default=True, description="run the recovery behaviours when navigate or move "
+                                                             "ends blocked")
+    recovery: Annotated[list[RecoveryBehaviour], NoDecode] = Field(
+        default_factory=lambda: ["back_up", "rotate", "replan", "clear", "wait"],
+        description="navigate: the behaviours of one recovery round, in order (a replan that finds a plan ends "
+                    "the round early); comma separated or JSON")
+    recovery_move: Annotated[list[RecoveryBehaviour], NoDecode] = Field(
+        default_factory=lambda: ["back_up", "rotate"],
+        description="move: the behaviours run after a blocked forward primitive (clear, replan and wait do "
+                    "nothing there); comma separated or JSON")
+    recovery_rounds: int = Field(default=3, ge=1, le=20, description="recovery rounds per navigate at most")
+    recovery_stuck_collisions: int = Field(default=3, ge=1, le=50,
+                                           description="discrete: forward primitives in a row that collided while "
+                                                       "navigating count as blocked (with recovery on)")
+    recovery_back_up: float = Field(default=0.25, gt=0, le=1.0, description="back_up: metres backwards at most")
+    recovery_rotate_deg: float = Field(default=90.0, gt=0, le=180.0,
+                                       description="rotate: degrees either way at most, toward the freest heading")
+    recovery_probe: float = Field(default=1.0, gt=0, le=5.0,
+                                  description="rotate: metres of free costmap looked for along each heading")
+    recovery_wait_s: float = Field(default=1.0, ge=0, le=30.0, description="wait: seconds (the map keeps growing)")
+    recovery_max_seconds: float = Field(default=10.0, gt=0, le=120.0, description="one behaviour's time budget")
+    recovery_mark_radius: float = Field(default=0.05, ge=0, le=0.5,
+                                        description="a bumper mark: an obstacle disc this big at each contact point, "
+                                                    "kept out of the plans of a recovering navigate")
+
+    @field_validator("recovery", "recovery_move", mode="before")
+    @classmethod
+    def _behaviours(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            import json
+
+            text = value.strip()
+            value = json.loads(text) if text.startswith("[") else [v.strip() for v in text.split(",") if v.strip()]
+        return value
 
     @field_validator("keepout", mode="before")
     @classmethod

@@ -12,6 +12,7 @@ from typing import Literal
 import numpy as np
 
 from agentvln.services.planner.follower import PurePursuit, VertexFollower
+from agentvln.services.planner.recovery import BumperMarks, Context, Recovery, blocked_by_marks
 from agentvln.services.planner.search import (
     Grid,
     KeepOut,
@@ -25,7 +26,7 @@ from agentvln.services.planner.state import PlannerState
 from agentvln.shared.contracts.body import ActRequest, ActResult, DriveRequest, DriveResult
 from agentvln.shared.contracts.perception import MapRequest, MapResult, PixelRequest, PixelResult
 from agentvln.shared.contracts.planner import (MoveRequest, MoveResult, NavigateProgress, NavigateRequest, NavigateResult,
-                                               PlannerError, Reason, StopRequest, StopResult)
+                                               PlannerError, Reason, RecoveryRecord, StopRequest, StopResult)
 from agentvln.shared.contracts.vocabulary import Cost
 from agentvln.shared.messages import BodyState, estop_payload
 from agentvln.shared.skills import SkillContext, SkillError, SkillSet, Tau
@@ -65,8 +66,10 @@ async def _grid(state: PlannerState) -> Grid:
 
 
 def _plan(state: PlannerState, grid: Grid, start: tuple[float, float], goal: tuple[float, float],
-          toward_unknown: bool) -> Plan | str:
+          toward_unknown: bool, marks: list[tuple[float, float]] | None = None) -> Plan | str:
     """Path vertices from (after) ``start`` to the goal, or why there is none.
+
+    ``marks`` (a recovering navigate's bumper marks) are obstacles the plan keeps the disc off.
 
     The last vertex is the raw goal unless the segment to it from the last cell would bring the
     disc nearer a keep-out zone than the plan's clearance: then the plan ends on the cell the goal
@@ -74,6 +77,8 @@ def _plan(state: PlannerState, grid: Grid, start: tuple[float, float], goal: tup
     """
     zones = state.keepout
     w = weights(grid, allow_unknown=toward_unknown, keepout=zones)
+    if marks:
+        w[blocked_by_marks(grid, marks, state.geometry.radius + state.settings.recovery_mark_radius)] = np.inf
     s = grid.cell(*start)
     g = grid.cell(*goal)
     if not grid.inside(*s):
@@ -188,15 +193,50 @@ class _Runner:
         self.new_plan = False
         self.replanned_at = 0  # the step count of the last scheduled replan (once per step count)
         self.pending: asyncio.Task[Plan | str | SkillError] | None = None  # velocity mode: a replan in flight
+        self.started = state.clock()
+        self.recovery = Recovery(state.settings, self, state.clock, state.sleep)
+        self.marks = BumperMarks()  # contacts; kept out of plans once a recovery round has begun
+        self.rounds = 0  # recovery rounds run
+        self.collided_in_row = 0  # forward primitives in a row that were blocked
 
     def _result(self, reason: Reason, pose: BodyState, detail: str | None = None) -> NavigateResult:
         return NavigateResult(reason=reason, detail=detail if detail is not None else self.detail, steps=self.steps,
                               path_length=self.travelled, final_distance=math.dist((pose.x, pose.y), self.goal),
                               collisions=self.collisions, replans=self.replans, replan_failures=self.replan_failures,
-                              goal=self.goal, planned_length=self.planned, plan=self.path or None)
+                              goal=self.goal, planned_length=self.planned, plan=self.path or None,
+                              recoveries=self.recovery.records or None)
 
     def _interrupted(self) -> Reason | None:
         return self._interruption()[0]
+
+    def interruption(self) -> tuple[Reason | None, str | None]:
+        return self._interruption()
+
+    def budget_spent(self) -> tuple[Reason, str] | None:
+        """The step or time budget, when it is spent (recovery primitives count against both)."""
+        s = self.state.settings
+        if not self.velocity and self.steps >= self.max_steps:
+            return "steps_exhausted", f"{self.max_steps} primitives taken"
+        if self.velocity and self.travelled >= self.max_distance:
+            return "steps_exhausted", (f"travelled {self.travelled:.2f} m of the {self.max_distance:.2f} m "
+                                       "budget (max_steps x forward_step, or max_distance)")
+        if self.state.clock() - self.started > s.max_seconds:
+            return "timeout", f"the {s.max_seconds:g} s budget is spent"
+        return None
+
+    async def act(self, request: ActRequest) -> ActResult:
+        """One primitive, counted (steps, metres, collisions); a blocked forward one leaves a bumper mark."""
+        reply = await self.state.body("act", request, ActResult)
+        self.steps += 1
+        self.travelled += reply.moved
+        self.collisions += int(reply.collided)
+        self.state.body_state = reply.state
+        forward = request.action == "forward" or (request.forward or 0.0) > 0
+        if forward:
+            self.collided_in_row = self.collided_in_row + 1 if reply.collided else 0
+            if reply.collided:
+                self.marks.add(reply.state, self.state.geometry.radius, self.rounds + 1)
+        return reply
 
     def _interruption(self) -> tuple[Reason | None, str | None]:
         if self.state.estop:
@@ -228,6 +268,9 @@ class _Runner:
         self._use(path)
         try:
             reason, detail, pose = await self._loop(pose)
+            while reason == "blocked" and self._may_recover():
+                pose = await self._halt(reason, pose)
+                reason, detail, pose = await self._recover(pose, detail)
         except (Exception, asyncio.CancelledError):
             if self.velocity:  # a body or perception error: zero the command now, not at the deadman
                 with contextlib.suppress(Exception, asyncio.CancelledError):
@@ -242,9 +285,10 @@ class _Runner:
     async def _loop(self, pose: BodyState) -> tuple[Reason, str | None, BodyState]:
         """Follow and replan until a termination condition fires: (reason, detail, pose)."""
         s = self.state.settings
-        started = self.state.clock()
-        best, best_step, best_at = math.dist((pose.x, pose.y), self.goal), 0, self.state.clock()
+        best, best_step, best_at = math.dist((pose.x, pose.y), self.goal), self.steps, self.state.clock()
         guarded = False  # a replan was just made because the next step would enter a keep-out zone
+        stuck = s.recovery_stuck_collisions if s.recovery_enabled and not self.velocity else None
+        self.collided_in_row = 0
         while True:
             reason, why = self._interruption()
             if reason is not None:
@@ -252,13 +296,10 @@ class _Runner:
             distance = math.dist((pose.x, pose.y), self.goal)
             if distance <= self.radius:
                 return "reached", None, pose
-            if not self.velocity and self.steps >= self.max_steps:
-                return "steps_exhausted", f"{self.max_steps} primitives taken", pose
-            if self.velocity and self.travelled >= self.max_distance:
-                return "steps_exhausted", (f"travelled {self.travelled:.2f} m of the {self.max_distance:.2f} m "
-                                           "budget (max_steps x forward_step, or max_distance)"), pose
-            if self.state.clock() - started > s.max_seconds:
-                return "timeout", f"the {s.max_seconds:g} s budget is spent", pose
+            if (spent := self.budget_spent()) is not None:
+                return (*spent, pose)
+            if stuck is not None and self.collided_in_row >= stuck:
+                return "blocked", f"{self.collided_in_row} forward primitives in a row collided", pose
             if distance < best - s.progress_epsilon:
                 best, best_step, best_at = distance, self.steps, self.state.clock()
             elif not self.velocity and self.steps - best_step >= s.blocked_steps:
@@ -307,9 +348,44 @@ class _Runner:
     async def _replan_outcome(self, pose: BodyState) -> Plan | str | SkillError:
         try:
             grid = await _grid(self.state)
-            return _plan(self.state, grid, (pose.x, pose.y), self.goal, self.toward_unknown)
+            marks = self.marks.points() if self.rounds else None
+            return _plan(self.state, grid, (pose.x, pose.y), self.goal, self.toward_unknown, marks)
         except SkillError as exc:
             return exc
+
+    # -- recovery ---------------------------------------------------------------------------------
+
+    def _may_recover(self) -> bool:
+        s = self.state.settings
+        return s.recovery_enabled and bool(s.recovery) and self.rounds < s.recovery_rounds
+
+    async def _recover(self, pose: BodyState, why: str | None) -> tuple[Reason, str | None, BodyState]:
+        """One recovery round after a blocked ending, then navigation goes on from where it left the body
+        (or the run ends: an e-stop, a cancel, a spent budget, a replan failure that ends it)."""
+        self.rounds += 1
+        g = self.state.geometry
+        log.info("navigate %s: blocked (%s); recovery round %d", self.ctx.call_id, why, self.rounds)
+        ctx = Context(round=self.rounds, radius=g.radius, forward_step=g.forward_step, turn_step_deg=g.turn_step_deg,
+                      grid=lambda: _grid(self.state), replan=self._recovery_replan, marks=self.marks,
+                      enters_keepout=self.state.keepout.enters)
+        pose, ended, planned = await self.recovery.round(self.state.settings.recovery, ctx, pose)
+        self._tick_due = None
+        if ended is not None:
+            if ended.outcome == "budget" and (spent := self.budget_spent()) is not None:
+                return (*spent, pose)
+            return ended.outcome, ended.detail, pose  # type: ignore[return-value]  # estop or cancelled
+        if not planned and (stop := self._replanned(await self._replan_outcome(pose))) is not None:
+            return (*stop, pose)
+        return await self._loop(pose)
+
+    async def _recovery_replan(self, pose: BodyState) -> bool:
+        """The ``replan`` behaviour: a new plan around the bumper marks, taken up when found."""
+        outcome = await self._replan_outcome(pose)
+        if isinstance(outcome, list):
+            self._replanned(outcome)
+            return True
+        self.replan_failures += 1
+        return False
 
     def _replanned(self, outcome: Plan | str | SkillError) -> tuple[Reason, str] | None:
         """Take a new plan; or, deliberately, keep the last one after a failed replan (logged, counted)
@@ -341,13 +417,7 @@ class _Runner:
                 (pose.x, pose.y), (pose.x + amount * math.cos(pose.yaw), pose.y + amount * math.sin(pose.yaw))):
             raise _KeepoutAhead
         request = ActRequest(forward=amount) if kind == "forward" else ActRequest(turn=math.degrees(amount))
-        reply = await self.state.body("act", request, ActResult)
-        self.steps += 1
-        self.travelled += reply.moved
-        self.collisions += int(reply.collided)
-        new = reply.state
-        self.state.body_state = new
-        return new
+        return (await self.act(request)).state
 
     async def _step_velocity(self, pose: BodyState) -> BodyState:
         s = self.state.settings
@@ -417,21 +487,19 @@ class _Runner:
 @skills.skill(tau=Tau.PLANNING)
 async def move(request: MoveRequest, ctx: SkillContext) -> MoveResult:
     """Fine-grained self-correction: Forward (0.25 m) / Left / Right (15 degrees), count times; reports
-    collisions; never enters a keep-out zone."""
+    collisions; never enters a keep-out zone; a blocked forward runs the move recovery once, then the rest
+    of the count goes on from there."""
     state = _state(ctx)
     async with state.exclusive(ctx):
-        executed = collisions = 0
-        moved = turned = 0.0
+        mover = _MoveMover(state, ctx)
         reply: ActResult | None = None
         reason: Literal["done", "cancelled", "estop", "keepout"] = "done"
         detail: str | None = None
         step = state.geometry.forward_step
         for _ in range(request.count):
-            if state.estop:
-                reason = "estop"
-                break
-            if ctx.cancelled:
-                reason, detail = "cancelled", ctx.commander_lost
+            stopped, why = mover.interruption()
+            if stopped is not None:
+                reason, detail = stopped, why  # type: ignore[assignment]
                 break
             if request.action == "forward" and state.keepout:
                 pose = await state.pose()
@@ -448,14 +516,63 @@ async def move(request: MoveRequest, ctx: SkillContext) -> MoveResult:
                     raise
                 reason = "estop"
                 break
-            executed += 1
-            collisions += int(reply.collided)
-            moved += reply.moved
-            turned += reply.turned
-            state.body_state = reply.state
-        body = reply.state if reply else None
-        return MoveResult(executed=executed, collisions=collisions, moved=moved, turned=turned, reason=reason,
-                          detail=detail, state=body)
+            mover.count(reply)
+            if request.action == "forward" and reply.collided and mover.may_recover():
+                ended = await mover.recover(reply)
+                if ended is not None:
+                    reason, detail = ended.outcome, ended.detail  # type: ignore[assignment]  # estop, cancelled
+                    break
+        records = mover.recovery.records
+        body = state.body_state if records else (reply.state if reply else None)
+        return MoveResult(executed=mover.executed, collisions=mover.collisions, moved=mover.moved, turned=mover.turned,
+                          reason=reason, detail=detail, state=body, recoveries=records or None)
+
+
+class _MoveMover:
+    """`move`'s side of a recovery: its interruptions, and primitives recorded apart from ``executed``."""
+
+    def __init__(self, state: PlannerState, ctx: SkillContext) -> None:
+        self.state, self.ctx = state, ctx
+        self.executed = self.collisions = 0
+        self.moved = self.turned = 0.0
+        self.recovery = Recovery(state.settings, self, state.clock, state.sleep)
+        self.marks = BumperMarks()
+
+    def interruption(self) -> tuple[Reason | None, str | None]:
+        if self.state.estop:
+            return "estop", None
+        if self.ctx.cancelled:
+            return "cancelled", self.ctx.commander_lost
+        return None, None
+
+    def budget_spent(self) -> tuple[Reason, str] | None:
+        return None  # bounded by the behaviours' own limits and the one round a move runs
+
+    def count(self, reply: ActResult) -> None:
+        self.executed += 1
+        self.collisions += int(reply.collided)
+        self.moved += reply.moved
+        self.turned += reply.turned
+        self.state.body_state = reply.state
+
+    def may_recover(self) -> bool:
+        s = self.state.settings
+        return s.recovery_enabled and bool(s.recovery_move) and not self.recovery.records
+
+    async def act(self, request: ActRequest) -> ActResult:
+        reply = await self.state.body("act", request, ActResult)
+        self.state.body_state = reply.state
+        return reply
+
+    async def recover(self, blocked: ActResult) -> RecoveryRecord | None:
+        """The move recovery round after a blocked forward: the record that ended it (an e-stop, a cancel)."""
+        g = self.state.geometry
+        self.marks.add(blocked.state, g.radius, 1)
+        ctx = Context(round=1, radius=g.radius, forward_step=g.forward_step, turn_step_deg=g.turn_step_deg,
+                      grid=lambda: _grid(self.state), replan=None, marks=self.marks,
+                      enters_keepout=self.state.keepout.enters)
+        _, ended, _ = await self.recovery.round(self.state.settings.recovery_move, ctx, blocked.state)
+        return ended
 
 
 @skills.skill(tau=Tau.PLANNING)

@@ -37,6 +37,27 @@ Reason = Literal["reached", "blocked", "no_path", "map_unavailable", "steps_exha
                  "estop"]
 
 
+RecoveryBehaviour = Literal["clear", "back_up", "rotate", "replan", "wait"]
+"""The planner's recovery behaviours (services/planner/README.md, "Recovery")."""
+
+
+class RecoveryRecord(BaseModel):
+    """One recovery behaviour the planner ran after a motion ended blocked: what, how far, how it ended."""
+
+    behaviour: RecoveryBehaviour
+    round: int = Field(ge=1, description="the recovery round it belongs to (one per blocked ending)")
+    outcome: Literal["done", "partial", "failed", "skipped", "keepout", "estop", "cancelled", "budget"] = Field(
+        description="done: ran in full (replan: found a plan); partial: cut short by a collision or its own time bound; failed: replan "
+                    "found none; skipped: nothing to do; keepout: the next step would enter a keep-out zone; "
+                    "estop, cancelled; budget: the skill's step or time budget ran out (the skill ends)")
+    steps: int = Field(default=0, ge=0, description="primitives it took (counted in the skill's steps too)")
+    moved: float = Field(default=0.0, description="metres travelled")
+    turned: float = Field(default=0.0, description="degrees turned, left positive")
+    seconds: float = Field(default=0.0, ge=0, description="wall-clock seconds it took")
+    collisions: int = Field(default=0, ge=0)
+    detail: str | None = None
+
+
 def _finite(*values: float) -> None:
     if not all(math.isfinite(v) for v in values):
         raise ValueError("coordinates must be finite numbers")
@@ -81,6 +102,9 @@ class NavigateResult(BaseModel):
     goal: tuple[float, float]
     planned_length: float | None = Field(default=None, description="length of the first plan, metres")
     plan: list[tuple[float, float]] | None = Field(default=None, description="the plan followed at the end")
+    recoveries: list[RecoveryRecord] | None = Field(default=None, description="recovery behaviours run after it "
+                                                    "was blocked, in order (their primitives are in steps); none: "
+                                                    "none ran")
 
 
 class NavigateProgress(BaseModel):
@@ -109,6 +133,9 @@ class MoveResult(BaseModel):
     reason: Literal["done", "cancelled", "estop", "keepout"]
     detail: str | None = None
     state: BodyState | None = None
+    recoveries: list[RecoveryRecord] | None = Field(default=None, description="recovery behaviours run after a "
+                                                    "forward primitive was blocked (their primitives are not in "
+                                                    "executed); none: none ran")
 
 
 class StopRequest(BaseModel):
