@@ -47,13 +47,15 @@ class RecoveryRecord(BaseModel):
     behaviour: RecoveryBehaviour
     round: int = Field(ge=1, description="the recovery round it belongs to (one per blocked ending)")
     outcome: Literal["done", "partial", "failed", "skipped", "keepout", "estop", "cancelled", "budget"] = Field(
-        description="done: ran in full (replan: found a plan); partial: cut short by a collision or its own time bound; failed: replan "
-                    "found none; skipped: nothing to do; keepout: the next step would enter a keep-out zone; "
+        description="done: ran in full (replan: found a plan); partial: cut short by a collision or its own time "
+                    "bound; failed: replan found none; skipped: nothing to do; keepout: the next step would enter a "
+                    "keep-out zone; "
                     "estop, cancelled; budget: the skill's step or time budget ran out (the skill ends)")
-    steps: int = Field(default=0, ge=0, description="primitives it took (counted in the skill's steps too)")
+    steps: int = Field(default=0, ge=0, description="primitives it took (navigate counts them in its steps; move "
+                                                    "does not count them in executed)")
     moved: float = Field(default=0.0, description="metres travelled")
     turned: float = Field(default=0.0, description="degrees turned, left positive")
-    seconds: float = Field(default=0.0, ge=0, description="wall-clock seconds it took")
+    seconds: float = Field(default=0.0, ge=0, description="seconds it took, on the planner's monotonic clock")
     collisions: int = Field(default=0, ge=0)
     detail: str | None = None
 

@@ -21,8 +21,8 @@ from agentvln.shared.contracts.brain import (DecisionRecord, NavigateCall, Offic
                                              TaskEvent)
 from agentvln.shared.contracts.perception import PerceiveRequest, PerceiveResult
 from agentvln.shared.contracts.perception import Answer, MeasureRequest
-from agentvln.shared.contracts.planner import (MoveRequest, MoveResult, NavigateRequest, NavigateResult, StopRequest,
-                                               StopResult)
+from agentvln.shared.contracts.planner import (MoveRequest, MoveResult, NavigateRequest, NavigateResult, RecoveryRecord,
+                                               StopRequest, StopResult)
 from agentvln.shared.messages import (BodyState, CameraIntrinsics, CameraView, CandidateWaypoint, Pose, RGBDFrame, SkillCall,
                                       Task,
                                       TaskState)
@@ -43,6 +43,7 @@ class FakeServices:
         self.seq = 99
         self.refusals: list[str] = []
         self.down: set[str] = set()  # services not serving (yet): no liveliness token, calls unanswered
+        self.move_recoveries: list[RecoveryRecord] | None = None  # what the planner's move recovery ran
 
     async def list_skills(self, timeout: float = 1.0) -> list[SkillRef]:
         skills = ("sim/observe", "perception/perceive", "perception/measure", "planner/navigate", "planner/move",
@@ -73,7 +74,8 @@ class FakeServices:
                                   replans=0, goal=(1.0, 0.5))
         if skill == "planner/move":
             assert isinstance(request, MoveRequest) and output is MoveResult
-            return MoveResult(executed=request.count, collisions=0, moved=0.25, turned=0.0, reason="done")
+            return MoveResult(executed=request.count, collisions=0, moved=0.25, turned=0.0, reason="done",
+                              recoveries=self.move_recoveries)
         if skill == "planner/stop":
             assert isinstance(request, StopRequest) and output is StopResult
             return StopResult(stopped=False, estop=request.estop == "engage")
@@ -120,6 +122,17 @@ async def test_each_motion_names_what_it_refers_to_and_the_frame_number_goes_thr
     assert json.loads(decisions[1].wire())["data"]["call"]["arguments"] == {"pixel": [30.0, 20.0], "frame_seq": 101,
                                                                             "max_steps": 496}  # nulls left out
     assert [d.stage for d in records] == ["global", "local", "correction", "stop"]
+
+
+async def test_a_moves_recovery_primitives_count_as_steps_and_travel_in_the_decision_event() -> None:
+    services = FakeServices()
+    services.move_recoveries = [RecoveryRecord(behaviour="back_up", round=1, outcome="done", steps=1, moved=-0.25),
+                                RecoveryRecord(behaviour="rotate", round=1, outcome="done", steps=2, turned=30.0)]
+    task, events = await run([actions_text(["forward"] * 3), "STOP"], services)
+    assert task.steps == 3 + 1 + 2
+    first = next(e.data for e in events if e.kind == "decision")
+    assert isinstance(first.result, MoveResult) and [r.behaviour for r in first.result.recoveries or []] == [
+        "back_up", "rotate"]
 
 
 async def test_a_refusal_is_recorded_for_the_next_decision_and_an_estop_ends_the_task() -> None:

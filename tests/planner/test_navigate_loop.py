@@ -221,8 +221,9 @@ async def test_timeout(virtual_clock: Clock) -> None:
 
 
 async def test_blocked_by_an_obstacle_the_map_does_not_show(virtual_clock: Clock) -> None:
-    """The map shows an open room; the body meets a wall: no progress for blocked_steps primitives."""
-    state = FakePlanner(_settings(), room(WALL), lambda _: room(), clock=virtual_clock)
+    """The map shows an open room; the body meets a wall: no progress for blocked_steps primitives (recovery
+    off: tests/planner/test_recovery.py has what a blocked navigate does with it)."""
+    state = FakePlanner(_settings(recovery_enabled=False), room(WALL), lambda _: room(), clock=virtual_clock)
     result, _ = await _navigate(state, GOAL)
     assert result.reason == "blocked" and "12 primitives" in result.detail
     assert result.collisions >= 10 and state.truth.x < 4.0

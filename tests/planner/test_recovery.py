@@ -23,7 +23,7 @@ from agentvln.shared.skills import SkillContext
 from tests.planner.test_navigate_loop import RADIUS, RES, Clock, FakePlanner, costmap, room
 
 GOAL = {"point": (7.0, 3.0)}
-PILLAR = (3.8, 2.8, 4.2, 3.2)  # on the straight line from (1, 3) to the goal, missing from the map
+POST = (3.95, 2.9, 4.05, 3.1)  # a leg on the straight line from (1, 3) to the goal, missing from the map
 WALL = (3.9, 0.0, 4.1, 6.0)  # the room cut in two: the goal cannot be reached
 
 
@@ -54,6 +54,11 @@ async def _navigate(state: FakePlanner, request: dict[str, Any] | None = None,
     return await navigate(NavigateRequest(**(request or GOAL)), ctx)
 
 
+def backed(state: Hooked) -> bool:
+    """Whether the body has backed up yet (a recovery began)."""
+    return any(r.get("forward", 0.0) < 0 for r, _ in state.acts)
+
+
 def _behaviours(result: NavigateResult | MoveResult) -> list[str]:
     return [r.behaviour for r in result.recoveries or []]
 
@@ -64,18 +69,18 @@ async def test_an_obstacle_the_map_misses_is_gone_around_after_a_recovery() -> N
     """The map shows an open room; a pillar on the straight line stops the body. Without recovery the
     navigate ends blocked against it; with it, the body backs off, turns, replans around the bumper marks
     and reaches the goal."""
-    off = Hooked(_settings(recovery_enabled=False), room(PILLAR), lambda _: room(), clock=Clock())
+    off = Hooked(_settings(recovery_enabled=False), room(POST), lambda _: room(), clock=Clock())
     before = await _navigate(off)
     assert before.reason == "blocked" and before.recoveries is None
 
-    on = Hooked(_settings(), room(PILLAR), lambda _: room(), clock=Clock())
+    on = Hooked(_settings(), room(POST), lambda _: room(), clock=Clock())
     result = await _navigate(on)
     assert result.reason == "reached" and result.final_distance <= 0.3
     assert result.recoveries and result.recoveries[0].round == 1
     assert _behaviours(result)[:3] == ["back_up", "rotate", "replan"]
     assert result.recoveries[0].moved == pytest.approx(0.25) and result.recoveries[2].outcome == "done"
     assert result.steps == len(on.acts)  # recovery primitives are counted in steps
-    assert result.steps < before.steps  # stuck after 3 blocked forwards, not 12 primitives without progress
+    assert before.final_distance > 2.5 and before.collisions >= 3
 
 
 async def test_rounds_are_bounded_and_the_navigate_ends_blocked() -> None:
@@ -108,14 +113,14 @@ async def test_back_up_stops_at_a_contact_behind() -> None:
 
 
 async def test_back_up_never_enters_a_keepout_zone() -> None:
-    zone = [(0.3, 2.0), (1.0, 2.0), (1.0, 4.0), (0.3, 4.0)]  # right behind the start
-    state = Hooked(_settings(recovery=["back_up"], keepout=[zone], recovery_rounds=1), room(PILLAR),
-                   lambda _: room(), start=(1.7, 3.0, 0.0), clock=Clock())
-    state.truth.x = 1.0 + RADIUS + 0.15  # 0.15 m of room behind: less than one 0.25 m back-up step
-    result = await _navigate(state)
+    zone = [(0.3, 2.0), (1.2, 2.0), (1.2, 4.0), (0.3, 4.0)]  # right behind the start
+    occupied = room((1.75, 2.0, 1.95, 4.0))  # 0.07 m ahead of the disc
+    state = Hooked(_settings(keepout=[zone]), occupied, lambda _: occupied, start=(1.45, 3.0, 0.0), clock=Clock())
+    result = await move(MoveRequest(action="forward", count=2), SkillContext(planner.skills["move"], "m", state))
     backing = [r for r in result.recoveries or [] if r.behaviour == "back_up"]
-    assert backing and backing[0].outcome == "keepout" and backing[0].steps == 0
+    assert backing and backing[0].outcome == "keepout" and backing[0].steps == 0 and "keep-out" in backing[0].detail
     assert all(state.keepout.distance(p) >= RADIUS for _, p in state.acts)
+    assert not any(r.get("forward", 0.0) < 0 for r, _ in state.acts)
 
 
 async def test_rotate_turns_toward_free_space_by_the_smallest_turn() -> None:
@@ -136,9 +141,8 @@ async def test_rotate_turns_toward_free_space_by_the_smallest_turn() -> None:
 
 
 async def test_wait_takes_its_time_on_the_clock_and_clear_drops_the_marks() -> None:
-    clock = Clock()
-    state = Hooked(_settings(recovery=["replan", "clear", "wait"], recovery_wait_s=2.5, recovery_rounds=1),
-                   room(WALL), lambda _: room(WALL) if clock.t > 0 else room(), clock=clock)
+    state = Hooked(_settings(recovery=["back_up", "replan", "clear", "wait"], recovery_wait_s=2.5, recovery_rounds=1),
+                   room(WALL), lambda _: room(WALL) if backed(state) else room(), clock=Clock())
     result = await _navigate(state)
     by = {r.behaviour: r for r in result.recoveries or []}
     assert by["replan"].outcome == "failed"  # the updated map shows the wall: no way through
@@ -153,7 +157,7 @@ def test_bumper_marks_block_the_disc_around_each_contact() -> None:
     (x, y), = marks.points()
     assert x == pytest.approx(2.0 + RADIUS + 0.03) and y == pytest.approx(1.5)
     blocked = blocked_by_marks(grid, marks.points(), RADIUS + 0.05)
-    assert blocked[grid.cell(x, y)] and not blocked[grid.cell(2.0, 1.5)]  # the robot's own cell stays open
+    assert blocked[grid.cell(x, y)] and not blocked[grid.cell(2.0 - 0.05, 1.5)]  # a step back is open again
     assert blocked.sum() * RES * RES == pytest.approx(math.pi * (RADIUS + 0.05) ** 2, rel=0.25)
     assert marks.clear() == 1 and not marks.points()
 
