@@ -363,6 +363,9 @@ class _Runner:
         """One recovery round after a blocked ending, then navigation goes on from where it left the body
         (or the run ends: an e-stop, a cancel, a spent budget, a replan failure that ends it)."""
         self.rounds += 1
+        if self.pending is not None:  # velocity mode: a replan from before the round is of no use after it
+            self.pending.cancel()
+            self.pending = None
         g = self.state.geometry
         log.info("navigate %s: blocked (%s); recovery round %d", self.ctx.call_id, why, self.rounds)
         ctx = Context(round=self.rounds, radius=g.radius, forward_step=g.forward_step, turn_step_deg=g.turn_step_deg,
