@@ -376,7 +376,7 @@ class _Runner:
         if ended is not None:
             if ended.outcome == "budget" and (spent := self.budget_spent()) is not None:
                 return (*spent, pose)
-            return ended.outcome, ended.detail, pose  # type: ignore[return-value]  # estop or cancelled
+            return ("estop" if ended.outcome == "estop" else "cancelled"), ended.detail, pose
         if not planned and (stop := self._replanned(await self._replan_outcome(pose))) is not None:
             return (*stop, pose)
         return await self._loop(pose)
@@ -502,7 +502,7 @@ async def move(request: MoveRequest, ctx: SkillContext) -> MoveResult:
         for _ in range(request.count):
             stopped, why = mover.interruption()
             if stopped is not None:
-                reason, detail = stopped, why  # type: ignore[assignment]
+                reason, detail = ("estop" if stopped == "estop" else "cancelled"), why
                 break
             if request.action == "forward" and state.keepout:
                 pose = await state.pose()
@@ -523,7 +523,7 @@ async def move(request: MoveRequest, ctx: SkillContext) -> MoveResult:
             if request.action == "forward" and reply.collided and mover.may_recover():
                 ended = await mover.recover(reply)
                 if ended is not None:
-                    reason, detail = ended.outcome, ended.detail  # type: ignore[assignment]  # estop, cancelled
+                    reason, detail = ("estop" if ended.outcome == "estop" else "cancelled"), ended.detail
                     break
         records = mover.recovery.records
         body = state.body_state if records else (reply.state if reply else None)
