@@ -31,6 +31,9 @@ Ablation = Annotated[list[str] | None, typer.Option("--ablate", help="rules brai
 def evaluate(
     ctx: typer.Context,
     brain: Annotated[str, typer.Option(help="rules | oracle | random | openai | transformers")] = "oracle",
+    model: Annotated[Path | None, typer.Option(
+        help="--brain transformers: the checkpoint folder (e.g. `agentvln train --out`); sets the brain's "
+             "AGENTVLN_BRAIN_MODEL_PATH")] = None,
     episodes: Annotated[Path | None, typer.Option(help="R2R-CE / RxR-CE episode file (.json or .json.gz)")] = None,
     split: Annotated[str, typer.Option(help="without --episodes: generate this split of the simulator")] = "val_unseen",
     scenes: Annotated[int, typer.Option(min=1, max=10_000, help="with --split: scenes")] = 20,
@@ -65,13 +68,16 @@ def evaluate(
     bad = [a for a in ablate or [] if a not in ("self_correction", "queries")]
     if bad:
         fail(f"unknown ablation {bad[0]!r}: use self_correction or queries", code=2)
+    environment = _service_environment()
+    if model is not None:
+        environment["AGENTVLN_BRAIN_MODEL_PATH"] = str(_model_folder(model, brain, connect))
     out.mkdir(parents=True, exist_ok=True)
     episode_file, loaded = _episodes(episodes, split, scenes, per_scene, out)
     loaded = loaded[:limit] if limit else loaded
     try:
         config = RunConfig(brain=brain, episodes_file=str(episode_file), map_source=map_source,  # type: ignore[arg-type]
                            ablations=sorted(set(ablate or [])), max_steps=max_steps, seed=seed,  # type: ignore[arg-type]
-                           episode_timeout_s=episode_timeout, label=label, environment=_service_environment())
+                           episode_timeout_s=episode_timeout, label=label, environment=environment)
     except ValueError as exc:
         fail(f"bad options: {exc}", code=2)
     signal.signal(signal.SIGTERM, _interrupt)  # stop like Ctrl-C: the launched services are shut down too
@@ -97,6 +103,18 @@ def _service_environment() -> dict[str, str]:
     prefixes = tuple(f"AGENTVLN_{s}_" for s in ("SIM", "PERCEPTION", "PLANNER", "BRAIN"))
     return {k: v for k, v in sorted(os.environ.items())
             if k.startswith(prefixes) and not any(w in k for w in ("KEY", "TOKEN", "SECRET", "PASSWORD"))}
+
+
+def _model_folder(model: Path, brain: str, connect: str | None) -> Path:
+    """The checkpoint folder, absolute (the services run elsewhere), or exit 2 with why it cannot be used."""
+    if brain != "transformers":
+        fail(f"--model is for --brain transformers, not {brain!r}", code=2)
+    if connect:
+        fail("--model starts the brain with that checkpoint; with --connect the running brain's model is used "
+             "(its AGENTVLN_BRAIN_MODEL_PATH)", code=2)
+    if not (model / "config.json").is_file():
+        fail(f"{model} is not a model folder (no config.json)", code=2)
+    return model.resolve()
 
 
 def _interrupt(signum: int, frame: object) -> None:
@@ -154,8 +172,8 @@ async def _run(config, episodes: list, episode_file: Path, out: Path, workers: i
     if connect:
         endpoints, names = connect, (robots or "robot0").split(",")
     else:
-        env = {"AGENTVLN_BRAIN_BACKEND": config.brain, "AGENTVLN_SIM_EPISODES_FILE": str(episode_file),
-               "AGENTVLN_BRAIN_MAX_SECONDS": str(config.episode_timeout_s)}
+        env = {**config.environment, "AGENTVLN_BRAIN_BACKEND": config.brain,
+               "AGENTVLN_SIM_EPISODES_FILE": str(episode_file), "AGENTVLN_BRAIN_MAX_SECONDS": str(config.episode_timeout_s)}
         stack = LocalStack(workers, out / "logs", env).__enter__()
         endpoints, names = stack.endpoint, stack.robots
     settings = ZenohSettings(zenoh_connect=endpoints, **({"namespace": namespace} if namespace else {}))

@@ -24,6 +24,10 @@ def train(
     lora_rank: Annotated[int | None, typer.Option(min=1, help="LoRA on the language model (needs peft)")] = None,
     save_every: Annotated[int, typer.Option(min=1, help="steps between resumable states")] = 50,
     seed: Annotated[int, typer.Option()] = 0,
+    current_max_pixels: Annotated[int | None, typer.Option(
+        min=28 * 28, help="pixels of the current frame (default: the brain's); the brain must be given the same")] = None,
+    history_max_pixels: Annotated[int | None, typer.Option(
+        min=28 * 28, help="pixels per history frame (default: the brain's); the brain must be given the same")] = None,
 ) -> None:
     """Vision encoder and merger frozen, AdamW + cosine, loss on the answer; resumable; `accelerate launch` for GPUs."""
     try:
@@ -36,7 +40,8 @@ def train(
     try:
         config = TrainConfig(model=model, data=data, out=out, lr=lr, batch_size=batch_size, epochs=epochs,
                              max_steps=max_steps, warmup_ratio=warmup_ratio, weight_decay=weight_decay,
-                             lora_rank=lora_rank, save_every=save_every, seed=seed)
+                             lora_rank=lora_rank, save_every=save_every, seed=seed,
+                             **_given(current_max_pixels=current_max_pixels, history_max_pixels=history_max_pixels))
         read_samples(data)
         if not (model / "config.json").is_file():
             raise ValueError(f"{model} is not a model folder (no config.json)")
@@ -57,3 +62,8 @@ def train(
             fail(str(exc), code=1)
     losses = result["losses"]
     out_console.print(f"{result['steps']} steps, loss {losses[0]:.3f} -> {losses[-1]:.3f}; checkpoint {out}")
+
+
+def _given(**options: int | None) -> dict[str, int]:
+    """The options set on the command line; the others keep TrainConfig's defaults."""
+    return {k: v for k, v in options.items() if v is not None}
