@@ -10,6 +10,7 @@ which the vision-feature cache is tested on.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -56,7 +57,9 @@ def _corpus() -> list[str]:
     return lines
 
 
-def build_tokenizer():  # noqa: ANN201 - transformers types are optional imports
+def build_tokenizer(corpus: Sequence[str] = (), vocab_size: int = 500):  # noqa: ANN201 - optional imports
+    """A byte-level BPE trained on the built-in lines plus ``corpus`` (e.g. a dataset's prompts: a larger
+    vocabulary learnt on them makes each prompt far fewer tokens, hence cheaper to train on)."""
     from tokenizers import Regex, Tokenizer, decoders, models, normalizers, pre_tokenizers, trainers
     from transformers import Qwen2Tokenizer
     from transformers.models.qwen2.tokenization_qwen2 import PRETOKENIZE_REGEX
@@ -67,9 +70,9 @@ def build_tokenizer():  # noqa: ANN201 - transformers types are optional imports
         pre_tokenizers.Split(Regex(PRETOKENIZE_REGEX), behavior="isolated"),
         pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False)])
     bpe.decoder = decoders.ByteLevel()
-    trainer = trainers.BpeTrainer(vocab_size=500, initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
+    trainer = trainers.BpeTrainer(vocab_size=vocab_size, initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
                                   special_tokens=SPECIAL[:1])
-    bpe.train_from_iterator(_corpus(), trainer)
+    bpe.train_from_iterator([*_corpus(), *corpus], trainer)
     state = bpe.model.__getstate__() if hasattr(bpe.model, "__getstate__") else None
     import json
 
@@ -85,9 +88,9 @@ def build_tokenizer():  # noqa: ANN201 - transformers types are optional imports
     return tokenizer
 
 
-def _tokens() -> tuple[Any, dict[str, int], int]:
+def _tokens(corpus: Sequence[str] = (), vocab_size: int = 500) -> tuple[Any, dict[str, int], int]:
     """The tokenizer, its special tokens' ids, and the vocabulary size padded to a multiple of 64."""
-    tokenizer = build_tokenizer()
+    tokenizer = build_tokenizer(corpus, vocab_size)
     ids = {t: tokenizer.convert_tokens_to_ids(t) for t in SPECIAL}
     return tokenizer, ids, ((len(tokenizer) + 63) // 64) * 64
 
@@ -113,26 +116,43 @@ def _write(folder: Path, model_class: Any, config: Any, image_processor: Any, to
     return folder
 
 
-def build_tiny_qwen(folder: Path, seed: int = 0) -> Path:
-    """Write a tiny Qwen2.5-VL checkpoint folder (model, tokenizer, processor, chat template)."""
+def _mrope_section(half: int) -> list[int]:
+    """Qwen2.5-VL's split of a head's rotary half into temporal, height and width parts (16 -> 4, 6, 6)."""
+    t = half // 4
+    h = (half - t) // 2
+    return [t, h, half - t - h]
+
+
+def build_tiny_qwen(folder: Path, seed: int = 0, hidden_size: int = 128, layers: int = 2,
+                    min_pixels: int = 56 * 56, max_pixels: int = 128 * 28 * 28, corpus: Sequence[str] = (),
+                    vocab_size: int = 500) -> Path:
+    """Write a tiny Qwen2.5-VL checkpoint folder (model, tokenizer, processor, chat template).
+
+    ``hidden_size`` and ``layers`` size the language model; ``min_pixels``/``max_pixels`` are the image
+    processor's bounds, saved with the checkpoint, so training and the brain resize frames alike (a
+    smaller ``max_pixels`` is fewer visual tokens per frame: what lets an overfit run fit minutes);
+    ``corpus`` and ``vocab_size`` train the tokenizer on more text (``build_tokenizer``).
+    """
     from transformers import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
     from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
-    tokenizer, ids, vocab = _tokens()
+    tokenizer, ids, vocab = _tokens(corpus, vocab_size)
     config = Qwen2_5_VLConfig(
-        text_config={"hidden_size": 128, "num_hidden_layers": 2, "num_attention_heads": 4, "num_key_value_heads": 2,
-                     "intermediate_size": 256, "vocab_size": vocab, "max_position_embeddings": 8192,
-                     "rope_parameters": {"rope_type": "default", "rope_theta": 1e6, "mrope_section": [4, 6, 6]},
+        text_config={"hidden_size": hidden_size, "num_hidden_layers": layers, "num_attention_heads": 4,
+                     "num_key_value_heads": 2, "intermediate_size": 2 * hidden_size, "vocab_size": vocab,
+                     "max_position_embeddings": 8192,
+                     "rope_parameters": {"rope_type": "default", "rope_theta": 1e6,
+                                         "mrope_section": _mrope_section(hidden_size // 4 // 2)},
                      "tie_word_embeddings": True, "bos_token_id": ids["<|endoftext|>"],
                      "eos_token_id": ids["<|im_end|>"], "pad_token_id": ids["<|endoftext|>"]},
         vision_config={"depth": 2, "hidden_size": 64, "num_heads": 2, "intermediate_size": 128, "patch_size": 14,
                        "spatial_merge_size": 2, "temporal_patch_size": 2, "window_size": 112,
-                       "fullatt_block_indexes": [1], "out_hidden_size": 128},
+                       "fullatt_block_indexes": [1], "out_hidden_size": hidden_size},
         image_token_id=ids["<|image_pad|>"], video_token_id=ids["<|video_pad|>"],
         vision_start_token_id=ids["<|vision_start|>"], vision_end_token_id=ids["<|vision_end|>"],
         tie_word_embeddings=True,
     )
-    image_processor = Qwen2VLImageProcessorPil(min_pixels=56 * 56, max_pixels=128 * 28 * 28)
+    image_processor = Qwen2VLImageProcessorPil(min_pixels=min_pixels, max_pixels=max_pixels)
     return _write(folder, Qwen2_5_VLForConditionalGeneration, config, image_processor, tokenizer, ids, seed)
 
 
