@@ -25,9 +25,12 @@ class BrainSettings(ServiceSettings):
     openai_api_key: SecretStr | None = None
     openai_timeout_s: float = Field(default=60.0, gt=0)
     openai_retries: int = Field(default=3, ge=0, le=10)
+    openai_image_format: Literal["jpeg", "png"] = Field(
+        default="jpeg", description="openai: frames as JPEG data URLs (small) or PNG (lossless: the server sees the "
+                                    "frame the transformers backend would)")
     model_path: Path | None = Field(default=None, description="transformers: a local Qwen2.5-VL / Qwen3-VL folder")
     device: str = Field(default="auto", description="transformers: auto, cpu, cuda, cuda:1, ...")
-    history_max_pixels: int = Field(default=128 * 28 * 28, ge=28 * 28, description="transformers: per history frame")
+    history_max_pixels: int = Field(default=128 * 28 * 28, ge=28 * 28, description="transformers and openai: per history frame")
     vision_cache_frames: int = Field(default=128, ge=0, le=100_000,
                                      description="transformers: frames whose vision features are kept (LRU; 0: off)")
     body: str = "sim"

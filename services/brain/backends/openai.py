@@ -1,7 +1,9 @@
 """Any OpenAI-compatible chat server as the policy: vLLM, SGLang, llama.cpp server, Ollama.
 
 Images go as JPEG data URLs, in the order the prompt's ``<image>`` markers give (history, then the
-current frame). In the `tools` dialect the skills go as OpenAI tools and a returned tool call is
+current frame), the history frames downscaled to the brain's ``history_max_pixels`` as the transformers
+backend does (a server applies only its processor's bounds); PNG instead of JPEG with
+``openai_image_format=png`` (lossless). In the `tools` dialect the skills go as OpenAI tools and a returned tool call is
 written back as Qwen's ``<tool_call>`` text, so one parser reads every backend. Timeouts and
 retries with exponential backoff on connection errors, 429 and 5xx.
 """
@@ -12,7 +14,7 @@ import asyncio
 import base64
 import json
 import logging
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import cv2
 import httpx
@@ -27,15 +29,39 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 
-def data_url(rgb: np.ndarray, quality: int = 85) -> str:
-    ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+ImageFormat = Literal["jpeg", "png"]
+
+
+def data_url(rgb: np.ndarray, quality: int = 85, image_format: ImageFormat = "jpeg") -> str:
+    """The frame as a data URL: JPEG (small; what the scripted tests and remote servers get) or PNG (lossless:
+    the server decodes exactly the frame the transformers backend would use)."""
+    bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    if image_format == "png":
+        ok, data = cv2.imencode(".png", bgr)
+    else:
+        ok, data = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:
-        raise RuntimeError("JPEG encoding failed")
-    return "data:image/jpeg;base64," + base64.b64encode(jpg.tobytes()).decode("ascii")
+        raise RuntimeError(f"{image_format} encoding failed")
+    return f"data:image/{image_format};base64," + base64.b64encode(data.tobytes()).decode("ascii")
 
 
-def user_content(prompt: str, images: list[np.ndarray]) -> list[dict[str, Any]]:
-    """The prompt split on ``<image>``, text and image parts in order (the official chat structure)."""
+def fit(rgb: np.ndarray, max_pixels: int | None) -> np.ndarray:
+    """The frame downscaled to ``max_pixels`` (None or 0: as it is), exactly as the transformers backend does."""
+    if not max_pixels or rgb.shape[0] * rgb.shape[1] <= max_pixels:
+        return rgb
+    from agentvln.services.brain.backends.transformers_vlm import fit_pixels
+
+    return np.asarray(fit_pixels(rgb, max_pixels))
+
+
+def user_content(prompt: str, images: list[np.ndarray], image_format: ImageFormat = "jpeg",
+                 current_max_pixels: int | None = None, history_max_pixels: int | None = None) -> list[dict[str, Any]]:
+    """The prompt split on ``<image>``, text and image parts in order (the official chat structure).
+
+    History frames (all but the last image) are downscaled to ``history_max_pixels`` here, as the
+    transformers backend and the trainer do: a server applies only its own processor's bounds, so
+    without this a served checkpoint would see full-size history frames it was not trained on.
+    """
     pieces = prompt.split("<image>")
     if len(pieces) - 1 != len(images):
         raise ValueError(f"the prompt has {len(pieces) - 1} <image> markers for {len(images)} images")
@@ -44,7 +70,9 @@ def user_content(prompt: str, images: list[np.ndarray]) -> list[dict[str, Any]]:
         if text:
             content.append({"type": "text", "text": text})
         if i < len(images):
-            content.append({"type": "image_url", "image_url": {"url": data_url(images[i])}})
+            budget = current_max_pixels if i == len(images) - 1 else history_max_pixels
+            url = data_url(fit(images[i], budget), image_format=image_format)
+            content.append({"type": "image_url", "image_url": {"url": url}})
     return content
 
 
@@ -53,19 +81,24 @@ class OpenAIPolicy:
     needs_depth = False  # a VLM is shown colour only
 
     def __init__(self, base_url: str, model: str, api_key: str | None = None, timeout: float = 60.0,
-                 retries: int = 3, max_tokens: int = 128) -> None:
+                 retries: int = 3, max_tokens: int = 128, image_format: ImageFormat = "jpeg",
+                 current_max_pixels: int | None = None, history_max_pixels: int | None = None) -> None:
         self.url = base_url.rstrip("/") + "/chat/completions"
         self.model = model
         self.headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
         self.timeout = timeout
         self.retries = retries
         self.max_tokens = max_tokens
+        self.image_format: ImageFormat = image_format
+        self.current_max_pixels = current_max_pixels
+        self.history_max_pixels = history_max_pixels
 
     def request(self, inp: DecisionInput) -> dict[str, Any]:
         messages: list[dict[str, Any]] = []
         if inp.system:
             messages.append({"role": "system", "content": inp.system})
-        messages.append({"role": "user", "content": user_content(inp.prompt, inp.images)})
+        messages.append({"role": "user", "content": user_content(inp.prompt, inp.images, self.image_format,
+                                                                 self.current_max_pixels, self.history_max_pixels)})
         body: dict[str, Any] = {"model": self.model, "messages": messages, "max_tokens": self.max_tokens,
                                 "temperature": 0.0}
         if inp.tools:
@@ -113,4 +146,5 @@ class OpenAIPolicy:
 def _openai(settings: BrainSettings, task: Task) -> OpenAIPolicy:
     key = settings.openai_api_key.get_secret_value() if settings.openai_api_key else None
     return OpenAIPolicy(settings.openai_base_url, settings.openai_model, key, settings.openai_timeout_s,
-                        settings.openai_retries)
+                        settings.openai_retries, image_format=settings.openai_image_format,
+                        history_max_pixels=settings.history_max_pixels)
