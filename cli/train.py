@@ -40,6 +40,10 @@ def train(
     cotrain_ratio: Annotated[float | None, typer.Option(min=0, max=0.99, help="fraction of each epoch from it "
                                                                              "(default: all of it once per epoch)")] \
         = None,
+    current_max_pixels: Annotated[int | None, typer.Option(
+        min=28 * 28, help="pixels of the current frame (default: the brain's); the brain must be given the same")] = None,
+    history_max_pixels: Annotated[int | None, typer.Option(
+        min=28 * 28, help="pixels per history frame (default: the brain's); the brain must be given the same")] = None,
 ) -> None:
     """Vision encoder and merger frozen, AdamW + cosine, loss on the answer; resumable; `accelerate launch` for GPUs."""
     try:
@@ -53,7 +57,8 @@ def train(
         config = TrainConfig(model=model, data=data, out=out, lr=lr, batch_size=batch_size, epochs=epochs,
                              max_steps=max_steps, warmup_ratio=warmup_ratio, weight_decay=weight_decay,
                              lora_rank=lora_rank, save_every=save_every, seed=seed, cotrain_data=cotrain_data,
-                             cotrain_media=cotrain_media, cotrain_ratio=cotrain_ratio)
+                             cotrain_media=cotrain_media, cotrain_ratio=cotrain_ratio,
+                             **_given(current_max_pixels=current_max_pixels, history_max_pixels=history_max_pixels))
         Data(config).plan()
         if not (model / "config.json").is_file():
             raise ValueError(f"{model} is not a model folder (no config.json)")
@@ -76,3 +81,8 @@ def train(
     if not result["main"]:  # one summary per run, not one per process
         return
     out_console.print(f"{result['steps']} steps, loss {losses[0]:.3f} -> {losses[-1]:.3f}; checkpoint {out}")
+
+
+def _given(**options: int | None) -> dict[str, int]:
+    """The options set on the command line; the others keep TrainConfig's defaults."""
+    return {k: v for k, v in options.items() if v is not None}
