@@ -26,7 +26,8 @@ def build(
     noise: Annotated[float, typer.Option(min=0, max=1, help="actuation noise factor (sim)")] = 0.0,
     perturb: Annotated[float, typer.Option(min=0, max=0.5, help="share of steps executed off the expert's action")] = 0.05,
     max_steps: Annotated[int, typer.Option(min=1, max=5000)] = 500,
-    quality: Annotated[int, typer.Option(min=10, max=100, help="JPEG quality")] = 85,
+    quality: Annotated[int, typer.Option(min=10, max=100, help="JPEG quality (with --image-format jpeg)")] = 85,
+    image_format: Annotated[str, typer.Option(help="png (lossless: what the brain sees) | jpeg (the official)")] = "png",
 ) -> None:
     """Expert rollouts over the episodes, written as schema v3 (columnar JSON + one LMDB per scene)."""
     from agentvln.dataset.build import build as run_build
@@ -43,7 +44,10 @@ def build(
         if split not in ("train", "val_seen", "val_unseen"):
             fail(f"unknown split {split!r}: use train, val_seen or val_unseen", code=2)
         eps = [e for _, es in generate_split(split, scenes, per_scene) for e in es]  # type: ignore[arg-type]
-    config = GenerationConfig(actuation_noise_factor=noise, perturbation_rate=perturb, max_steps=max_steps)
+    if image_format not in ("png", "jpeg"):
+        fail(f"unknown image format {image_format!r}: png or jpeg", code=2)
+    config = GenerationConfig(actuation_noise_factor=noise, perturbation_rate=perturb, max_steps=max_steps,
+                              image_format=image_format)  # type: ignore[arg-type]
     already = len([e for e in eps if str(e.episode_id) in done_tasks(out)])
     if already:
         err_console.print(f"resuming: {already} of {len(eps)} tasks already built")

@@ -24,6 +24,11 @@ def train(
     lora_rank: Annotated[int | None, typer.Option(min=1, help="LoRA on the language model (needs peft)")] = None,
     save_every: Annotated[int, typer.Option(min=1, help="steps between resumable states")] = 50,
     seed: Annotated[int, typer.Option()] = 0,
+    history_max_pixels: Annotated[int | None, typer.Option(min=784, help="pixels per history frame (default: full "
+                                                                         "size, the official); saved for the brain")] = None,
+    current_max_pixels: Annotated[int | None, typer.Option(min=784, help="pixels of the current frame (default: "
+                                                                         "full size)")] = None,
+    max_length: Annotated[int, typer.Option(min=64, help="tokens per sample, truncated beyond (the official)")] = 4096,
 ) -> None:
     """Vision encoder and merger frozen, AdamW + cosine, loss on the answer; resumable; `accelerate launch` for GPUs."""
     try:
@@ -36,7 +41,9 @@ def train(
     try:
         config = TrainConfig(model=model, data=data, out=out, lr=lr, batch_size=batch_size, epochs=epochs,
                              max_steps=max_steps, warmup_ratio=warmup_ratio, weight_decay=weight_decay,
-                             lora_rank=lora_rank, save_every=save_every, seed=seed)
+                             lora_rank=lora_rank, save_every=save_every, seed=seed,
+                             history_max_pixels=history_max_pixels, current_max_pixels=current_max_pixels,
+                             max_length=max_length)
         read_samples(data)
         if not (model / "config.json").is_file():
             raise ValueError(f"{model} is not a model folder (no config.json)")

@@ -1,4 +1,7 @@
-"""Builds AgentVLN-Instruct from expert rollouts: one LMDB of JPEG frames per scene, one columnar JSON.
+"""Builds AgentVLN-Instruct from expert rollouts: one LMDB of frames per scene, one columnar JSON.
+
+Frames are PNG by default (``image_format``): lossless, so training sees the pixels the brain sees;
+JPEG (the official tool's, quality 85) is an option that costs that exactness.
 
 Resumable: each finished scene's tasks are appended to ``tasks.jsonl`` (their frames committed to
 the scene's LMDB first), and a rerun skips those (an interruption costs at most the scene in hand);
@@ -35,6 +38,23 @@ def jpeg(rgb: np.ndarray, quality: int = 85) -> bytes:
     return data.tobytes()
 
 
+def png(rgb: np.ndarray) -> bytes:
+    """Lossless: training decodes exactly the pixels the brain is shown (JPEG would not)."""
+    ok, data = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return data.tobytes()
+
+
+def encode_frame(rgb: np.ndarray, config: GenerationConfig, quality: int) -> bytes:
+    return png(rgb) if config.image_format == "png" else jpeg(rgb, quality)
+
+
+def image_suffix(data: bytes) -> str:
+    """The file suffix of stored frame bytes (PNG or JPEG, by their signature)."""
+    return ".png" if data[:8] == b"\x89PNG\r\n\x1a\n" else ".jpg"
+
+
 def done_tasks(out: Path) -> dict[str, dict[str, Any]]:
     path = out / "tasks.jsonl"
     found: dict[str, dict[str, Any]] = {}
@@ -61,7 +81,7 @@ def build_scene(out: Path, episodes: list[Episode], config: GenerationConfig, qu
             result = rollout(world, ep, config, CandidateConfig(), rng)
             with env.begin(write=True) as txn:
                 for step, rgb in enumerate(result.frames):
-                    txn.put(lmdb_key(result.task["task_id"], step), jpeg(rgb, quality))
+                    txn.put(lmdb_key(result.task["task_id"], step), encode_frame(rgb, config, quality))
             tasks.append(result.task)
     finally:
         env.close()
@@ -129,7 +149,7 @@ def load(path: Path) -> dict[str, Any]:
 
 
 class FrameReader:
-    """Frames' JPEGs from the scenes' LMDBs, each LMDB opened once (read-only) for all its frames."""
+    """Frames' encoded bytes (PNG or JPEG) from the scenes' LMDBs, each LMDB opened once (read-only) for all its frames."""
 
     def __init__(self, root: Path) -> None:
         self.root = Path(root)

@@ -26,6 +26,7 @@ from agentvln.services.sim.episodes import Episode
 from agentvln.services.sim.world import SimWorld
 from agentvln.shared.geometry import project_to_image, subdivide
 from agentvln.shared.messages import CandidateWaypoint, RGBDFrame
+from agentvln.shared.model_input import candidate_pixels
 
 MOTIONS = {1: ("forward", 1.0), 2: ("turn", 1.0), 3: ("turn", -1.0)}  # action code -> sim primitive, sign
 STUCK_STEPS = 80  # steps without getting 5 cm nearer the goal: the expert gave up
@@ -212,7 +213,8 @@ def _record(cols: dict[str, list[Any]], expert: Expert, candidates: list[Candida
             pixel: tuple[float, float] | None, target: tuple[float, float] | None, action: int) -> None:
     grid = expert.grid
     cols["topdown_coords"].append([list(grid.cell_of(c.world[0], c.world[1])) for c in candidates])
-    cols["pixel_coords"].append([[int(round(c.pixel[0])), int(round(c.pixel[1]))] for c in candidates])
+    # int(), not round(): the official code truncates here, and the brain's prompt truncates the same pixels
+    cols["pixel_coords"].append([list(p) for p in candidate_pixels([c.pixel for c in candidates])])
     cols["world_coords"].append([[round(v, 4) for v in c.world] for c in candidates])
     cols["visibility_status"].append([0] * len(candidates))
     cols["history_info"].append([None] * len(candidates))
@@ -229,7 +231,7 @@ def _record(cols: dict[str, list[Any]], expert: Expert, candidates: list[Candida
         cols["expert_candidate_indices"].append(None)
         return
     to_goal = expert.goal_distance(target)
-    cols["trajectory_pixel"].append([int(round(pixel[0])), int(round(pixel[1]))])
+    cols["trajectory_pixel"].append([int(pixel[0]), int(pixel[1])])  # truncated, as the official code does
     cols["trajectory_world"].append([round(target[0], 4), round(target[1], 4), 0.0])
     cols["trajectory_status"].append(0)
     cols["trajectory_goal_distances"].append(round(to_goal, 4))

@@ -2,7 +2,8 @@
 
 One columnar ``exploration_data.json``: ``schema_version``, ``generation_config``, ``tasks`` (one
 entry per episode, each column a list with one entry per step) and ``visibility_map``. Frames live
-in one LMDB per scene under ``{task_id}/rgb/step_{step:04d}`` (JPEG, BGR as OpenCV writes it).
+in one LMDB per scene under ``{task_id}/rgb/step_{step:04d}`` (PNG by default, or JPEG; BGR as OpenCV
+writes it; the official tool writes JPEG at quality 85 and reads either).
 
 Our extensions are extra per-task columns the official loader ignores: ``perturbed`` (the step's
 executed action was a deliberate off-path perturbation, not the expert's label),
@@ -13,7 +14,7 @@ the ``perception/measure`` question the expert asks, the answer, and the target 
 from __future__ import annotations
 
 from collections import Counter
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel
 
@@ -49,6 +50,7 @@ class GenerationConfig(BaseModel):
     perturbation_rate: float = 0.0
     perturbation_seed: int = 7
     qd_pcot: bool = True
+    image_format: Literal["png", "jpeg"] = "png"  # png: lossless, the pixels the brain sees (official: jpeg q85)
 
 
 def lmdb_key(task_id: str, step: int, kind: str = "rgb") -> bytes:

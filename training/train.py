@@ -7,8 +7,10 @@ on matrices (not biases or norms), a separate lr for the embeddings/LM head, los
 assistant response. bf16 and gradient checkpointing on a GPU, fp32 on the CPU; resumable;
 multi-GPU by ``accelerate launch`` (the loop runs under an ``Accelerator``); optional LoRA (peft).
 
-The model is loaded and prompted exactly as the brain's transformers backend does (same loader,
-same image budgets, same chat template), and saved as a folder that backend loads as is.
+The model is loaded and prompted exactly as the brain's transformers backend does: the same loader,
+and the chat turn, image budgets and truncation of ``shared/model_input`` (by default the official:
+frames at their own size, 4096 tokens); saved as a folder that backend loads as is, with the budgets
+in ``agentvln-training.json`` so the brain shows the model what it was trained on.
 """
 
 from __future__ import annotations
@@ -22,6 +24,10 @@ from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel, Field
+
+from agentvln.shared.model_input import (OFFICIAL_MAX_LENGTH, TRAINING_FILE, InputBudgets, ModelInput, fitted,
+                                         read_frame, tokenize)
+from agentvln.shared.model_input import model_messages as model_input_messages
 
 log = logging.getLogger(__name__)
 
@@ -41,8 +47,9 @@ class TrainConfig(BaseModel):
     grad_clip: float = Field(default=1.0, gt=0)
     seed: int = 0
     save_every: int = Field(default=50, ge=1, description="optimizer steps between resumable checkpoints")
-    current_max_pixels: int = 640 * 480
-    history_max_pixels: int = 128 * 28 * 28
+    current_max_pixels: int | None = Field(default=None, ge=28 * 28, description="None: full size (the official)")
+    history_max_pixels: int | None = Field(default=None, ge=28 * 28, description="None: full size (the official)")
+    max_length: int | None = Field(default=OFFICIAL_MAX_LENGTH, ge=64, description="tokens; truncated beyond (official)")
     lora_rank: int | None = Field(default=None, ge=1, le=256, description="train LoRA adapters instead (merged at save)")
     gradient_checkpointing: bool | None = Field(default=None, description="default: on for GPUs")
 
@@ -72,44 +79,57 @@ def read_samples(data: Path) -> list[dict[str, Any]]:
     return out
 
 
-def model_messages(record: dict[str, Any], root: Path, current_max_pixels: int,
-                   history_max_pixels: int) -> list[dict[str, Any]]:
-    """File images become PIL images with the inference budgets (the last image is the current frame)."""
-    from PIL import Image
+def budgets_of(config: TrainConfig) -> InputBudgets:
+    """The input budgets of this run: saved in the checkpoint (``agentvln-training.json``) for the brain."""
+    return InputBudgets(current_max_pixels=config.current_max_pixels, history_max_pixels=config.history_max_pixels,
+                        max_length=config.max_length)
 
-    from agentvln.services.brain.backends.transformers_vlm import fit_pixels
 
+def model_messages(record: dict[str, Any], root: Path, budgets: InputBudgets) -> list[dict[str, Any]]:
+    """The sample's chat turn and answer, built as the brain builds it (``shared/model_input``).
+
+    A record of ``agentvln dataset export`` carries its ``model_input`` (the recorded quantities):
+    the turn is rebuilt from it with the brain's code. Any other chat record's file images are
+    loaded and fitted to the same budgets (the last image is the current frame).
+    """
+    answer = record["messages"][-1]["content"]
+    if "model_input" in record:
+        inp = ModelInput.model_validate(record["model_input"])
+        return model_input_messages(inp, [_frame(record, root, ref) for ref in inp.frames], budgets, answer)
     messages = []
     for m in record["messages"]:
         if isinstance(m["content"], str):
             messages.append(m)
             continue
-        images = [c for c in m["content"] if c["type"] == "image"]
-        content = []
-        for c in m["content"]:
-            if c["type"] == "image":
-                import numpy as np
-
-                budget = current_max_pixels if c is images[-1] else history_max_pixels
-                try:
-                    with Image.open(root / c["image"]) as im:
-                        content.append({"type": "image", "image": fit_pixels(np.asarray(im.convert("RGB")), budget)})
-                except OSError as exc:
-                    raise ValueError(f"sample {record.get('id')}: cannot read image {c['image']}: {exc}") from None
-            else:
-                content.append(c)
-        messages.append({**m, "content": content})
+        refs = [c["image"] for c in m["content"] if c["type"] == "image"]
+        images = iter(fitted([_frame(record, root, ref) for ref in refs], budgets))
+        messages.append({**m, "content": [{"type": "image", "image": next(images)} if c["type"] == "image" else c
+                                          for c in m["content"]]})
     return messages
 
 
-def encode(processor: Any, messages: list[dict[str, Any]]) -> dict[str, Any]:
-    """Token ids with labels only on the assistant's answer (everything the prompt renders is -100)."""
-    full = processor.apply_chat_template(messages, tokenize=True, return_dict=True, return_tensors="pt")
-    prompt = processor.apply_chat_template(messages[:-1], add_generation_prompt=True, tokenize=True,
-                                           return_dict=True, return_tensors="pt")
+def _frame(record: dict[str, Any], root: Path, ref: str) -> Any:
+    try:
+        return read_frame(root / ref)
+    except OSError as exc:
+        raise ValueError(f"sample {record.get('id')}: cannot read image {ref}: {exc}") from None
+
+
+def encode(processor: Any, messages: list[dict[str, Any]], budgets: InputBudgets | None = None) -> dict[str, Any]:
+    """Token ids with labels only on the assistant's answer (everything the prompt renders is -100).
+
+    The prompt is tokenized exactly as the brain tokenizes it (``shared/model_input.tokenize``, with
+    the truncation); the conversation with the same limit, so an answer past it is cut, as officially.
+    """
+    budgets = budgets or InputBudgets()
+    full = tokenize(processor, messages, budgets, generation=False)
+    prompt = tokenize(processor, messages[:-1], budgets, generation=True)
     n = prompt["input_ids"].shape[1]
     if not bool((full["input_ids"][0, :n] == prompt["input_ids"][0]).all()):
         raise ValueError("the chat template does not render the prompt as a prefix of the conversation")
+    if full["input_ids"].shape[1] <= n:
+        raise ValueError(f"a prompt of {n} tokens leaves no room for the answer within max_length "
+                         f"{budgets.max_length}: raise it or lower the pixel budgets")
     labels = full["input_ids"].clone()
     labels[:, :n] = -100
     return {**full, "labels": labels}
@@ -214,8 +234,8 @@ def _batches(records: list[dict[str, Any]], config: TrainConfig, processor: Any,
             batch.append(order.pop())
         if step < start:
             continue
-        yield [encode(processor, model_messages(records[i], config.data, config.current_max_pixels,
-                                                config.history_max_pixels)) for i in batch]
+        budgets = budgets_of(config)
+        yield [encode(processor, model_messages(records[i], config.data, budgets), budgets) for i in batch]
 
 
 def _save_state(accelerator: Any, state_dir: Path, step: int, history: list[float]) -> None:
@@ -234,4 +254,5 @@ def _save(accelerator: Any, model: Any, processor: Any, config: TrainConfig) -> 
         model = model.merge_and_unload()
     model.save_pretrained(config.out)
     processor.save_pretrained(config.out)
-    (config.out / "agentvln-training.json").write_text(config.model_dump_json(indent=2))
+    # the budgets (current/history_max_pixels, max_length) the brain's transformers backend reads back
+    (config.out / TRAINING_FILE).write_text(config.model_dump_json(indent=2))

@@ -14,6 +14,7 @@ import contextlib
 import math
 import logging
 import time
+from pathlib import Path
 from typing import Any, TypeVar
 
 import cv2
@@ -35,6 +36,7 @@ from agentvln.shared.contracts.perception import PerceiveRequest, PerceiveResult
 from agentvln.shared.contracts.planner import (MoveRequest, MoveResult, NavigateRequest, NavigateResult, StopRequest,
                                                StopResult)
 from agentvln.shared.messages import DEFAULT_GEOMETRY, CameraView, CandidateWaypoint, TaskState
+from agentvln.shared.model_input import ModelInput, candidate_pixels
 from agentvln.shared.skills import SkillCallError, SkillClient, SkillReplyError, SkillTimeout, SkillUnavailable
 from agentvln.shared.visual_prompt import encode_image
 
@@ -56,7 +58,7 @@ class Runner:
                  events: EventPublisher, builder: agentvln.PromptBuilder, is_cancelled: Any) -> None:
         self.task, self.policy, self.client, self.settings = task, policy, client, settings
         self.events, self.builder, self.is_cancelled = events, builder, is_cancelled
-        self.history: list[Any] = []
+        self.history: list[tuple[int, np.ndarray]] = []  # (frame seq, colour) of every earlier decision
         self.results: list[Outcome] = []
         self.max_steps = task.options.max_steps or settings.max_steps
         self.max_seconds = task.options.max_seconds or settings.max_seconds
@@ -162,12 +164,11 @@ class Runner:
             PerceiveRequest(frame_seq=frame.seq, source=self.task.options.map_source or "depth"), PerceiveResult)
         tc = time.perf_counter()
         candidates = perceived.candidates
-        shown = agentvln.sample_history(len(self.history), s.history_frames)
-        history = [self.history[i] for i in shown]
+        shown = [self.history[i] for i in agentvln.sample_history(len(self.history), s.history_frames)]
         self.skill_s = tc - t0
         self.policy_s = 0.0
-        record = await self._decision(frame, candidates, history)
-        self.history.append(frame.rgb)  # after the call, as the official evaluation does
+        record = await self._decision(frame, candidates, shown)
+        self.history.append((frame.seq, frame.rgb))  # after the call, as the official evaluation does
         self.task.decisions += 1
         total = time.perf_counter() - t0
         skill_s = self.skill_s + self.last_dispatch_s
@@ -198,19 +199,21 @@ class Runner:
                              body=self.settings.body, results=list(self.results), geometry=self.geometry, **extra)
 
     async def _decision(self, frame: CameraView, candidates: list[CandidateWaypoint],
-                        history: list[Any]) -> DecisionRecord:
+                        shown: list[tuple[int, np.ndarray]]) -> DecisionRecord:
         """Ask the policy (and answer its perception questions, up to the dialect's rounds), then move.
 
         The dialect says what to ask and which planner request follows; this makes the calls.
         """
         d = self.dialect
         view = View(instruction=self.task.instruction, rgb=frame.rgb, frame_seq=frame.seq, candidates=candidates,
-                    history=history, remaining_steps=max(1, self.max_steps - self.task.steps))
+                    history=[rgb for _, rgb in shown], remaining_steps=max(1, self.max_steps - self.task.steps))
         tools, images = await self._tool_list(), d.images(view)
         answers: list[str] = []
         queries: list[PerceptionQuery] = []
         for round_ in range(d.rounds + 1):
             prompt = d.prompt(view, answers)
+            if self.settings.record_inputs is not None:
+                await self._record_input(prompt, images, tools, frame.seq, [seq for seq, _ in shown], view, round_)
             raw = await self._ask(self._input(frame, candidates, prompt, images, system=d.system, tools=tools))
             parsed = d.parse(raw)
             question = d.question(parsed, frame.seq) if round_ < d.rounds else None
@@ -226,6 +229,23 @@ class Runner:
             record.queries = queries
         record.parsed, record.call, record.result = d.described(parsed), call, result
         return record
+
+    async def _record_input(self, prompt: str, images: list[np.ndarray], tools: list[dict[str, Any]] | None,
+                            seq: int, history: list[int], view: View, round_: int) -> None:
+        """The debug recording (``record_inputs``): the decision's ``ModelInput`` and its frames, lossless.
+
+        What the model is shown, as the dataset export writes it: the recording is read back with the
+        export's and the trainer's code (the parity test compares the token ids and pixel values).
+        """
+        d = self.dialect
+        current = f"frames/{seq:08d}{'' if images[-1] is view.rgb else '_shown'}.png"
+        inp = ModelInput(dialect="agentvln" if isinstance(d, agentvln.AgentVLNDialect) else "tools",
+                         instruction=self.task.instruction, candidates=candidate_pixels([c.pixel for c in view.candidates]),
+                         system=d.system, prompt=prompt, history=[f"frames/{s:08d}.png" for s in history],
+                         current=current, tools=tools)
+        folder = Path(self.settings.record_inputs or ".") / self.task.task_id
+        name = f"decision_{self.task.decisions:04d}" + (f"_{round_}" if round_ else "")
+        await asyncio.to_thread(_write_recording, folder, name, inp, list(zip(inp.frames, images, strict=True)))
 
     async def _answer(self, question: Question) -> str:
         """A QD-PCoT question answered in words; a pixel in it refers to this decision's frame."""
@@ -297,6 +317,17 @@ _RESULTS: dict[type[BaseModel], type[BaseModel]] = {NavigateRequest: NavigateRes
 """The result model of each planner request the loop sends."""
 _SKILLS: dict[type[BaseModel], str] = {NavigateRequest: "navigate", MoveRequest: "move", StopRequest: "stop"}
 """The planner skill each request goes to."""
+
+
+def _write_recording(folder: Path, name: str, inp: ModelInput, frames: list[tuple[str, np.ndarray]]) -> None:
+    """A recorded decision: its input as JSON, each frame once, as PNG (lossless: the pixels the model saw)."""
+    for ref, rgb in frames:
+        path = folder / ref
+        if not path.exists():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+                raise OSError(f"cannot write {path}")
+    (folder / f"{name}.json").write_text(inp.model_dump_json(indent=1))
 
 
 def _planar_pose(frame: CameraView) -> PlanarPose:

@@ -27,7 +27,13 @@ class BrainSettings(ServiceSettings):
     openai_retries: int = Field(default=3, ge=0, le=10)
     model_path: Path | None = Field(default=None, description="transformers: a local Qwen2.5-VL / Qwen3-VL folder")
     device: str = Field(default="auto", description="transformers: auto, cpu, cuda, cuda:1, ...")
-    history_max_pixels: int = Field(default=128 * 28 * 28, ge=28 * 28, description="transformers: per history frame")
+    current_max_pixels: int | None = Field(default=None, ge=0, description=(
+        "transformers: pixels of the current frame; unset: the checkpoint's (agentvln-training.json), else full "
+        "size; 0: full size"))
+    history_max_pixels: int | None = Field(default=None, ge=0, description=(
+        "transformers: pixels per history frame; unset: the checkpoint's, else full size (the official); 0: full size"))
+    max_length: int | None = Field(default=None, ge=0, description=(
+        "transformers: prompt tokens, truncated beyond; unset: the checkpoint's, else 4096 (the official); 0: none"))
     vision_cache_frames: int = Field(default=128, ge=0, le=100_000,
                                      description="transformers: frames whose vision features are kept (LRU; 0: off)")
     body: str = "sim"
@@ -45,6 +51,8 @@ class BrainSettings(ServiceSettings):
                                                "restarting), then fails; 0: fail at once")
     keep_finished: int = Field(default=1000, ge=1, description="finished tasks kept for `get`")
     keep_event_tasks: int = Field(default=64, ge=1, le=10_000, description="tasks whose events `events` can replay")
+    record_inputs: Path | None = Field(default=None, description=(
+        "debug: write each decision's model input here (<task>/decision_NNNN.json, frames as lossless PNG)"))
     event_frame_width: int = Field(default=320, ge=0, le=1920,
                                    description="decision events carry the frame as a JPEG this wide (0: none)")
 

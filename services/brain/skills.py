@@ -26,7 +26,7 @@ async def submit(request: SubmitRequest, ctx: SkillContext) -> Task:
         raise SkillError(BrainError.BAD_OPTIONS, f"unknown backend {request.options.backend!r}; known: "
                                                  f"{', '.join(backends.names())}")
     try:
-        return state.queue.new(request.instruction.strip(), request.options, request.episode_id)
+        return state.queue.new(request.instruction, request.options, request.episode_id)  # verbatim, as trained
     except OverflowError as exc:
         raise SkillError(BrainError.QUEUE_FULL, str(exc)) from None
 

@@ -42,9 +42,18 @@ __all__ = ["MAX_SEQ", "BrainError", "Count",
 
 
 class SubmitRequest(BaseModel):
-    instruction: str = Field(min_length=1, max_length=4000)
+    instruction: str = Field(min_length=1, max_length=4000,
+                             description="kept verbatim (the official prompt inserts it as given, as training does)")
     episode_id: str | None = Field(default=None, max_length=128, description="recorded with the task (evaluation)")
     options: TaskOptions = Field(default_factory=TaskOptions)
+
+    @field_validator("instruction")
+    @classmethod
+    def _not_blank(cls, value: str) -> str:
+        """Refused when blank; never stripped: the model must read the words it was trained on."""
+        if not value.strip():
+            raise ValueError("the instruction is blank")
+        return value
 
 
 class TaskRef(BaseModel):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import logging
 import os
 from pathlib import Path
 
@@ -11,9 +13,10 @@ import pytest
 from agentvln.services.brain.backends.base import DecisionInput
 from agentvln.services.brain.dialects.agentvln import PromptBuilder, parse
 from agentvln.services.brain.dialects.tools import DONE_TOOL, SYSTEM
+from agentvln.shared.model_input import InputBudgets
 
 try:
-    import torch  # noqa: F401
+    import torch
 except ImportError:  # pragma: no cover - the README install has the [vlm] extra
     if os.environ.get("CI"):
         raise
@@ -53,16 +56,64 @@ def test_the_tiny_model_loads_like_a_checkpoint(tiny_model: Path) -> None:
     assert {"config.json", "model.safetensors", "tokenizer.json", "processor_config.json"} <= files
 
 
-def test_images_go_in_prompt_order_with_smaller_history(policy) -> None:
+def test_images_go_in_prompt_order_at_full_size_by_default(policy) -> None:
+    """The official checkpoint's input: all nine frames at their own size, 4096-token truncation."""
+    assert policy.input_budgets == InputBudgets() and InputBudgets().max_length == 4096
     prompt = PromptBuilder().build("Walk to the sofa", [(320, 400)], history_frames=2)
     messages = policy.messages(_input(prompt, _frames(3)))
     parts = messages[-1]["content"]
     images = [p["image"] for p in parts if p["type"] == "image"]
     assert len(images) == 3 and parts[-1] == {"type": "text", "text": "."}
-    assert images[-1].size == (640, 480)  # the current frame at full resolution
-    assert all(im.size[0] * im.size[1] <= 128 * 28 * 28 for im in images[:2])
+    assert all(im.size == (640, 480) for im in images)
     with pytest.raises(ValueError, match="markers"):
         policy.messages(_input(prompt, _frames(2)))
+
+
+def test_smaller_history_budgets_come_from_the_checkpoint_and_a_setting_overriding_them_warns(
+        tiny_model: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    import shutil
+
+    from agentvln.services.brain.backends.transformers_vlm import TransformersPolicy, resolve_budgets
+    from agentvln.services.brain.settings import BrainSettings
+    from agentvln.shared.model_input import TRAINING_FILE
+
+    folder = tmp_path / "ckpt"
+    shutil.copytree(tiny_model, folder)
+    (folder / TRAINING_FILE).write_text(json.dumps({"history_max_pixels": 64 * 28 * 28, "max_length": 2048, "lr": 1}))
+    trained = InputBudgets(history_max_pixels=64 * 28 * 28, max_length=2048)
+    policy = TransformersPolicy(folder, device="cpu", max_new_tokens=4)
+    assert policy.input_budgets == trained
+    prompt = PromptBuilder().build("Walk to the sofa", [(320, 400)], history_frames=2)
+    images = [p["image"] for p in policy.messages(_input(prompt, _frames(3)))[-1]["content"] if p["type"] == "image"]
+    assert all(im.size[0] * im.size[1] <= 64 * 28 * 28 for im in images[:2]) and images[-1].size == (640, 480)
+    with caplog.at_level(logging.WARNING):
+        assert resolve_budgets(BrainSettings(model_path=folder)) == trained
+        assert not caplog.records
+        assert resolve_budgets(BrainSettings(model_path=folder, history_max_pixels=0, max_length=2048)) == \
+            InputBudgets(max_length=2048)
+    assert [r.getMessage().split(" ")[0] for r in caplog.records] == ["history_max_pixels"]
+    assert "not trained on" in caplog.records[0].getMessage()
+    assert resolve_budgets(BrainSettings(model_path=tiny_model)) == InputBudgets()  # not ours: the official
+
+
+def test_prompts_beyond_max_length_are_truncated_as_in_training(tiny_model: Path) -> None:
+    from agentvln.services.brain.backends.transformers_vlm import TransformersPolicy
+    from agentvln.training.train import encode
+
+    policy = TransformersPolicy(tiny_model, device="cpu", max_new_tokens=4, vision_cache_frames=0,
+                                budgets=InputBudgets(max_length=200))
+    # the current frame first: a cut inside an image is refused by the processor (in training too)
+    inp = _input("<image>." + " Walk past the sofa and the kitchen table" * 40, _frames(1))
+    ids = policy.model_inputs(inp)["input_ids"]
+    assert ids.shape[1] == 200
+    with pytest.raises(ValueError, match="max_length"):  # training would learn nothing from it: refused
+        encode(policy.processor, [*policy.messages(inp), {"role": "assistant", "content": "STOP"}],
+               InputBudgets(max_length=200))
+    short = _input("<image>. Walk past the sofa", _frames(1))
+    trained = encode(policy.processor, [*policy.messages(short), {"role": "assistant", "content": "STOP"}],
+                     InputBudgets(max_length=200))
+    n = policy.model_inputs(short)["input_ids"].shape[1]
+    assert torch.equal(trained["input_ids"][:, :n], policy.model_inputs(short)["input_ids"])
 
 
 def test_generation_runs_in_both_dialects_and_goes_through_the_parser(policy) -> None:

@@ -125,13 +125,15 @@ def test_same_logits_and_text_with_and_without_the_cache(tiny_model: Path, tools
 
 def test_cached_frames_are_not_resized_again(tiny_model: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from agentvln.services.brain.backends import transformers_vlm
+    from agentvln.shared import model_input
 
     policy = _policy(tiny_model)
     inp = _decisions(_frames(10))[-1]
     policy.generate(inp)
     resized: list[int] = []
-    real = transformers_vlm.fit_pixels
-    monkeypatch.setattr(transformers_vlm, "fit_pixels", lambda rgb, budget: resized.append(budget) or real(rgb, budget))
+    real = model_input.fit_pixels
+    for module in (transformers_vlm, model_input):  # the backend's misses and the shared chat turn
+        monkeypatch.setattr(module, "fit_pixels", lambda rgb, budget: resized.append(budget) or real(rgb, budget))
     policy.generate(inp)
     assert resized == [] and policy.last_call["encoded"] == 0 and policy.last_call["encode_s"] == 0.0
 

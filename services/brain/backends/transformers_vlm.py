@@ -1,9 +1,11 @@
 """Qwen2.5-VL / Qwen3-VL from a local folder through transformers, as the brain's policy.
 
-The prompt's ``<image>`` markers become image parts in order (history, then the current frame), as the
-official code builds its single user turn. History frames are downscaled to a smaller pixel budget
-than the current frame, which is what bounds the visual tokens of a 9-image prompt. Greedy decoding,
-128 new tokens (the official settings); bf16 on a GPU, fp32 on the CPU.
+The chat turn, the frames' pixel budgets and the truncation are ``shared/model_input.py``'s, the
+code the dataset export and ``agentvln train`` use: a checkpoint is shown at deployment what it was
+trained on. The budgets are the checkpoint's (``agentvln-training.json``, written by ``agentvln
+train``), else the official ones (every frame at its own size, 4096-token truncation); a brain
+setting overrides them, with a warning when that differs from training. Greedy decoding, 128 new
+tokens (the official settings); bf16 on a GPU, fp32 on the CPU.
 
 Consecutive decisions share most history frames, so each frame's vision-encoder output is cached by
 its content and pixel budget (``vlm/vision_cache.py``, ``vision_cache_frames`` entries, LRU): a frame
@@ -15,34 +17,22 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import math
 import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
 
 from agentvln.services.brain.backends.base import Backend, DecisionInput, PolicyReply, backends
 from agentvln.shared.contracts.brain import PolicyCallInfo
+from agentvln.shared.model_input import InputBudgets, chat_messages, fit_pixels, fitted, tokenize
 
 if TYPE_CHECKING:
     from agentvln.services.brain.settings import BrainSettings
 
 log = logging.getLogger(__name__)
 TEXT_KEYS = ("input_ids", "attention_mask", "mm_token_type_ids", "image_grid_thw")
-
-
-def fit_pixels(rgb: np.ndarray, max_pixels: int) -> Any:
-    """A PIL image no larger than ``max_pixels`` (aspect kept)."""
-    from PIL import Image
-
-    image = Image.fromarray(rgb)
-    w, h = image.size
-    if w * h > max_pixels:
-        scale = math.sqrt(max_pixels / (w * h))
-        image = image.resize((max(28, int(w * scale)), max(28, int(h * scale))), Image.BILINEAR)
-    return image
+__all__ = ["TransformersPolicy", "fit_pixels", "resolve_budgets"]  # fit_pixels: its home is shared/model_input
 
 
 class TransformersPolicy:
@@ -50,32 +40,29 @@ class TransformersPolicy:
     needs_depth = False  # a VLM is shown colour only
 
     def __init__(self, folder: Path, device: str = "auto", max_new_tokens: int = 128,
-                 current_max_pixels: int = 640 * 480, history_max_pixels: int = 128 * 28 * 28,
-                 vision_cache_frames: int = 128) -> None:
+                 budgets: InputBudgets | None = None, vision_cache_frames: int = 128) -> None:
         from agentvln.services.brain.vlm.loader import load_model, load_processor
 
         model, device = load_model(Path(folder), device)
-        self._setup(model, load_processor(Path(folder)), device, max_new_tokens, current_max_pixels,
-                    history_max_pixels, vision_cache_frames)
+        self._setup(model, load_processor(Path(folder)), device, max_new_tokens,
+                    budgets if budgets is not None else InputBudgets.of_checkpoint(Path(folder)) or InputBudgets(),
+                    vision_cache_frames)
 
     @classmethod
     def from_loaded(cls, model: Any, processor: Any, device: str, max_new_tokens: int = 128,
-                    current_max_pixels: int = 640 * 480, history_max_pixels: int = 128 * 28 * 28,
-                    vision_cache_frames: int = 128) -> TransformersPolicy:
+                    budgets: InputBudgets | None = None, vision_cache_frames: int = 128) -> TransformersPolicy:
         """A policy around a model and processor already in memory (benchmarks, tests)."""
         policy = cls.__new__(cls)
-        policy._setup(model, processor, device, max_new_tokens, current_max_pixels, history_max_pixels,
-                      vision_cache_frames)
+        policy._setup(model, processor, device, max_new_tokens, budgets or InputBudgets(), vision_cache_frames)
         return policy
 
-    def _setup(self, model: Any, processor: Any, device: str, max_new_tokens: int, current_max_pixels: int,
-               history_max_pixels: int, vision_cache_frames: int) -> None:
+    def _setup(self, model: Any, processor: Any, device: str, max_new_tokens: int, budgets: InputBudgets,
+               vision_cache_frames: int) -> None:
         from agentvln.services.brain.vlm.vision_cache import CachedVisionEncoder
 
         self.model, self.processor, self.device = model, processor, device
         self.max_new_tokens = max_new_tokens
-        self.current_max_pixels = current_max_pixels
-        self.history_max_pixels = history_max_pixels
+        self.input_budgets = budgets
         self.vision: CachedVisionEncoder | None = None
         if vision_cache_frames > 0:
             if CachedVisionEncoder.supports(model):
@@ -91,26 +78,16 @@ class TransformersPolicy:
         text = await asyncio.to_thread(self.generate, inp)
         return PolicyReply(text, PolicyCallInfo.model_validate(self.last_call))
 
-    def budgets(self, inp: DecisionInput) -> list[int]:
-        """Pixel budget per image: the current frame (last) at full budget, history frames smaller."""
-        n = len(inp.images)
-        return [self.current_max_pixels if i == n - 1 else self.history_max_pixels for i in range(n)]
+    def budgets(self, inp: DecisionInput) -> list[int | None]:
+        """Pixel budget per image: history frames, then the current frame (last)."""
+        return self.input_budgets.pixels(len(inp.images))
 
     def messages(self, inp: DecisionInput, images: Sequence[Any] | None = None) -> list[dict[str, Any]]:
-        """The chat turn; ``images`` overrides the resized frames (placeholders when only the text is rendered)."""
-        pieces = inp.prompt.split("<image>")
-        if len(pieces) - 1 != len(inp.images):
-            raise ValueError(f"the prompt has {len(pieces) - 1} <image> markers for {len(inp.images)} images")
+        """The chat turn (shared/model_input's, as training builds it); ``images`` overrides the fitted
+        frames (placeholders when only the text is rendered)."""
         if images is None:
-            images = [fit_pixels(rgb, budget) for rgb, budget in zip(inp.images, self.budgets(inp), strict=True)]
-        content: list[dict[str, Any]] = []
-        for i, text in enumerate(pieces):
-            if text:
-                content.append({"type": "text", "text": text})
-            if i < len(images):
-                content.append({"type": "image", "image": images[i]})
-        messages: list[dict[str, Any]] = [{"role": "system", "content": inp.system}] if inp.system else []
-        return [*messages, {"role": "user", "content": content}]
+            images = fitted(inp.images, self.input_budgets)
+        return chat_messages(inp.prompt, images, inp.system)
 
     def model_inputs(self, inp: DecisionInput) -> dict[str, Any]:
         """The keyword arguments of ``model.generate`` / ``model(...)`` for this decision (before decoding options)."""
@@ -139,9 +116,7 @@ class TransformersPolicy:
         return str(self.processor.decode(new, skip_special_tokens=True)).strip()
 
     def _processed(self, messages: list[dict[str, Any]], inp: DecisionInput) -> Any:
-        return self.processor.apply_chat_template(
-            messages, tools=inp.tools, add_generation_prompt=True, tokenize=True, return_dict=True,
-            return_tensors="pt").to(self.device)
+        return tokenize(self.processor, messages, self.input_budgets, tools=inp.tools).to(self.device)
 
     def _cached_inputs(self, inp: DecisionInput) -> dict[str, Any]:
         """Cached frames' features reused; only the misses resized, preprocessed and encoded (in one batch)."""
@@ -182,7 +157,8 @@ class TransformersPolicy:
             text = self.processor.apply_chat_template(self.messages(inp, [None] * len(frames)), tools=inp.tools,
                                                       add_generation_prompt=True, tokenize=False)
             grid_thw = torch.tensor([f.grid_thw for f in features], dtype=torch.long)
-            inputs = {k: v.to(self.device) for k, v in expand_prompt(self.processor, text, grid_thw).items()}
+            expanded = expand_prompt(self.processor, text, grid_thw, self.input_budgets.max_length)
+            inputs = {k: v.to(self.device) for k, v in expanded.items()}
             if check:
                 assert full is not None
                 self._checked = True
@@ -198,14 +174,34 @@ class TransformersPolicy:
         return {**inputs, "mm_encoder_outputs": self.vision.outputs(features)}
 
 
+def resolve_budgets(settings: BrainSettings) -> InputBudgets:
+    """The checkpoint's training budgets (else the official ones), each brain setting given overriding its
+    value - with a warning where that differs from what the checkpoint was trained with."""
+    assert settings.model_path is not None
+    trained = InputBudgets.of_checkpoint(settings.model_path)
+    budgets = (trained or InputBudgets()).model_copy()
+    for name, value in (("current_max_pixels", settings.current_max_pixels),
+                        ("history_max_pixels", settings.history_max_pixels), ("max_length", settings.max_length)):
+        if value is None:
+            continue
+        chosen = value or None  # 0: no limit
+        if trained is not None and getattr(trained, name) != chosen:
+            log.warning("%s is %s here but %s in training (%s): the model is shown inputs it was not trained on",
+                        name, chosen, getattr(trained, name), settings.model_path)
+        setattr(budgets, name, chosen)
+    return InputBudgets.model_validate(budgets.model_dump())
+
+
 def load(settings: BrainSettings) -> TransformersPolicy:
     """The model the settings name, for every task (the brain calls this on a worker thread, once)."""
     if settings.model_path is None:
         raise ValueError("the transformers backend needs AGENTVLN_BRAIN_MODEL_PATH")
     started = time.perf_counter()
-    policy = TransformersPolicy(settings.model_path, settings.device, history_max_pixels=settings.history_max_pixels,
+    budgets = resolve_budgets(settings)
+    policy = TransformersPolicy(settings.model_path, settings.device, budgets=budgets,
                                 vision_cache_frames=settings.vision_cache_frames)
-    log.info("model %s loaded on %s in %.1f s", settings.model_path, policy.device, time.perf_counter() - started)
+    log.info("model %s loaded on %s in %.1f s; budgets %s", settings.model_path, policy.device,
+             time.perf_counter() - started, budgets.model_dump())
     return policy
 
 

@@ -2,8 +2,10 @@
 
 Byte-exact templates A (candidates visible) and B (none), the same conjunction draw
 (``random.Random(42)`` per builder, continuing across episodes), history as ``<image>``
-placeholders, and the official parser with its fallbacks - so a checkpoint trained on
-AgentVLN-Instruct reads and writes exactly what it was trained on.
+placeholders, and the official parser with its fallbacks. The prompt's text is what training
+saw; the images, their pixel budgets and the truncation are ``shared/model_input.py``'s, which the
+dataset export, ``agentvln train`` and the transformers backend share (the parity test checks
+the token ids and pixel values of replayed training episodes are the export's).
 """
 
 from __future__ import annotations
@@ -66,8 +68,17 @@ class PromptBuilder:
     def __post_init__(self) -> None:
         self.rng = random.Random(self.seed)
 
-    def build(self, instruction: str, candidates: list[tuple[float, float]], history_frames: int) -> str:
-        """The user prompt; ``<image>`` marks where each history frame and then the current frame go."""
+    def draw(self) -> str:
+        """The next conjunction of this builder's sequence."""
+        return self.rng.choice(CONJUNCTIONS)
+
+    def build(self, instruction: str, candidates: list[tuple[float, float]], history_frames: int,
+              conjunction: str | None = None) -> str:
+        """The user prompt; ``<image>`` marks where each history frame and then the current frame go.
+
+        ``instruction`` goes in verbatim (the official code neither strips nor lower-cases it);
+        ``conjunction`` a drawn one (default: the next draw).
+        """
         template = TEMPLATE_A if candidates else TEMPLATE_B
         text = template.replace("<instruction>", instruction)
         if candidates:
@@ -76,7 +87,7 @@ class PromptBuilder:
             text = text.replace("<history>", IMAGE * history_frames)
         else:
             text = text.replace(_HISTORY_SENTENCE, "")
-        return text.replace("<conjunction>", self.rng.choice(CONJUNCTIONS))
+        return text.replace("<conjunction>", conjunction if conjunction is not None else self.draw())
 
 
 def sample_history(n: int, keep: int = 8) -> list[int]:

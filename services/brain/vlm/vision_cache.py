@@ -29,7 +29,7 @@ import numpy as np
 VERIFIED_MODEL_TYPES = frozenset({"qwen2_5_vl", "qwen3_vl"})
 
 
-def frame_key(rgb: np.ndarray, max_pixels: int) -> bytes:
+def frame_key(rgb: np.ndarray, max_pixels: int | None) -> bytes:
     """The cache key of one frame shown at one pixel budget: SHA-256 of its shape, dtype, budget and bytes.
 
     The budget is in the key because the same frame is encoded at the full budget while current and at
@@ -131,12 +131,13 @@ class CachedVisionEncoder:
         return {"image": self._output_type(**fields)}
 
 
-def expand_prompt(processor: Any, text: str, grid_thw: Any) -> dict[str, Any]:
+def expand_prompt(processor: Any, text: str, grid_thw: Any, max_length: int | None = None) -> dict[str, Any]:
     """The processor's text side without its image side: ``<|image_pad|>`` expanded per grid, tokenized.
 
     Mirrors ``ProcessorMixin.__call__`` with the processor's own ``replace_image_token``,
     ``get_text_with_replacements`` and ``create_mm_token_type_ids``, so cached frames need no
-    preprocessing (the backend checks once that it equals the processor's output).
+    preprocessing (the backend checks once that it equals the processor's output). ``max_length``
+    truncates as the processor's ``truncation=True, max_length=...`` does.
     """
     import torch
 
@@ -145,7 +146,9 @@ def expand_prompt(processor: Any, text: str, grid_thw: Any) -> dict[str, Any]:
     texts, _ = processor.get_text_with_replacements([text], replacements)
     tokenizer = processor.tokenizer
     bos = tokenizer.bos_token
-    encoded = tokenizer(texts, return_tensors="pt", add_special_tokens=not (bos is not None and text.startswith(bos)))
+    limit: dict[str, Any] = {"truncation": True, "max_length": max_length} if max_length is not None else {}
+    encoded = tokenizer(texts, return_tensors="pt", add_special_tokens=not (bos is not None and text.startswith(bos)),
+                        **limit)
     return {"input_ids": encoded["input_ids"], "attention_mask": encoded["attention_mask"],
             "mm_token_type_ids": torch.tensor(processor.create_mm_token_type_ids(encoded["input_ids"])),
             "image_grid_thw": grid_thw}
