@@ -104,14 +104,18 @@ def run(kind: str, reps: int, first_token: bool = False) -> dict[str, Any]:
     import torch
 
     from agentvln.services.brain.backends.transformers_vlm import TransformersPolicy
+    from agentvln.shared.model_input import InputBudgets
 
     model, processor, max_new, extra = build(kind)
     if first_token:
         max_new, extra = 1, {}
     for key, value in extra.items():  # forced lengths: the policy's generate passes only max_new_tokens
         setattr(model.generation_config, key, value)
-    cached = TransformersPolicy.from_loaded(model, processor, "cpu", max_new_tokens=max_new)
-    plain = TransformersPolicy.from_loaded(model, processor, "cpu", max_new_tokens=max_new, vision_cache_frames=0)
+    # the budgets the documented figures were measured at (the official default shows history at full size)
+    budgets = InputBudgets(history_max_pixels=128 * 28 * 28, current_max_pixels=640 * 480)
+    cached = TransformersPolicy.from_loaded(model, processor, "cpu", max_new_tokens=max_new, budgets=budgets)
+    plain = TransformersPolicy.from_loaded(model, processor, "cpu", max_new_tokens=max_new, budgets=budgets,
+                                           vision_cache_frames=0)
     assert cached.vision is not None
     previous, current = decisions(9)[7:]
     assert len(current.images) == 9

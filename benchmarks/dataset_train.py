@@ -74,7 +74,7 @@ def main() -> None:
         last[0] = now
 
     result = train(TrainConfig(model=tiny, data=chat, out=tmp / "ckpt", lr=2e-3, batch_size=4, max_steps=args.steps,
-                               save_every=10_000), on_step)
+                               save_every=10_000, history_max_pixels=128 * 28 * 28), on_step)  # as documented
     times.sort()
     print(f"tiny Qwen2.5-VL training (fp32 CPU, 8 history frames at 128x28x28 px + current 640x480, effective "
           f"batch 4): median {times[len(times) // 2]:.2f} s per optimizer step ({times[len(times) // 2] / 4:.2f} s "

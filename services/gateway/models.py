@@ -21,9 +21,10 @@ class TaskCreate(BaseModel):
     @field_validator("instruction")
     @classmethod
     def _not_blank(cls, value: str) -> str:
+        """Refused when blank, else passed on verbatim: the model reads the instruction as training gave it."""
         if not value.strip():
             raise ValueError("instruction is blank")
-        return value.strip()
+        return value
 
 
 class TaskLinks(BaseModel):

@@ -271,3 +271,22 @@ async def wait_until(predicate: Any, timeout: float = 10.0) -> None:
     while not predicate():
         assert asyncio.get_running_loop().time() < deadline, "timed out"
         await asyncio.sleep(0.01)
+
+
+@pytest.mark.parametrize("dialect", ["agentvln", "tools"])
+async def test_record_inputs_writes_each_decisions_model_input_and_its_frames_losslessly(tmp_path, dialect: str) -> None:
+    from agentvln.shared.model_input import ModelInput, read_frame
+
+    outputs = ([actions_text(["forward"])] * 2 + ["STOP"] if dialect == "agentvln" else
+               [tool_call("planner__move", action="forward", count=1)] * 2 + [tool_call("done")])
+    task, _ = await run(outputs, FakeServices(), record_inputs=tmp_path, dialect=dialect)
+    assert task.decisions == 3
+    folder = tmp_path / "t1"
+    inputs = [ModelInput.model_validate_json((folder / f"decision_{n:04d}.json").read_text()) for n in range(3)]
+    assert [i.history for i in inputs] == [[], ["frames/00000100.png"], ["frames/00000100.png", "frames/00000101.png"]]
+    shown = "_shown" if dialect == "tools" else ""  # the tools dialect's current frame has the markers drawn
+    assert [i.current for i in inputs] == [f"frames/{s:08d}{shown}.png" for s in (100, 101, 102)]
+    assert all(i.instruction == "Walk past the sofa and stop by the plant." and i.dialect == dialect for i in inputs)
+    assert inputs[0].candidates == [(10, 40), (30, 40), (50, 40)]
+    assert inputs[2].prompt.count("<image>") == 3 and (inputs[2].system is None) is (dialect == "agentvln")
+    assert np.array_equal(read_frame(folder / "frames/00000101.png"), np.full((48, 64, 3), 101, np.uint8))
