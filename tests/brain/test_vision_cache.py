@@ -152,8 +152,8 @@ def test_a_prompt_expansion_mismatch_falls_back_to_the_processor(tiny_model: Pat
 
     real = vision_cache.expand_prompt
 
-    def wrong(processor, text, grid_thw):  # noqa: ANN001, ANN202 - a stand-in with one token off
-        out = real(processor, text, grid_thw)
+    def wrong(processor, text, grid_thw, max_length=None):  # noqa: ANN001, ANN202 - a stand-in with one token off
+        out = real(processor, text, grid_thw, max_length)
         out["input_ids"] = out["input_ids"].clone()
         out["input_ids"][0, 0] += 1
         return out

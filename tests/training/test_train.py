@@ -113,3 +113,31 @@ def test_lora_trains_adapters_and_saves_a_plain_merged_checkpoint(tiny: Path, ch
     assert all(before[k].equal(after[k]) for k in before if k.startswith("visual."))
     changed = [k for k in before if k.startswith("model.") and not before[k].equal(after[k])]
     assert changed and all(k.endswith("proj.weight") for k in changed)  # only where the adapters were
+
+
+def test_samples_are_rebuilt_from_their_model_input_and_other_records_get_the_same_budgets(tmp_path: Path) -> None:
+    """An export record's turn comes from its ``model_input`` (the brain's code); another tool's chat
+    record has its image files fitted to the same budgets (history frames, then the current one last)."""
+    import cv2
+    import numpy as np
+
+    from agentvln.shared.model_input import InputBudgets, ModelInput
+    from agentvln.training.train import model_messages
+
+    for name in ("h.png", "c.png"):
+        cv2.imwrite(str(tmp_path / name), np.full((480, 640, 3), 7, np.uint8))
+    budgets = InputBudgets(history_max_pixels=64 * 28 * 28)
+    inp = ModelInput(instruction="Go. ", prompt="Seen: <image>. Now: <image>.", history=["h.png"], current="c.png")
+    plain = [{"role": "user", "content": [{"type": "text", "text": "Seen: "}, {"type": "image", "image": "h.png"},
+                                          {"type": "text", "text": ". Now: "}, {"type": "image", "image": "c.png"},
+                                          {"type": "text", "text": "."}]},
+             {"role": "assistant", "content": "STOP"}]
+    for record in ({"id": "a", "messages": plain, "model_input": inp.model_dump()}, {"id": "b", "messages": plain}):
+        messages = model_messages(record, tmp_path, budgets)
+        images = [c["image"] for c in messages[0]["content"] if c["type"] == "image"]
+        assert images[0].size[0] * images[0].size[1] <= 64 * 28 * 28 and images[1].size == (640, 480)
+        assert [c.get("text") for c in messages[0]["content"]] == ["Seen: ", None, ". Now: ", None, "."]
+        assert messages[-1] == {"role": "assistant", "content": "STOP"}
+    with pytest.raises(ValueError, match="cannot read image"):
+        model_messages({"id": "c", "messages": plain, "model_input": {**inp.model_dump(), "current": "gone.png"}},
+                       tmp_path, budgets)

@@ -22,7 +22,6 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-
 from agentvln.services.brain.backends.base import Backend, DecisionInput, PolicyReply, backends
 from agentvln.shared.contracts.brain import PolicyCallInfo
 from agentvln.shared.model_input import InputBudgets, chat_messages, fit_pixels, fitted, tokenize
