@@ -106,6 +106,7 @@ async def test_tasks_queue_and_cancel(client: SkillClient) -> None:
 
 @pytest.mark.parametrize(("skill", "request_", "code"), [
     ("brain/submit", {"instruction": ""}, "invalid_input"),
+    ("brain/submit", {"instruction": "  \n "}, "invalid_input"),  # blank: refused (a real one is kept verbatim)
     ("brain/submit", {}, "invalid_input"),
     ("brain/get", {"task_id": "nope"}, "unknown_task"),
     ("brain/cancel", {"task_id": "nope"}, "unknown_task"),
