@@ -40,10 +40,11 @@ def train(
     cotrain_ratio: Annotated[float | None, typer.Option(min=0, max=0.99, help="fraction of each epoch from it "
                                                                              "(default: all of it once per epoch)")] \
         = None,
-    current_max_pixels: Annotated[int | None, typer.Option(
-        min=28 * 28, help="pixels of the current frame (default: the brain's); the brain must be given the same")] = None,
-    history_max_pixels: Annotated[int | None, typer.Option(
-        min=28 * 28, help="pixels per history frame (default: the brain's); the brain must be given the same")] = None,
+    history_max_pixels: Annotated[int | None, typer.Option(min=784, help="pixels per history frame (default: full "
+                                                                         "size, the official); saved for the brain")] = None,
+    current_max_pixels: Annotated[int | None, typer.Option(min=784, help="pixels of the current frame (default: "
+                                                                         "full size)")] = None,
+    max_length: Annotated[int, typer.Option(min=64, help="tokens per sample, truncated beyond (the official)")] = 4096,
 ) -> None:
     """Vision encoder and merger frozen, AdamW + cosine, loss on the answer; resumable; `accelerate launch` for GPUs."""
     try:
@@ -58,7 +59,8 @@ def train(
                              max_steps=max_steps, warmup_ratio=warmup_ratio, weight_decay=weight_decay,
                              lora_rank=lora_rank, save_every=save_every, seed=seed, cotrain_data=cotrain_data,
                              cotrain_media=cotrain_media, cotrain_ratio=cotrain_ratio,
-                             **_given(current_max_pixels=current_max_pixels, history_max_pixels=history_max_pixels))
+                             history_max_pixels=history_max_pixels, current_max_pixels=current_max_pixels,
+                             max_length=max_length)
         Data(config).plan()
         if not (model / "config.json").is_file():
             raise ValueError(f"{model} is not a model folder (no config.json)")
@@ -81,8 +83,3 @@ def train(
     if not result["main"]:  # one summary per run, not one per process
         return
     out_console.print(f"{result['steps']} steps, loss {losses[0]:.3f} -> {losses[-1]:.3f}; checkpoint {out}")
-
-
-def _given(**options: int | None) -> dict[str, int]:
-    """The options set on the command line; the others keep TrainConfig's defaults."""
-    return {k: v for k, v in options.items() if v is not None}

@@ -116,11 +116,12 @@ def video_frames(path: Path, count: int) -> list[np.ndarray]:
     return frames
 
 
-def cotrain_messages(record: LlavaRecord, media_root: Path, image_max_pixels: int, frame_max_pixels: int,
+def cotrain_messages(record: LlavaRecord, media_root: Path, image_max_pixels: int | None,
+                     frame_max_pixels: int | None,
                      video_frames_count: int) -> list[dict[str, Any]]:
     """The LLaVA conversation as a chat: ``<image>`` in a human turn becomes the image parts there (all
     the frames, for a video); media without a placeholder go before the first human text, as in LLaVA."""
-    from agentvln.services.brain.backends.transformers_vlm import fit_pixels
+    from agentvln.shared.model_input import fit_pixels
 
     try:
         if record.video is not None:

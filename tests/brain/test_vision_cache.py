@@ -98,6 +98,7 @@ def test_only_verified_architectures_use_it() -> None:
 
 
 @pytest.mark.parametrize("tools", [False, True], ids=["agentvln", "tools"])
+@pytest.mark.timeout(360)  # 12 decisions, two models, four forwards each: minutes on a loaded 2-core machine
 def test_same_logits_and_text_with_and_without_the_cache(tiny_model: Path, tools: bool) -> None:
     cached, plain = _policy(tiny_model), _policy(tiny_model, frames=0)
     assert cached.vision is not None and plain.vision is None
@@ -125,13 +126,15 @@ def test_same_logits_and_text_with_and_without_the_cache(tiny_model: Path, tools
 
 def test_cached_frames_are_not_resized_again(tiny_model: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from agentvln.services.brain.backends import transformers_vlm
+    from agentvln.shared import model_input
 
     policy = _policy(tiny_model)
     inp = _decisions(_frames(10))[-1]
     policy.generate(inp)
     resized: list[int] = []
-    real = transformers_vlm.fit_pixels
-    monkeypatch.setattr(transformers_vlm, "fit_pixels", lambda rgb, budget: resized.append(budget) or real(rgb, budget))
+    real = model_input.fit_pixels
+    for module in (transformers_vlm, model_input):  # the backend's misses and the shared chat turn
+        monkeypatch.setattr(module, "fit_pixels", lambda rgb, budget: resized.append(budget) or real(rgb, budget))
     policy.generate(inp)
     assert resized == [] and policy.last_call["encoded"] == 0 and policy.last_call["encode_s"] == 0.0
 
@@ -150,8 +153,8 @@ def test_a_prompt_expansion_mismatch_falls_back_to_the_processor(tiny_model: Pat
 
     real = vision_cache.expand_prompt
 
-    def wrong(processor, text, grid_thw):  # noqa: ANN001, ANN202 - a stand-in with one token off
-        out = real(processor, text, grid_thw)
+    def wrong(processor, text, grid_thw, max_length=None):  # noqa: ANN001, ANN202 - a stand-in with one token off
+        out = real(processor, text, grid_thw, max_length)
         out["input_ids"] = out["input_ids"].clone()
         out["input_ids"][0, 0] += 1
         return out

@@ -89,8 +89,9 @@ def agreement(checkpoint: Path, chat: Path) -> dict[str, Any]:
     from agentvln.services.brain.dialects.agentvln import parse
 
     torch.set_num_threads(1)
-    policy = TransformersPolicy(checkpoint, "cpu", current_max_pixels=CURRENT_MAX_PIXELS,
-                                history_max_pixels=HISTORY_MAX_PIXELS)
+    policy = TransformersPolicy(checkpoint, "cpu")  # the budgets: the checkpoint's, as the brain reads them
+    trained = policy.input_budgets
+    assert (trained.current_max_pixels, trained.history_max_pixels) == (CURRENT_MAX_PIXELS, HISTORY_MAX_PIXELS)
     records = [json.loads(line) for line in (chat / "train.jsonl").read_text().splitlines()]
     same_kind = same = 0
     misses = []
@@ -136,8 +137,8 @@ def test_a_tiny_model_overfit_on_expert_episodes_drives_the_services_like_the_ex
     measured = time.monotonic()
 
     run = tmp_path / "eval"
-    brain = {"AGENTVLN_BRAIN_HISTORY_FRAMES": str(HISTORY), "AGENTVLN_BRAIN_HISTORY_MAX_PIXELS": str(HISTORY_MAX_PIXELS),
-             "AGENTVLN_BRAIN_CURRENT_MAX_PIXELS": str(CURRENT_MAX_PIXELS), "AGENTVLN_BRAIN_DEVICE": "cpu"}
+    # the image budgets are not set on the brain: it reads them from the checkpoint (agentvln-training.json)
+    brain = {"AGENTVLN_BRAIN_HISTORY_FRAMES": str(HISTORY), "AGENTVLN_BRAIN_DEVICE": "cpu"}
     _cli("eval", "--brain", "transformers", "--model", str(checkpoint), "--episodes", str(episodes),
          "--out", str(run), "--plots", "0", "--episode-timeout", "240", timeout=3000, env=brain)
     summary = json.loads((run / "results.json").read_text())["summary"]
