@@ -158,9 +158,14 @@ class Runner:
         t0 = time.perf_counter()
         # the colour the policy is shown (depth only for a policy that reads it); perception maps the same
         # frame, by number, from what the body published: the frame crosses the network once
+        needs_depth = self.policy.needs_depth
         observed: Observation = await self._call(
-            f"{s.body}/observe", ObserveRequest(depth=self.policy.needs_depth), Observation)
-        frame = observed.frame
+            f"{s.body}/observe", ObserveRequest(depth=needs_depth, rgb=s.observe_rgb, jpeg_quality=s.observe_jpeg_quality,
+                                                depth_encoding=s.observe_depth if needs_depth else None), Observation)
+        try:
+            frame = observed.decoded()  # arrays again, whatever observe_rgb / observe_depth fetched
+        except ValueError as exc:
+            raise TaskEnded(TaskState.FAILED, f"error: {s.body}/observe sent a frame that does not decode ({exc})") from None
         self.geometry = observed.state.geometry or self.geometry
         ta = time.perf_counter()
         perceived: PerceiveResult = await self._call(

@@ -33,6 +33,14 @@ class BrainSettings(ServiceSettings):
     history_max_pixels: int = Field(default=128 * 28 * 28, ge=28 * 28, description="transformers and openai: per history frame")
     vision_cache_frames: int = Field(default=128, ge=0, le=100_000,
                                      description="transformers: frames whose vision features are kept (LRU; 0: off)")
+    observe_rgb: Literal["raw", "jpeg", "png"] = Field(
+        default="raw", description="the colour `observe` fetches: raw (exact), jpeg at observe_jpeg_quality (about "
+                                   "a tenth of the bytes: for a body across a link), png (lossless)")
+    observe_jpeg_quality: int = Field(default=85, ge=1, le=100,
+                                      description="with observe_rgb=jpeg; 85 is the dataset export's quality")
+    observe_depth: Literal["float32", "uint16_mm_png", "uint16_mm_zstd"] = Field(
+        default="float32", description="the depth `observe` fetches for a policy that reads depth (rules, oracle): "
+                                       "float32 metres (exact) or millimetres (uint16, 1 mm, about a third of the bytes)")
     body: str = "sim"
     perception: str = "perception"
     planner: str = "planner"

@@ -14,10 +14,11 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, Discriminator, Field, Tag, ValidationInfo, field_validator, model_validator
 
 from agentvln.shared.contracts.fields import FiniteFloat
+from agentvln.shared.frames import DepthEncoding, EncodedFrame, RGBEncoding, encode_frame
 from agentvln.shared.messages import BodyGeometry, BodyState, CameraView, RGBDFrame
 
 __all__ = ["ActMotion", "ActRequest", "ActResult", "BodyCommand", "BodyError", "BodyGeometry", "BodyState", "CameraView",
-           "DriveOutcome", "DriveRequest", "DriveResult", "DrivenVelocity", "Observation", "ObserveRequest",
+           "DriveOutcome", "DriveRequest", "DriveResult", "DrivenVelocity", "EncodedFrame", "Observation", "ObserveRequest",
            "VelocityCommand", "observation"]
 
 
@@ -35,37 +36,80 @@ class BodyError(str, Enum):
 
 
 class ObserveRequest(BaseModel):
+    """What of the frame to send, and how: the defaults are the whole frame, exact (raw RGB, float32 depth).
+
+    Across a link a consumer asks for less (docs/deployment.md): ``rgb="jpeg"`` for a VLM, depth as
+    millimetres (``uint16_mm_png`` / ``uint16_mm_zstd``) or none. The reply is an ``EncodedFrame``
+    whenever anything but raw colour and float32 depth is asked; ``Observation.decoded()`` gives arrays.
+    """
+
     instances: bool = Field(default=False, description="also return per-pixel instance ids (simulator only)")
     depth: bool = Field(default=True, description="false: colour, pose and intrinsics only (what a VLM is shown)")
     seq: int | None = Field(default=None, ge=0, description="this frame, if the body still holds it (stale_frame "
                                                             "otherwise); default: the newest")
+    rgb: RGBEncoding = Field(default="raw", description="colour as raw bytes (exact), jpeg (lossy, jpeg_quality) or "
+                                                        "png (lossless)")
+    jpeg_quality: int = Field(default=85, ge=1, le=100, description="with rgb=jpeg: the JPEG quality (85: the dataset's)")
+    depth_encoding: DepthEncoding | None = Field(
+        default=None, description="none, float32 metres (exact), uint16_mm_png or uint16_mm_zstd (millimetres, "
+                                  "lossless at 1 mm; 0 = no reading); default: float32, or none with depth=false")
 
     @model_validator(mode="after")
-    def _instances_need_depth(self) -> ObserveRequest:
-        if self.instances and not self.depth:
+    def _consistent(self) -> ObserveRequest:
+        if not self.depth and self.depth_encoding not in (None, "none"):
+            raise ValueError(f"depth=false asks for no depth, depth_encoding={self.depth_encoding} for some: "
+                             "give one of them")
+        if self.instances and self.depth_mode == "none":
             raise ValueError("instances come with the depth frame: drop depth=false or instances=true")
         return self
 
+    @property
+    def depth_mode(self) -> DepthEncoding:
+        """The depth encoding asked for, ``depth`` and ``depth_encoding`` together."""
+        if self.depth_encoding is not None:
+            return self.depth_encoding
+        return "float32" if self.depth else "none"
+
+    @property
+    def encoded(self) -> bool:
+        """Whether the reply is an EncodedFrame (anything but raw colour with float32 or no depth)."""
+        return self.rgb != "raw" or self.depth_mode not in ("float32", "none")
+
 
 def _frame_kind(value: Any) -> str:
-    """A frame with depth is an RGBDFrame; one without is a CameraView (``observe {"depth": false}``)."""
-    has_depth = "depth" in value if isinstance(value, dict) else isinstance(value, RGBDFrame)
-    return "rgbd" if has_depth else "view"
+    """An EncodedFrame's colour is an encoded image; otherwise a frame with depth is an RGBDFrame, one
+    without a CameraView (``observe {"depth": false}``)."""
+    if isinstance(value, dict):
+        rgb = value.get("rgb")
+        if isinstance(rgb, dict) and "encoding" in rgb:
+            return "encoded"
+        return "rgbd" if "depth" in value else "view"
+    if isinstance(value, EncodedFrame):
+        return "encoded"
+    return "rgbd" if isinstance(value, RGBDFrame) else "view"
 
 
 class Observation(BaseModel):
-    frame: Annotated[Annotated[RGBDFrame, Tag("rgbd")] | Annotated[CameraView, Tag("view")],
-                     Discriminator(_frame_kind)]
+    frame: Annotated[Annotated[RGBDFrame, Tag("rgbd")] | Annotated[CameraView, Tag("view")]
+                     | Annotated[EncodedFrame, Tag("encoded")], Discriminator(_frame_kind)]
     state: BodyState
     categories: dict[int, str] | None = Field(default=None, description="instance id -> category, with instances")
+
+    def decoded(self) -> RGBDFrame | CameraView:
+        """The frame as arrays, whatever encoding it came in (ValueError on a malformed encoded frame)."""
+        return self.frame.decode() if isinstance(self.frame, EncodedFrame) else self.frame
 
 
 def observation(frame: RGBDFrame, state: BodyState, request: ObserveRequest,
                 categories: dict[int, str] | None = None) -> Observation:
-    """What a body answers ``observe`` with: the frame, or only its colour view when depth is not wanted."""
+    """What a body answers ``observe`` with: the frame as the request asks for it (both bodies use this)."""
+    if request.encoded:
+        return Observation(frame=encode_frame(frame, request.rgb, request.depth_mode, request.jpeg_quality,
+                                              instances=request.instances), state=state, categories=categories)
     if not request.instances and frame.instance is not None:
         frame = frame.model_copy(update={"instance": None})
-    return Observation(frame=frame if request.depth else frame.view(), state=state, categories=categories)
+    return Observation(frame=frame if request.depth_mode == "float32" else frame.view(), state=state,
+                       categories=categories)
 
 
 class ActRequest(BaseModel):

@@ -206,9 +206,30 @@ async def test_the_policy_is_shown_colour_only_unless_it_reads_depth(needs_depth
                     EventPublisher(None, settings.keys), PromptBuilder(), is_cancelled=lambda: False)
     await runner.run()
     (observe,) = [r for s, r in services.calls if s == "sim/observe"]
-    assert observe == ObserveRequest(depth=needs_depth)
+    assert isinstance(observe, ObserveRequest) and not observe.encoded  # by default: exact, raw colour
+    assert observe.depth is needs_depth and observe.depth_mode == ("float32" if needs_depth else "none")
     (frame,) = policy.frames
     assert isinstance(frame, RGBDFrame) is needs_depth and frame.seq == 100
+
+
+@pytest.mark.parametrize("needs_depth", [False, True])
+async def test_the_brain_fetches_the_encodings_its_settings_name_and_the_policy_gets_arrays(needs_depth: bool) -> None:
+    services = FakeServices()
+    settings = BrainSettings(_env_file=None, robot="unit", event_frame_width=0, observe_rgb="jpeg",  # type: ignore[call-arg]
+                             observe_jpeg_quality=70, observe_depth="uint16_mm_zstd")
+    policy = DepthReader(["STOP"])
+    policy.needs_depth = needs_depth
+    runner = Runner(Task(task_id="t1", instruction="Stop."), policy, services, settings,  # type: ignore[arg-type]
+                    EventPublisher(None, settings.keys), PromptBuilder(), is_cancelled=lambda: False)
+    await runner.run()
+    (observe,) = [r for s, r in services.calls if s == "sim/observe"]
+    assert isinstance(observe, ObserveRequest) and observe.rgb == "jpeg" and observe.jpeg_quality == 70
+    assert observe.depth_mode == ("uint16_mm_zstd" if needs_depth else "none")  # depth only for a depth reader
+    (frame,) = policy.frames
+    assert isinstance(frame, RGBDFrame) is needs_depth and isinstance(frame.rgb, np.ndarray)
+    assert np.abs(frame.rgb.astype(int) - 100).max() <= 2  # the fake's flat grey frame 100, through JPEG
+    if isinstance(frame, RGBDFrame):
+        assert np.array_equal(frame.depth, np.ones((48, 64), np.float32))  # 1 m is exact in millimetres
 
 
 async def test_every_event_is_its_kinds_record() -> None:

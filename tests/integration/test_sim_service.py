@@ -17,6 +17,7 @@ import zenoh
 
 from agentvln.services.sim.episodes import generate_split, save_episodes
 from agentvln.shared.codec import Encoding, decode
+from agentvln.shared.contracts.body import EncodedFrame, Observation
 from agentvln.shared.messages import BodyState, RGBDFrame
 from agentvln.shared.skills import SkillClient, SkillInputRejected, SkillReplyError
 from tests.conftest import Network, start_service
@@ -61,6 +62,28 @@ async def test_observe_gives_a_frame_with_intrinsics_and_pose(client: SkillClien
     assert {categories[i] for i in np.unique(ids) if i} >= {"floor", "wall"}
 
 
+async def test_observe_sends_the_encodings_asked_for(client: SkillClient) -> None:
+    """JPEG colour and millimetre depth decode back to the frame; the default reply is unchanged (raw, float32)."""
+    raw = await client.call("sim/observe", {}, encoding=Encoding.MSGPACK, timeout=20)
+    exact = RGBDFrame.model_validate(raw["frame"])
+    seq = exact.seq
+    for depth in ("uint16_mm_png", "uint16_mm_zstd"):
+        reply = Observation.model_validate(await client.call(
+            "sim/observe", {"seq": seq, "rgb": "jpeg", "jpeg_quality": 85, "depth_encoding": depth},
+            encoding=Encoding.MSGPACK, timeout=20))
+        assert isinstance(reply.frame, EncodedFrame) and reply.frame.depth is not None
+        assert reply.frame.rgb.encoding == "jpeg" and reply.frame.depth.encoding == depth
+        frame = reply.decoded()
+        assert isinstance(frame, RGBDFrame) and frame.seq == seq
+        assert np.abs(frame.rgb.astype(int) - exact.rgb).mean() < 4
+        good = (exact.depth > 0) & (exact.depth < 65.0)
+        assert np.abs(frame.depth[good] - exact.depth[good]).max() <= 0.0005 + 1e-6
+    view = Observation.model_validate(await client.call(
+        "sim/observe", {"seq": seq, "depth": False, "rgb": "png"}, encoding=Encoding.MSGPACK, timeout=20))
+    assert isinstance(view.frame, EncodedFrame) and view.frame.depth is None
+    assert np.array_equal(view.decoded().rgb, exact.rgb)
+
+
 async def test_primitives_move_and_turn(client: SkillClient) -> None:
     await client.call("sim/reset", {"scene_id": "apt1-000003"}, timeout=20)
     before = BodyState.model_validate((await client.call("sim/observe", {}, timeout=20))["state"])
@@ -101,6 +124,12 @@ async def test_episode_reset_and_truth(client: SkillClient, episodes_file) -> No
     ("sim/act", {"action": "jump"}, "invalid_input"),
     ("sim/drive", {"v": None, "omega": 0}, "invalid_input"),
     ("sim/reset", {}, "invalid_input"),
+    ("sim/observe", {"rgb": "webp"}, "invalid_input"),
+    ("sim/observe", {"rgb": "jpeg", "jpeg_quality": 0}, "invalid_input"),
+    ("sim/observe", {"rgb": "jpeg", "jpeg_quality": 101}, "invalid_input"),
+    ("sim/observe", {"depth_encoding": "uint8_cm"}, "invalid_input"),
+    ("sim/observe", {"depth": False, "depth_encoding": "uint16_mm_png"}, "invalid_input"),
+    ("sim/observe", {"depth_encoding": "none", "instances": True}, "invalid_input"),
     ("sim/reset", {"scene_id": "castle-1"}, "bad_reset"),
     ("sim/reset", {"scene_id": "apt1-000003", "pose": {"x": -5, "y": 0}}, "bad_reset"),
     ("sim/reset", {"episode_id": "no-such-episode"}, "unknown_episode"),

@@ -20,7 +20,8 @@ import pytest
 import zenoh
 
 from agentvln.services.robot import ros2
-from agentvln.shared.messages import Pose, estop_payload
+from agentvln.shared.contracts.body import EncodedFrame, Observation
+from agentvln.shared.messages import Pose, RGBDFrame, estop_payload
 from agentvln.shared.skills import SkillClient, SkillReplyError
 from tests.conftest import Network, start_service
 from tests.support import AGENTVLN, Proc, wait_for
@@ -124,6 +125,15 @@ async def test_frames_are_paired_with_odometry_and_perception_maps_them(robot: d
     with pytest.raises(SkillReplyError) as gone:
         await client.call("robot/observe", {"seq": seen["seq"] + 10**6}, timeout=5)
     assert gone.value.code == "stale_frame"
+    # across a link: the same held frame as JPEG colour and millimetre depth, decoded back into arrays
+    exact = RGBDFrame.model_validate(held["frame"])
+    encoded = Observation.model_validate(await client.call(
+        "robot/observe", {"seq": seen["seq"], "rgb": "jpeg", "depth_encoding": "uint16_mm_zstd"}, timeout=5))
+    assert isinstance(encoded.frame, EncodedFrame) and encoded.frame.rgb.encoding == "jpeg"
+    decoded = encoded.decoded()
+    assert isinstance(decoded, RGBDFrame) and np.abs(decoded.rgb.astype(int) - exact.rgb).mean() < 6
+    valid = np.isfinite(exact.depth) & (exact.depth > 0) & (exact.depth < 65.0)
+    assert np.abs(decoded.depth[valid] - exact.depth[valid]).max() <= 0.0005 + 1e-6
     grid = await client.call("perception/map", {}, timeout=20)
     assert grid["explored_m2"] > 4.0, grid["explored_m2"]
 
