@@ -5,6 +5,7 @@
     python -m tests.netns_probe task  --gateway URL --token T "go to the sofa"
     python -m tests.netns_probe rtt   --skill sim/observe -n 20   # call times across the link
     python -m tests.netns_probe answers --skill planner/navigate      # until it answers a describe
+    python -m tests.netns_probe observe --request '{"rgb": "jpeg"}' -n 20  # observe + decode times, bytes
 
 The Zenoh connection comes from the environment (``AGENTVLN_ZENOH_CONNECT``, ``AGENTVLN_ROBOT``)
 as for every service. Times are ``time.monotonic()``, which every namespace shares with the test.
@@ -99,6 +100,42 @@ def rtt(skill: str, n: int, describe: bool) -> int:
         took = asyncio.run(calls(session))
     _emit(skill=skill, n=n, median_ms=statistics.median(took) * 1000, min_ms=min(took) * 1000,
           max_ms=max(took) * 1000)
+    return 0
+
+
+def observe(skill: str, request: str, n: int) -> int:
+    """Call ``skill`` (an ``observe``) with ``request`` ``n`` times after one warm-up, each reply decoded
+    into arrays as the brain does: p50 / p95 of call and decode together, the decode alone, reply bytes."""
+    import asyncio
+    import statistics
+
+    from agentvln.shared.codec import Encoding, encode
+    from agentvln.shared.contracts.body import Observation, ObserveRequest
+    from agentvln.shared.skills import SkillClient
+
+    settings = ZenohSettings()
+    asked = ObserveRequest.model_validate_json(request)
+
+    async def calls(session: zenoh.Session) -> tuple[list[float], list[float], int]:
+        client = SkillClient(session, settings.keys)
+        size = len(encode(await client.call(skill, asked, output=Observation, timeout=30), Encoding.MSGPACK))
+        took, decode = [], []
+        for _ in range(n):
+            start = time.perf_counter()
+            reply = await client.call(skill, asked, output=Observation, timeout=30)
+            mid = time.perf_counter()
+            reply.decoded()
+            end = time.perf_counter()
+            took.append(end - start)
+            decode.append(end - mid)
+        return took, decode, size
+
+    with open_session(settings) as session:
+        took, decode, size = asyncio.run(calls(session))
+    ms = sorted(t * 1000 for t in took)
+    _emit(skill=skill, request=json.loads(request), n=n, p50_ms=round(statistics.median(ms), 2),
+          p95_ms=round(ms[min(len(ms) - 1, round(0.95 * (len(ms) - 1)))], 2),
+          decode_p50_ms=round(statistics.median(decode) * 1000, 2), reply_bytes=size)
     return 0
 
 
@@ -204,6 +241,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--skill", required=True)
     p.add_argument("-n", type=int, default=20)
     p.add_argument("--describe", action="store_true")
+    p = sub.add_parser("observe")
+    p.add_argument("--skill", default="sim/observe")
+    p.add_argument("--request", default="{}", help="the ObserveRequest, JSON")
+    p.add_argument("-n", type=int, default=20)
     p = sub.add_parser("answers")
     p.add_argument("--skill", action="append", required=True)
     p.add_argument("--timeout", type=float, default=60.0)
@@ -221,6 +262,8 @@ def main(argv: list[str] | None = None) -> int:
         return answers(args.skill, args.timeout)
     if args.what == "rtt":
         return rtt(args.skill, args.n, args.describe)
+    if args.what == "observe":
+        return observe(args.skill, args.request, args.n)
     return ready(args.gateway, args.timeout)
 
 
