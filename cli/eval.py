@@ -52,7 +52,9 @@ def evaluate(
         "--connect", "-c", show_default=False,
         help="router endpoint(s) of a running stack, comma separated: nothing is started here; eval waits "
              f"up to {ROUTER_WAIT_S:.0f} s for the router (then exits 1), and as long again for the services")] = None,
-    robots: Annotated[str | None, typer.Option(help="with --connect: robots to use, comma separated")] = None,
+    robots: Annotated[str | None, typer.Option(
+        help="with --connect: robots to use, comma separated (on one host or many: each takes the next episode; "
+             "one whose services vanish mid-episode is dropped and its episode run again on another)")] = None,
     namespace: NamespaceOpt = None,
 ) -> None:
     """Run every episode through the services (started here unless --connect) and write the results.
@@ -197,7 +199,7 @@ async def _run(config, episodes: list, episode_file: Path, out: Path, workers: i
                 if stack is not None and stack.revive(robot):
                     await _wait_live({robot: clients[robot]}, stack)
 
-            await run_all(clients, todo, config, episode_file, results, plots, done, before)
+            lost = await run_all(clients, todo, config, results, plots, done, before)
     finally:
         if session is not None:
             session.close()
@@ -205,7 +207,14 @@ async def _run(config, episodes: list, episode_file: Path, out: Path, workers: i
             stack.__exit__(None, None, None)
     wanted = {str(e.episode_id) for e in episodes}
     records = [r for k, r in results.records.items() if k in wanted]
-    return write_outputs(out, config, records, (len(todo), time.monotonic() - started))
+    summary = write_outputs(out, config, records, (len(todo), time.monotonic() - started))
+    for robot in lost:
+        err_console.print(f"robot {robot} was lost (its services left); its unfinished episode was queued again",
+                          highlight=False)
+    if unrun := len(wanted) - len(records):
+        fail(f"{unrun} episodes not run: every robot was lost ({', '.join(lost)}); rerun the same command to "
+             "resume", code=1)
+    return summary
 
 
 async def _open_session(settings, timeout: float = ROUTER_WAIT_S):  # noqa: ANN001, ANN202

@@ -42,9 +42,23 @@ def summary(config: RunConfig, records: list[EpisodeRecord], run: tuple[int, flo
         out[f"mean_{field}"] = float(np.mean([getattr(r, field) for r in records])) if records else 0.0
     out["mean_path_length"] = float(np.mean([r.metrics.path_length for r in scored])) if scored else 0.0  # type: ignore[union-attr]
     out["outcomes"] = dict(Counter(_outcome_class(r.outcome) for r in records).most_common())
+    out["robots"] = _per_robot(records)
+    out["reruns"] = sum(1 for r in records if r.reruns)
     if run and run[0] and run[1] > 0:
         out["last_invocation"] = {"episodes": run[0], "seconds": round(run[1], 1),
                                   "episodes_per_minute": run[0] / run[1] * 60}
+    return out
+
+
+def _per_robot(records: list[EpisodeRecord]) -> dict[str, dict[str, float]]:
+    """Per robot (a host, when each host has one): episodes, the seconds they took, and episodes per minute of
+    that busy time - a host's own throughput, whatever the others did."""
+    out: dict[str, dict[str, float]] = {}
+    for robot in sorted({r.robot for r in records}):
+        mine = [r for r in records if r.robot == robot]
+        busy = sum(r.wall_s for r in mine)
+        out[robot] = {"episodes": len(mine), "busy_s": round(busy, 1),
+                      "episodes_per_minute": round(len(mine) / busy * 60, 2) if busy > 0 else 0.0}
     return out
 
 

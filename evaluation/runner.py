@@ -4,6 +4,12 @@ Per episode, on one robot: `sim/reset` to the episode, `sim/truth` for the short
 `brain/submit` the instruction, wait for the task to end (`brain/get`), `brain/events` for every
 decision, `sim/truth` with the trajectory and the geodesic of each of its points, an optional
 top-down picture. Whatever goes wrong ends that episode with a recorded reason; the run goes on.
+
+The episode travels in ``sim/reset`` by content (the record itself, bounded by the contract), so a sim
+on another host needs no copy of the evaluator's file. An episode whose robot is lost on the way (a
+call fails for want of an answer and the robot's services have left liveliness: its host died, or
+its link) is not recorded: it goes back to the queue for another robot, and its record says which
+robots lost it (``reruns``); the lost robot takes no more episodes in this run.
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ from agentvln.shared.contracts.brain import (DecisionRecord, EventList, EventsRe
                                              SubmitRequest, TaskRef)
 from agentvln.shared.contracts.sim import ResetRequest, ResetResult, TopdownRequest, TopdownResult, Truth, TruthRequest
 from agentvln.shared.messages import Task, TaskOptions
-from agentvln.shared.skills import SkillCallError, SkillClient
+from agentvln.shared.skills import SkillCallError, SkillClient, SkillTimeout, SkillUnavailable
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +65,9 @@ class EpisodeRecord(BaseModel):
     episode_id: str
     scene_id: str
     instruction: str
-    robot: str
+    robot: str = Field(description="the robot that ran it to this record")
+    reruns: list[str] = Field(default_factory=list, description="robots lost while running it, in order; it was "
+                              "run again from its start on `robot` after each")
     outcome: str = Field(description="the task's reason (stop, budget: steps, ...) or what failed")
     task_state: str | None = None
     metrics: EpisodeMetrics | None = Field(default=None, description="None when the episode could not run")
@@ -77,15 +85,33 @@ class EpisodeRecord(BaseModel):
     plot: str | None = None
 
 
-async def run_episode(client: SkillClient, robot: str, episode: Episode, config: RunConfig, episodes_file: Path,
-                      plot_dir: Path | None) -> EpisodeRecord:
+TRANSPORT_ERRORS = (SkillUnavailable, SkillTimeout)
+"""Calls that got no answer: the robot may be gone (its host or link), not just failing."""
+SERVICES = frozenset({"sim", "perception", "planner", "brain"})
+
+
+class TransportFailure(Exception):
+    """An episode's call got no answer (``TRANSPORT_ERRORS``); ``record`` is what it had got so far."""
+
+    def __init__(self, record: EpisodeRecord, cause: SkillCallError) -> None:
+        super().__init__(str(cause))
+        self.record = record
+
+
+async def run_episode(client: SkillClient, robot: str, episode: Episode, config: RunConfig, plot_dir: Path | None,
+                      *, raise_transport: bool = False) -> EpisodeRecord:
+    """One episode's record; with ``raise_transport``, a call that got no answer raises ``TransportFailure``
+    instead (the caller tells a lost robot from a failing one)."""
     started = time.monotonic()
     record = EpisodeRecord(episode_id=str(episode.episode_id), scene_id=episode.scene_id,
                            instruction=episode.instruction.instruction_text, robot=robot, outcome="")
     try:
-        await _run(client, episode, config, episodes_file, plot_dir, record)
+        await _run(client, episode, config, plot_dir, record)
     except SkillCallError as exc:
         record.outcome = f"error: {exc}"
+        if raise_transport and isinstance(exc, TRANSPORT_ERRORS):
+            record.wall_s = time.monotonic() - started
+            raise TransportFailure(record, exc) from exc
     except Exception as exc:  # a harness bug must cost one episode, not the run
         log.exception("episode %s", episode.episode_id)
         record.outcome = f"error: {type(exc).__name__}: {exc}"
@@ -93,11 +119,12 @@ async def run_episode(client: SkillClient, robot: str, episode: Episode, config:
     return record
 
 
-async def _run(client: SkillClient, episode: Episode, config: RunConfig, episodes_file: Path,
-               plot_dir: Path | None, record: EpisodeRecord) -> None:
-    try:
-        await client.call("sim/reset", ResetRequest(episode_id=episode.episode_id, episodes_file=str(episodes_file)),
-                          output=ResetResult, timeout=120)
+async def _run(client: SkillClient, episode: Episode, config: RunConfig, plot_dir: Path | None,
+               record: EpisodeRecord) -> None:
+    try:  # by content: the sim may be on a host without episodes_file
+        await client.call("sim/reset", ResetRequest(episode=episode), output=ResetResult, timeout=120)
+    except TRANSPORT_ERRORS:
+        raise
     except SkillCallError as exc:
         record.outcome = f"reset failed: {exc}"
         return
@@ -236,10 +263,26 @@ class ResultLog:
             fh.write(record.model_dump_json() + "\n")
 
 
-async def run_all(clients: dict[str, SkillClient], episodes: list[Episode], config: RunConfig, episodes_file: Path,
-                  results: ResultLog, plots: int, on_done: Callable[[EpisodeRecord], None],
-                  before_episode: Callable[[str], Awaitable[None]] | None = None) -> None:
-    """Each robot takes the next waiting episode until none is left."""
+async def robot_lost(client: SkillClient, checks: int = 2, interval: float = 1.0) -> bool:
+    """Whether the robot's services have left liveliness (its host or link is gone): missing at every one of
+    ``checks`` looks ``interval`` s apart, so one slow liveliness reply on a busy machine does not drop a robot."""
+    for i in range(checks):
+        if i:
+            await asyncio.sleep(interval)
+        if SERVICES <= {ref.service for ref in await client.list_skills(timeout=2.0)}:
+            return False
+    return True
+
+
+async def run_all(clients: dict[str, SkillClient], episodes: list[Episode], config: RunConfig, results: ResultLog,
+                  plots: int, on_done: Callable[[EpisodeRecord], None],
+                  before_episode: Callable[[str], Awaitable[None]] | None = None) -> list[str]:
+    """Each robot takes the next waiting episode until none is left; the robots lost on the way.
+
+    An episode whose robot is lost (``robot_lost`` after a call got no answer) is queued again for the
+    others, and a worker stays while episodes are in flight, since a lost one may come back to the queue.
+    Episodes still waiting when every robot is lost stay unrecorded (a rerun of the command runs them).
+    """
     waiting = asyncio.Queue[Episode]()
     for ep in episodes:
         if str(ep.episode_id) not in results.records:
@@ -247,20 +290,48 @@ async def run_all(clients: dict[str, SkillClient], episodes: list[Episode], conf
     plot_dir = results.folder / "plots"
     plot_dir.mkdir(exist_ok=True)
     plotted = sum(1 for r in results.records.values() if r.plot)
+    lost_on: dict[str, list[str]] = {}
+    lost: list[str] = []
+    in_flight = 0
+    changed = asyncio.Condition()
+
+    async def next_episode() -> Episode | None:
+        async with changed:
+            await changed.wait_for(lambda: not waiting.empty() or in_flight == 0)
+            return None if waiting.empty() else waiting.get_nowait()
 
     async def worker(robot: str, client: SkillClient) -> None:
-        nonlocal plotted
-        while not waiting.empty():
-            ep = waiting.get_nowait()
-            if before_episode is not None:
-                await before_episode(robot)
-            want_plot = plotted < plots
-            plotted += want_plot
-            record = await run_episode(client, robot, ep, config, episodes_file, plot_dir if want_plot else None)
-            results.add(record)
-            on_done(record)
+        nonlocal plotted, in_flight
+        while (ep := await next_episode()) is not None:
+            in_flight += 1
+            try:
+                if before_episode is not None:
+                    await before_episode(robot)
+                want_plot = plotted < plots
+                plotted += want_plot
+                try:
+                    record = await run_episode(client, robot, ep, config, plot_dir if want_plot else None,
+                                               raise_transport=True)
+                except TransportFailure as failure:
+                    plotted -= want_plot
+                    if await robot_lost(client):
+                        log.warning("robot %s lost during episode %s (%s); queued again for the others", robot,
+                                    ep.episode_id, failure)
+                        lost.append(robot)
+                        lost_on.setdefault(str(ep.episode_id), []).append(robot)
+                        waiting.put_nowait(ep)
+                        return
+                    record = failure.record  # the robot is still there: an error of this episode
+                record.reruns = lost_on.get(record.episode_id, [])
+                results.add(record)
+                on_done(record)
+            finally:
+                in_flight -= 1
+                async with changed:
+                    changed.notify_all()
 
     await asyncio.gather(*(worker(robot, client) for robot, client in clients.items()))
+    return lost
 
 
 def dump_json(path: Path, value: Any) -> None:

@@ -3,7 +3,8 @@
 On disk (``.json.gz`` or ``.json``): ``{"episodes": [...]}`` with episode_id, scene_id,
 start_position, start_rotation, goals[{position, radius}], reference_path, info.geodesic_distance
 and instruction.instruction_text - positions in Habitat's y-up frame ``(x, z, -y)`` of ours and
-rotations as Habitat quaternions ``[x, y, z, w]``; this module is the only place that converts.
+rotations as Habitat quaternions ``[x, y, z, w]``; the element, ``Episode``, and the only conversions
+live in ``shared/contracts/episode.py`` (``sim/reset`` also takes an episode by content).
 
 Splits: ``train`` and ``val_seen`` use the train scenes (seeds from 0), with different episodes;
 ``val_unseen`` uses held-out scenes (seeds from 500000).
@@ -18,10 +19,10 @@ import os
 from collections import OrderedDict
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, Field, ValidationError
+from pydantic import BaseModel, ValidationError
 
 from agentvln.services.sim.generator import generate, scene_id_for, seed_of
 from agentvln.services.sim.instructions import generate_instruction, goal_candidates, goal_point
@@ -29,84 +30,16 @@ from agentvln.services.sim.navigation import NavGrid, path_length
 from agentvln.shared.files import AllowedFiles, read_bounded
 from agentvln.shared.geometry import subdivide
 from agentvln.services.sim.scene import Scene
+from agentvln.shared.contracts.episode import (SUCCESS_RADIUS, Episode, Goal, InstructionText, from_habitat,
+                                               habitat_rotation_to_yaw, to_habitat, yaw_to_habitat_rotation)
 
 Split = Literal["train", "val_seen", "val_unseen"]
 SPLIT_SCENE_SEED0: dict[str, int] = {"train": 0, "val_seen": 0, "val_unseen": 500_000}
 _SPLIT_STREAM = {"train": 1, "val_seen": 2, "val_unseen": 3}
-SUCCESS_RADIUS = 3.0
 MAX_EPISODE_FILE_BYTES = 512 * 1024 * 1024
 
 
-# -- Habitat conversion (the file boundary) ----------------------------------------------------
-
-def to_habitat(x: float, y: float, z: float = 0.0) -> list[float]:
-    return [float(x), float(z), float(-y)]
-
-
-def from_habitat(p: list[float]) -> tuple[float, float, float]:
-    return float(p[0]), float(-p[2]), float(p[1])
-
-
-def yaw_to_habitat_rotation(yaw: float) -> list[float]:
-    """Habitat agents face -z; our yaw is the heading in the x-y plane, counter-clockwise from +x."""
-    phi = yaw - math.pi / 2
-    return [0.0, math.sin(phi / 2), 0.0, math.cos(phi / 2)]
-
-
-def habitat_rotation_to_yaw(q: list[float]) -> float:
-    x, y, z, w = q
-    # the heading of the rotated -z axis, projected onto the floor
-    fx = -(2 * (x * z + w * y))
-    fz = -(1 - 2 * (x * x + y * y))
-    return math.atan2(-fz, fx)
-
-
-# -- the file format ---------------------------------------------------------------------------
-
-class Goal(BaseModel):
-    position: list[float] = Field(min_length=3, max_length=3)
-    radius: float = SUCCESS_RADIUS
-
-
-class InstructionText(BaseModel):
-    instruction_text: str = Field(min_length=1)
-    instruction_tokens: list[int] = Field(default_factory=list)
-
-
-class Episode(BaseModel):
-    """One R2R-CE episode (extra fields of other datasets are kept, not required)."""
-
-    model_config = {"extra": "allow"}
-
-    episode_id: int | str
-    trajectory_id: int | None = None
-    scene_id: str
-    start_position: list[float] = Field(min_length=3, max_length=3)
-    start_rotation: list[float] = Field(min_length=4, max_length=4)
-    goals: list[Goal] = Field(min_length=1)
-    reference_path: list[list[float]] = Field(default_factory=list)
-    instruction: InstructionText
-    info: dict[str, Any] = Field(default_factory=dict)
-
-    @property
-    def scene_key(self) -> str:
-        """The scene's id without directories or extension (``mp3d/x/x.glb`` -> ``x``)."""
-        return Path(self.scene_id).name.removesuffix(".glb").removesuffix(".json")
-
-    @property
-    def start(self) -> tuple[float, float, float]:
-        x, y, _ = from_habitat(self.start_position)
-        return x, y, habitat_rotation_to_yaw(self.start_rotation)
-
-    @property
-    def goal(self) -> tuple[float, float]:
-        x, y, _ = from_habitat(self.goals[0].position)
-        return x, y
-
-    @property
-    def reference(self) -> list[tuple[float, float]]:
-        return [from_habitat(p)[:2] for p in self.reference_path]
-
+# -- the file format (its element, Episode, is a shared contract) -------------------------------
 
 class EpisodeFile(BaseModel):
     model_config = {"extra": "allow"}
@@ -254,5 +187,6 @@ def scene_for(episode: Episode) -> Scene:
     return generate(seed_of(episode.scene_key))
 
 
-__all__ = ["Episode", "EpisodeFile", "EpisodeFiles", "generate_split", "load_episodes", "parse_episodes",
-           "save_episodes", "scene_episodes", "scene_for", "scene_id_for"]
+__all__ = ["SUCCESS_RADIUS", "Episode", "EpisodeFile", "EpisodeFiles", "generate_split", "load_episodes", "parse_episodes",
+           "save_episodes", "scene_episodes", "scene_for", "scene_id_for", "Goal", "InstructionText", "from_habitat",
+           "habitat_rotation_to_yaw", "to_habitat", "yaw_to_habitat_rotation"]

@@ -86,13 +86,15 @@ async def drive(request: DriveRequest, ctx: SkillContext) -> DriveResult:
 
 @skills.skill(tau=Tau.PLANNING)
 async def reset(request: ResetRequest, ctx: SkillContext) -> ResetResult:
-    """Load an episode or a scene and place the body (simulator only)."""
+    """Load an episode (by id from a file, or by content) or a scene and place the body (simulator only)."""
     state = _state(ctx)
 
     def run() -> ResetResult:
         world = state.world
         try:
-            if request.episode_id is not None:
+            if request.episode is not None:  # by content: validated (and size-bounded) by the contract
+                world.load_episode(request.episode)
+            elif request.episode_id is not None:
                 path = request.episodes_file or state.settings.episodes_file
                 if path is None:
                     raise SkillError(SimError.NO_EPISODES_FILE, "give episodes_file (none is configured)")

@@ -12,6 +12,7 @@ from enum import Enum
 from pydantic import BaseModel, Field, field_validator, model_validator
 
 from agentvln.shared.arrays import Blob, NDArray
+from agentvln.shared.contracts.episode import Episode
 from agentvln.shared.messages import BodyState
 
 
@@ -23,6 +24,11 @@ class SimError(str, Enum):
     BAD_RESET = "bad_reset"
     EPISODES_FILE_REFUSED = "episodes_file_refused"
     EPISODES_FILE_TOO_LARGE = "episodes_file_too_large"
+
+
+EPISODE_MAX_BYTES = 1024 * 1024
+"""The largest episode ``reset`` takes by content (as JSON): an R2R-CE record is a few KiB, an RxR one
+with its long instruction some tens; the bound keeps a peer from parking megabytes in the sim."""
 
 
 class Pose2D(BaseModel):
@@ -38,19 +44,35 @@ class Pose2D(BaseModel):
 
 
 class ResetRequest(BaseModel):
-    """Load an episode (by id, from ``episodes_file`` or the service's configured file), or a scene and pose."""
+    """Load an episode - by id from ``episodes_file`` (or the service's configured file), or by content
+    (``episode``: the record itself, for a sim on a host that has no copy of the evaluator's file) - or a
+    scene and pose."""
 
     episode_id: str | int | None = None
     episodes_file: str | None = Field(default=None, max_length=4096,
                                       description="R2R-CE .json(.gz) file under the service's episode folders "
                                                   "(absolute, or relative to one of them), or its configured file")
+    episode: Episode | None = Field(default=None, description="the episode itself (at most EPISODE_MAX_BYTES as "
+                                    "JSON); episode_id, if given, must be its id; no episodes_file with it")
     scene_id: str | None = Field(default=None, description="e.g. apt1-000042")
     pose: Pose2D | None = Field(default=None, description="with scene_id; default: a free spot near the centre")
 
+    @field_validator("episode")
+    @classmethod
+    def _bounded(cls, value: Episode | None) -> Episode | None:
+        if value is not None and (size := len(value.model_dump_json())) > EPISODE_MAX_BYTES:
+            raise ValueError(f"episode is {size} bytes as JSON; the limit is {EPISODE_MAX_BYTES}")
+        return value
+
     @model_validator(mode="after")
     def _one_target(self) -> ResetRequest:
-        if (self.episode_id is None) == (self.scene_id is None):
-            raise ValueError("give either episode_id or scene_id")
+        if self.episode is not None:
+            if self.scene_id is not None or self.episodes_file is not None:
+                raise ValueError("episode goes alone: no scene_id, no episodes_file")
+            if self.episode_id is not None and str(self.episode_id) != str(self.episode.episode_id):
+                raise ValueError("episode_id differs from the episode's own id")
+        elif (self.episode_id is None) == (self.scene_id is None):
+            raise ValueError("give either episode_id, episode or scene_id")
         if self.pose is not None and self.scene_id is None:
             raise ValueError("pose goes with scene_id")
         return self

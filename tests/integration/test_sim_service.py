@@ -93,6 +93,26 @@ async def test_episode_reset_and_truth(client: SkillClient, episodes_file) -> No
     assert truth["oracle_geodesic"] <= episode.info["geodesic_distance"] + 1e-6
 
 
+async def test_an_episode_sent_by_content_needs_no_file(client: SkillClient, episodes_file) -> None:
+    """What ``agentvln eval`` sends, for a sim on a host without the evaluator's file: an episode of another
+    split than the configured file's, so it can only have come from the request."""
+    _, configured = episodes_file
+    episode = next(e for _, es in generate_split("val_seen", 1, 1) for e in es)
+    episode = episode.model_copy(update={"episode_id": "by-content-1"})
+    assert str(episode.episode_id) not in {str(e.episode_id) for e in configured}
+    reset = await client.call("sim/reset", {"episode": episode.model_dump(mode="json")}, timeout=60)
+    assert reset["episode_id"] == "by-content-1" and reset["instruction"] == episode.instruction.instruction_text
+    truth = await client.call("sim/truth", {}, timeout=20)
+    assert truth["geodesic_to_goal"] == pytest.approx(episode.info["geodesic_distance"], abs=1e-3)
+    big = episode.model_dump(mode="json") | {"padding": "x" * (1 << 20)}
+    with pytest.raises(SkillInputRejected) as refused:  # over EPISODE_MAX_BYTES: refused before the sim runs it
+        await client.call("sim/reset", {"episode": big}, timeout=20)
+    assert "the limit is" in str(refused.value)
+    with pytest.raises(SkillInputRejected):  # a path beside the episode is refused, not half-used
+        await client.call("sim/reset", {"episode": episode.model_dump(mode="json"), "episodes_file": "/etc/passwd"},
+                          timeout=20)
+
+
 @pytest.mark.parametrize(("skill", "request_", "code"), [
     ("sim/act", {}, "invalid_input"),
     ("sim/act", {"forward": 0.25, "turn": 15}, "invalid_input"),
