@@ -37,7 +37,9 @@ def _run(bodies: Bodies, episodes: Path, out: Path, robots: list[str]) -> dict:
     summary = json.loads((out / "results.json").read_text())["summary"]
     return {"robots": len(robots), "episodes": summary["episodes"], "seconds": round(seconds, 1),
             "episodes_per_minute": round(summary["episodes"] / seconds * 60, 2), "per_robot": summary["robots"],
-            "sr": summary.get("sr")}
+            "sr": summary.get("sr"), "outcomes": summary["outcomes"],
+            "not_stopped": {e["episode_id"]: [e["robot"], e["outcome"][:200], round(e["wall_s"], 1)]
+                            for e in json.loads((out / "results.json").read_text())["episodes"] if e["outcome"] != "stop"}}
 
 
 def main() -> int:
