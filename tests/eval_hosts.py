@@ -86,10 +86,11 @@ class Bodies:
             if done.returncode != 0:
                 raise RuntimeError(f"{robot}/{service} not seen from the evaluator: {done.stdout}{done.stderr}")
 
-    def eval_args(self, episodes: Path, out: Path, robots: list[str] | None = None) -> list[str]:
+    def eval_args(self, episodes: Path, out: Path, robots: list[str] | None = None,
+                  extra: tuple[str, ...] = ()) -> list[str]:
         """``agentvln eval --connect`` on the evaluator's host over ``robots`` (all by default), oracle brain."""
         return [AGENTVLN, "eval", "--connect", f"tcp/127.0.0.1:{PORT}", "--robots", ",".join(robots or self.robots),
-                "--episodes", str(episodes), "--brain", "oracle", "--out", str(out), "--plots", "0"]
+                "--episodes", str(episodes), "--brain", "oracle", "--out", str(out), "--plots", "0", *extra]
 
     def close(self) -> None:
         self.topo.close()

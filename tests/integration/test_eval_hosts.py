@@ -39,6 +39,10 @@ ROBOTS = ("body-a", "body-b")
 EPISODES = 6
 ACTS = 8  # body-b's states seen: its first reset and a few acts (a task under way; an episode here is ~50 acts)
 EXCLUDED = {"robot", "reruns", "wall_s"}  # who ran it, and its time
+MAP = ("--map-source", "truth")
+"""The planner on the sim's navigability grid: with the map built from depth, what the planner sees depends on
+how far perception's background mapping has got when it plans (timing), and one run in four here differed by a
+step; the grid makes the oracle's episodes a function of the episode alone."""
 UNSHARED = {"latency", "seconds", "frame_seq"}
 """In the decision log: each decision's latencies and each recovery behaviour's time (timing), and the frame
 numbers the brain's calls name (the sim counts frames over its life: they depend on what it ran before)."""
@@ -111,7 +115,7 @@ def test_a_lost_host_s_episode_is_run_again_and_the_records_equal_a_single_host_
     states = logs / "body-b-states.jsonl"
     watcher = evaluator.start([PYTHON, "-m", "tests.netns_probe", "watch"], states, env("body-b"))
     wait_for(lambda: '"ready"' in watcher.output(), 120, "the body-b watcher", interval=0.1)
-    run = evaluator.start(hosts.eval_args(tmp_path / "episodes.json.gz", out), logs / "eval.log",
+    run = evaluator.start(hosts.eval_args(tmp_path / "episodes.json.gz", out, extra=MAP), logs / "eval.log",
                           {"AGENTVLN_ZENOH_LEASE_MS": LEASE_MS})
     wait_for(lambda: len(json_lines(states)) >= ACTS or not run.alive(), 600, "body-b to act in an episode",
              interval=0.05)
@@ -134,7 +138,7 @@ def test_a_lost_host_s_episode_is_run_again_and_the_records_equal_a_single_host_
     # loopback is its own (no other stack on this machine can take the stack's port)
     single = tmp_path / "single"
     done = evaluator.run([AGENTVLN, "eval", "--episodes", str(tmp_path / "episodes.json.gz"), "--brain", "oracle",
-                          "--out", str(single), "--plots", "0"], timeout=600)
+                          "--out", str(single), "--plots", "0", *MAP], timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     assert all(r["outcome"] == "stop" for r in _records(single).values()), done.stderr[-3000:]
     alone = _records(single)
