@@ -41,8 +41,8 @@ ACTS = 8  # body-b's states seen: its first reset and a few acts (a task under w
 EXCLUDED = {"robot", "reruns", "wall_s"}  # who ran it, and its time
 MAP = ("--map-source", "truth")
 """The planner on the sim's navigability grid: with the map built from depth, what the planner sees depends on
-how far perception's background mapping has got when it plans (timing), and one run in four here differed by a
-step; the grid makes the oracle's episodes a function of the episode alone."""
+how far perception's background mapping has got when it plans (timing), and one of five comparisons here differed
+by a step; the grid makes the oracle's episodes a function of the episode alone."""
 UNSHARED = {"latency", "seconds", "frame_seq"}
 """In the decision log: each decision's latencies and each recovery behaviour's time (timing), and the frame
 numbers the brain's calls name (the sim counts frames over its life: they depend on what it ran before)."""
