@@ -182,13 +182,15 @@ def reset(episode: str) -> None:
         asyncio.run(call(session))
 
 
-def task(gateway: str, token: str, instruction: str, timeout: float, episode: str | None) -> int:
+def task(gateway: str, token: str, instruction: str, timeout: float, episode: str | None,
+         backend: str | None = None) -> int:
     """Submit through the gateway and follow it to its end: prints the task as the gateway ends it."""
     if episode is not None:
         reset(episode)
     headers = {"Authorization": f"Bearer {token}"}
     with httpx.Client(base_url=gateway, headers=headers, timeout=15) as http:
-        reply = http.post("/v1/tasks", json={"instruction": instruction})
+        body: dict = {"instruction": instruction, **({"options": {"backend": backend}} if backend else {})}
+        reply = http.post("/v1/tasks", json=body)
         if reply.status_code != 202:
             _emit(error=f"refused {reply.status_code}: {reply.text[:300]}")
             return 1
@@ -236,6 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--token", required=True)
     p.add_argument("--timeout", type=float, default=180.0)
     p.add_argument("--episode", help="reset the simulator to this episode first")
+    p.add_argument("--backend", help="the task's brain backend (options.backend); default: the brain's")
     p.add_argument("instruction")
     p = sub.add_parser("rtt")
     p.add_argument("--skill", required=True)
@@ -257,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.what == "watch":
         return watch()
     if args.what == "task":
-        return task(args.gateway, args.token, args.instruction, args.timeout, args.episode)
+        return task(args.gateway, args.token, args.instruction, args.timeout, args.episode, args.backend)
     if args.what == "answers":
         return answers(args.skill, args.timeout)
     if args.what == "rtt":

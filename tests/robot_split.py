@@ -156,14 +156,15 @@ class Split:
         self.probe(self.server, "answers", *(f"--skill={skill}" for skill in skills), "--timeout", str(timeout),
                    timeout=timeout + 30)
 
-    def task_args(self, timeout: float) -> list[str]:
+    def task_args(self, timeout: float, backend: str | None = None) -> list[str]:
         """The probe's task: the body reset to the episode's start, then its instruction."""
         return ["task", "--gateway", self.gateway_url, "--token", TOKEN, "--timeout", str(timeout),
-                "--episode", str(self.episode.episode_id), self.episode.instruction.instruction_text]
+                "--episode", str(self.episode.episode_id), *(["--backend", backend] if backend else []),
+                self.episode.instruction.instruction_text]
 
-    def task(self, timeout: float = 240.0) -> dict[str, Any]:
+    def task(self, timeout: float = 240.0, backend: str | None = None) -> dict[str, Any]:
         """One task through the gateway on the server, to its end: the probe's final line."""
-        return self.probe(self.server, *self.task_args(timeout), timeout=timeout + 30)
+        return self.probe(self.server, *self.task_args(timeout, backend), timeout=timeout + 30)
 
     def start_task(self, log: Path, timeout: float = 240.0) -> Proc:
         """The same task, followed in the background (its JSON lines in ``log``)."""

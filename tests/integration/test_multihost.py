@@ -14,7 +14,6 @@ once the link is back the next task must succeed with nothing restarted.
 
 from __future__ import annotations
 
-import os
 import time
 from datetime import datetime
 from collections.abc import Iterator
@@ -48,14 +47,14 @@ def split(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Split]:
         assert leftovers(tag) == [], "namespaces left behind"
 
 
-def _succeeds(split: Split, tries: int = 3) -> dict:
+def _succeeds(split: Split, tries: int = 3, backend: str | None = None) -> dict:
     """A task succeeds, nothing failing on the way. The rules brain over a real-time velocity planner
     does not decide the same way twice (where a drive ends varies), so once in a while it runs out of
     steps before it finds the goal: that is the policy's end, not the system's, and another try is
     allowed; a task that ends in an error is not."""
     ends = []
     for _ in range(tries):
-        task = split.task()["task"]
+        task = split.task(backend=backend)["task"]
         ends.append(f"{task['state']}: {task.get('reason')}")
         if task["state"] == "succeeded":
             return task
@@ -147,19 +146,10 @@ def test_a_cut_link_stops_the_body_and_the_next_task_succeeds(split: Split, tmp_
     print(f"cut: body stopped after {took:.3f} s; task ended {final['ended'] - cut:.2f} s after the cut: {message}")
     assert split.dead() == []
     split.wait_across()
-    _succeeds(split)
+    _succeeds(split, backend="oracle")  # the system works again: a deterministic brain, not the rules one's luck
 
 
-# The robot side is opt-in: in a fresh-clone .ci/run (6b13ddc, 2026-12-18) the body stopped for its
-# commander at the kill, but after the robot's router came back the next task was not run within the
-# wait (the link across was not re-established in time); it passed in four runs before. Not yet
-# understood, so it does not gate CI: AGENTVLN_TEST_ROBOT_ROUTER_RESTART=1 runs it.
-ROBOT_RESTART = pytest.param("robot", marks=pytest.mark.skipif(
-    os.environ.get("AGENTVLN_TEST_ROBOT_ROUTER_RESTART") != "1",
-    reason="flaky once in CI: set AGENTVLN_TEST_ROBOT_ROUTER_RESTART=1 to run the robot router's restart"))
-
-
-@pytest.mark.parametrize("side", [ROBOT_RESTART, "server"])
+@pytest.mark.parametrize("side", ["robot", "server"])
 def test_a_killed_router_stops_the_body_and_after_its_restart_the_next_task_succeeds(
         split: Split, tmp_path: Path, side: str) -> None:
     cut, cut_wall, final, states = _drive_then(split, tmp_path, f"router-{side}", lambda: split.kill_router(side),
@@ -171,4 +161,4 @@ def test_a_killed_router_stops_the_body_and_after_its_restart_the_next_task_succ
           f"{message}")
     assert split.dead() == []
     split.wait_across()
-    _succeeds(split)
+    _succeeds(split, backend="oracle")  # the system works again: a deterministic brain, not the rules one's luck
