@@ -21,6 +21,7 @@ import httpx
 import numpy as np
 
 from agentvln.services.brain.backends.base import DecisionInput, PolicyReply, backends
+from agentvln.shared.model_input import content, fit_pixels
 
 if TYPE_CHECKING:
     from agentvln.services.brain.settings import BrainSettings
@@ -49,8 +50,6 @@ def fit(rgb: np.ndarray, max_pixels: int | None) -> np.ndarray:
     """The frame downscaled to ``max_pixels`` (None or 0: as it is), exactly as the transformers backend does."""
     if not max_pixels or rgb.shape[0] * rgb.shape[1] <= max_pixels:
         return rgb
-    from agentvln.services.brain.backends.transformers_vlm import fit_pixels
-
     return np.asarray(fit_pixels(rgb, max_pixels))
 
 
@@ -62,18 +61,12 @@ def user_content(prompt: str, images: list[np.ndarray], image_format: ImageForma
     transformers backend and the trainer do: a server applies only its own processor's bounds, so
     without this a served checkpoint would see full-size history frames it was not trained on.
     """
-    pieces = prompt.split("<image>")
-    if len(pieces) - 1 != len(images):
-        raise ValueError(f"the prompt has {len(pieces) - 1} <image> markers for {len(images)} images")
-    content: list[dict[str, Any]] = []
-    for i, text in enumerate(pieces):
-        if text:
-            content.append({"type": "text", "text": text})
-        if i < len(images):
-            budget = current_max_pixels if i == len(images) - 1 else history_max_pixels
-            url = data_url(fit(images[i], budget), image_format=image_format)
-            content.append({"type": "image_url", "image_url": {"url": url}})
-    return content
+    last = len(images) - 1
+    urls = [data_url(fit(rgb, current_max_pixels if i == last else history_max_pixels), image_format=image_format)
+            for i, rgb in enumerate(images)]
+    # the official structure from the one code that builds it; OpenAI's image part carries a URL
+    return [{"type": "image_url", "image_url": {"url": part["image"]}} if part["type"] == "image" else part
+            for part in content(prompt, urls)]
 
 
 class OpenAIPolicy:
