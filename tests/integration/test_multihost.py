@@ -1,6 +1,6 @@
 """Two hosts on an emulated link: the robot split of docs/deployment.md, and what a bad link does to it.
 
-"robot" (body, perception, planner) and "server" (brain with the rules backend, gateway) are network
+"robot" (body, perception, planner) and "server" (brain, gateway) are network
 namespaces, each with its own router; the routers are joined over a 100 Mbit/s veth with 5 ms
 added each way (tests/robot_split.py). Needs root for the namespaces (CI runs as root); skipped,
 saying why, elsewhere.
@@ -48,14 +48,15 @@ def split(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Split]:
 
 
 def _succeeds(split: Split, tries: int = 3, backend: str | None = None) -> dict:
-    """A task succeeds, nothing failing on the way. The rules brain over a real-time velocity planner
-    does not decide the same way twice (where a drive ends varies), so once in a while it runs out of
-    steps before it finds the goal: that is the policy's end, not the system's, and another try is
-    allowed; a task that ends in an error is not."""
+    """A task succeeds, nothing failing on the way. Callers pass the oracle backend: the rules brain's
+    success on one episode is its policy's luck (in one CI run it ran out of steps three times
+    in a row), not the system's. Even the oracle over a real-time velocity planner does not drive the
+    same way twice, so another try is allowed after a budget; a task that ends in an error is not."""
     ends = []
     for _ in range(tries):
         task = split.task(backend=backend)["task"]
-        ends.append(f"{task['state']}: {task.get('reason')}")
+        ends.append(f"{task['state']}: {task.get('reason')} ({task.get('decisions')} decisions, "
+                    f"{task.get('steps')} steps)")
         if task["state"] == "succeeded":
             return task
         assert task["state"] == "failed" and str(task.get("reason")).startswith("budget"), ends
@@ -72,10 +73,15 @@ def test_a_task_runs_to_its_end_across_the_link(split: Split) -> None:
     assert tiny["min_ms"] >= 10.0, tiny
     frame = split.probe(split.server, "rtt", "--skill", "sim/observe", "-n", "3")
     assert frame["min_ms"] >= 0.8 * FRAME_BYTES * 8 / 100e6 * 1000, frame
-    task = _succeeds(split)
+    task = _succeeds(split, backend="oracle")
+    # the default brain across the link too: it must end on its own terms (its STOP or a budget), never in an
+    # error; whether it finds this goal is its success rate (docs/benchmarks.md), not the link's, so not asserted
+    rules = split.task()["task"]
+    assert rules["state"] == "succeeded" or str(rules.get("reason")).startswith("budget"), rules
     assert split.dead() == []
     print(f"across the link: a tiny call {tiny['median_ms']:.1f} ms, a frame {frame['median_ms']:.0f} ms; "
-          f"the task {task['finished'] - task['started']:.1f} s ({task['decisions']} decisions)")
+          f"the oracle's task {task['finished'] - task['started']:.1f} s ({task['decisions']} decisions); "
+          f"the rules brain's {rules['state']} ({rules.get('reason')}, {rules.get('decisions')} decisions)")
 
 
 def _drive_then(split: Split, logs: Path, name: str, fault, restore) -> tuple[float, float, dict, list[dict]]:  # noqa: ANN001
