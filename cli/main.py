@@ -11,6 +11,7 @@ from agentvln.cli import (  # noqa: A004
     episodes,
     eval,
     navigate,
+    perception,
     record,
     router,
     secure,
@@ -37,6 +38,7 @@ app.add_typer(episodes.app, name="episodes")
 app.add_typer(eval.app, name="eval")
 app.add_typer(dataset.app, name="dataset")
 app.add_typer(secure.app, name="secure")
+app.add_typer(perception.app, name="perception")
 
 
 def _version(value: bool) -> None:

@@ -242,3 +242,4 @@ detectors: Registry[DetectorFactory | SettingsFactory] = Registry("detector", _f
 detectors.add("sim-instances", lambda: SimInstanceDetector(min_pixels=1))  # the skills filter by each request's min_pixels
 detectors.add("none", lambda: None)  # detect replies no_detector, measure by label is not answered
 detectors.lazy("owlv2", "agentvln.services.perception.openvocab:owlv2")  # torch imported only when chosen
+detectors.lazy("learned", "agentvln.services.perception.learned:learned")  # agentvln perception train's checkpoint

@@ -9,6 +9,7 @@ from pydantic import Field, field_validator, model_validator
 from pydantic_settings import SettingsConfigDict
 
 from agentvln.services.perception.detect import detectors
+from agentvln.services.perception.learned import check_checkpoint
 from agentvln.services.perception.openvocab import check_model_folder
 from agentvln.shared.config import ServiceSettings
 from agentvln.shared.registry import RegistryError
@@ -37,18 +38,23 @@ class PerceptionSettings(ServiceSettings):
     detector: str = Field(
         default="sim-instances",
         description="object detector behind detect and measure-by-label: sim-instances (the simulator's instance "
-                    "ids, a stand-in), owlv2 (open-vocabulary, from detector_model_path: for a real robot), none "
+                    "ids, a stand-in), learned (a segmentation network trained by agentvln perception train, from "
+                    "detector_model_path: RGB and depth only), owlv2 (open-vocabulary, from detector_model_path: for "
+                    "a real robot), none "
                     "(detect replies no_detector, measure by label is not answered), or module:Class, a class "
                     "implementing detect.Detector")
     detector_model_path: Path | None = Field(
         default=None, description="owlv2: a local OWLv2 folder (config.json, weights, tokenizer, "
-                                  "preprocessor_config.json); never a hub id")
+                                  "preprocessor_config.json); never a hub id. learned: the folder agentvln "
+                                  "perception train wrote (config.json, model.pt)")
     detector_device: str = Field(default="auto", description="owlv2: auto, cpu, cuda, cuda:1, ...")
-    detector_threshold: float = Field(default=0.2, ge=0.0, le=1.0, description="owlv2: least score of a detection")
+    detector_threshold: float = Field(default=0.2, ge=0.0, le=1.0,
+                                      description="owlv2, learned: least score of a detection (learned: the mean "
+                                                  "softmax over the component)")
     detector_nms_iou: float = Field(default=0.3, gt=0.0, le=1.0,
                                     description="owlv2: a box overlapping a better one of its label by more is "
                                                 "dropped (1: none dropped)")
-    detector_max_objects: int = Field(default=20, ge=1, le=200, description="owlv2: detections per call, best first")
+    detector_max_objects: int = Field(default=20, ge=1, le=200, description="owlv2, learned: detections per call, best first")
     detector_mask: Literal["depth", "box"] = Field(
         default="depth", description="owlv2: how a box becomes a mask: depth (the box's pixels near the depth of its "
                                      "centre) or box (every pixel of the box)")
@@ -77,7 +83,13 @@ class PerceptionSettings(ServiceSettings):
 
     @model_validator(mode="after")
     def _model_folder(self) -> PerceptionSettings:
-        """owlv2 needs its folder, checked now (no torch imported) so a wrong one stops the service at start-up."""
+        """owlv2 and learned need their folder, checked now (no torch imported) so a wrong one stops the service
+        at start-up."""
+        if self.detector == "learned":
+            if self.detector_model_path is None:
+                raise ValueError("detector learned needs detector_model_path (AGENTVLN_PERCEPTION_DETECTOR_MODEL_PATH): "
+                                 "the folder agentvln perception train wrote")
+            check_checkpoint(self.detector_model_path)
         if self.detector == "owlv2":
             if self.detector_model_path is None:
                 raise ValueError("detector owlv2 needs detector_model_path (AGENTVLN_PERCEPTION_DETECTOR_MODEL_PATH): "
