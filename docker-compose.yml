@@ -130,7 +130,11 @@ services:
     command: ["serve", "perception"]
     environment:
       <<: *env
-      # the camera's height above the floor: 1.25 m in the simulator, ~0.42 m on the Go2's head
+      # camera height, intrinsics and robot radius come from the body (body/info), not from here.
+      # A detector that does not read the simulator (learned, owlv2) reads its folder from ./models:
+      # name it in a docker-compose.override.yml (docs/deployment.md, "volumes")
+    volumes:
+      - ./models:/opt/agentvln/models:ro
     healthcheck:
       test: ["CMD", "python3", "-m", "agentvln.shared.probe", "perception/perceive"]
       interval: 10s

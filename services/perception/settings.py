@@ -74,6 +74,12 @@ class PerceptionSettings(ServiceSettings):
         except RegistryError as exc:
             raise ValueError(str(exc)) from None
 
+    @field_validator("detector_model_path", mode="before")
+    @classmethod
+    def _blank_is_none(cls, value: object) -> object:
+        """An empty variable (`X=` in a shell, `${X:-}` in compose) means no folder, not the working directory."""
+        return None if isinstance(value, str) and not value.strip() else value
+
     @field_validator("detector_prompt")
     @classmethod
     def _one_slot(cls, value: str) -> str:

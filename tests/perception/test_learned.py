@@ -92,6 +92,10 @@ def test_bad_folders_are_refused_by_the_settings(trained: tuple[Path, dict], tmp
         return str(err.value)
 
     assert "needs detector_model_path" in refused(None)
+    # compose passes an unset AGENTVLN_PERCEPTION_DETECTOR_MODEL_PATH as "": no folder, not the working directory
+    with pytest.raises(ValidationError, match="needs detector_model_path"):
+        PerceptionSettings(detector="learned", detector_model_path=" ")
+    assert PerceptionSettings(detector_model_path="").detector_model_path is None
     assert "is not a folder" in refused(tmp_path / "missing")
     empty = tmp_path / "empty"
     empty.mkdir()
