@@ -28,6 +28,12 @@ def train(
     epochs: Annotated[float, typer.Option(min=0.001, help="official code")] = _default("epochs"),
     max_steps: Annotated[int | None, typer.Option(min=1, help="optimizer steps (overrides epochs)")] = None,
     warmup_ratio: Annotated[float, typer.Option(min=0, max=0.99, help="paper")] = _default("warmup_ratio"),
+    lr_schedule: Annotated[str, typer.Option(help="cosine (paper) or constant after the warmup")] = _default(
+        "lr_schedule"),
+    vision: Annotated[str, typer.Option(help="frozen (encoder and merger: paper), merger (official code) or all "
+                                             "(a model trained from scratch)")] = _default("vision"),
+    cache_encoded: Annotated[bool, typer.Option(help="keep encoded samples in memory across epochs (small data "
+                                                     "sets)")] = _default("cache_encoded"),
     weight_decay: Annotated[float, typer.Option(min=0, help="on every parameter (official code)")] = _default(
         "weight_decay"),
     lora_rank: Annotated[int | None, typer.Option(min=1, help="LoRA on the language model (needs peft)")] = None,
@@ -46,7 +52,8 @@ def train(
                                                                          "full size)")] = None,
     max_length: Annotated[int, typer.Option(min=64, help="tokens per sample, truncated beyond (the official)")] = 4096,
 ) -> None:
-    """Vision encoder and merger frozen, AdamW + cosine, loss on the answer; resumable; `accelerate launch` for GPUs."""
+    """Vision encoder and merger frozen (by default), AdamW + cosine, loss on the answer; resumable; `accelerate
+    launch` for GPUs."""
     try:
         import torch  # noqa: F401
     except ImportError:
@@ -56,7 +63,8 @@ def train(
 
     try:
         config = TrainConfig(model=model, data=data, out=out, lr=lr, batch_size=batch_size, epochs=epochs,
-                             max_steps=max_steps, warmup_ratio=warmup_ratio, weight_decay=weight_decay,
+                             max_steps=max_steps, warmup_ratio=warmup_ratio, lr_schedule=lr_schedule,
+                             vision=vision, cache_encoded=cache_encoded, weight_decay=weight_decay,
                              lora_rank=lora_rank, save_every=save_every, seed=seed, cotrain_data=cotrain_data,
                              cotrain_media=cotrain_media, cotrain_ratio=cotrain_ratio,
                              history_max_pixels=history_max_pixels, current_max_pixels=current_max_pixels,

@@ -29,7 +29,7 @@ import logging
 import math
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
@@ -54,6 +54,16 @@ class TrainConfig(BaseModel):
     decay_norms_and_biases: bool = Field(default=True,
                                          description="decay every parameter (official code); False: matrices only")
     warmup_ratio: float = Field(default=0.03, ge=0, lt=1, description="linear warmup, then cosine (paper)")
+    lr_schedule: Literal["cosine", "constant"] = Field(
+        default="cosine", description="after the warmup: cosine to zero (paper) or constant (ours: short runs on "
+                                      "tiny data, where the cosine's tail learns nothing)")
+    vision: Literal["frozen", "merger", "all"] = Field(
+        default="frozen", description="what of the vision side trains: frozen (encoder and merger: paper), merger "
+                                      "(the official code's tune_mm_mlp), all (the encoder too; ours: a model "
+                                      "trained from scratch, whose random encoder is no prior)")
+    cache_encoded: bool = Field(default=False,
+                                description="keep every encoded sample in memory after its first epoch (ours: "
+                                            "small data sets; encoding is deterministic, so results are the same)")
     batch_size: int = Field(default=128, ge=1,
                             description="global batch over all processes (paper); accumulation makes up the rest")
     micro_batch: int = Field(default=1, ge=1, le=1, description="samples per forward (1: no padding; ours)")
@@ -161,8 +171,15 @@ def encode(processor: Any, messages: list[dict[str, Any]], budgets: InputBudgets
 
 
 def trainable(model: Any, config: TrainConfig) -> Any:
-    """Freeze the vision tower and its merger; optionally wrap the language model with LoRA."""
-    model.model.visual.requires_grad_(False)
+    """Freeze the vision side as ``config.vision`` says (by default all of it); optionally wrap the language
+    model with LoRA."""
+    visual = model.model.visual
+    visual.requires_grad_(config.vision == "all")
+    if config.vision == "merger":
+        # Qwen2.5-VL's merger; Qwen3-VL adds the deepstack mergers, which the official code trains with it
+        for name in ("merger", "deepstack_merger_list"):
+            if hasattr(visual, name):
+                getattr(visual, name).requires_grad_(True)
     if config.lora_rank:
         try:
             from peft import LoraConfig, get_peft_model
@@ -243,7 +260,7 @@ def train(config: TrainConfig, on_step: Callable[[int, int, float], None] | None
     """
     import torch
     from accelerate import Accelerator
-    from transformers import get_cosine_schedule_with_warmup
+    from transformers import get_constant_schedule_with_warmup, get_cosine_schedule_with_warmup
 
     from agentvln.services.brain.vlm.loader import load_model, load_processor
 
@@ -266,7 +283,9 @@ def train(config: TrainConfig, on_step: Callable[[int, int, float], None] | None
     model = trainable(model, config)
     total = config.max_steps or plan.total_steps(config.epochs)
     optimizer = torch.optim.AdamW(param_groups(model, config), lr=config.lr)
-    scheduler = get_cosine_schedule_with_warmup(optimizer, math.ceil(config.warmup_ratio * total), total)
+    warmup = math.ceil(config.warmup_ratio * total)
+    scheduler = (get_cosine_schedule_with_warmup(optimizer, warmup, total) if config.lr_schedule == "cosine"
+                 else get_constant_schedule_with_warmup(optimizer, warmup))
     model, optimizer = accelerator.prepare(model, optimizer)
     accelerator.register_for_checkpointing(scheduler)  # saved as custom_checkpoint_0.pkl
     start, history, lrs = 0, [], []
@@ -275,9 +294,18 @@ def train(config: TrainConfig, on_step: Callable[[int, int, float], None] | None
         progress = json.loads((state_dir / "progress.json").read_text())
         start, history, lrs = progress["step"], progress["losses"], progress.get("lrs", [])
         log.info("resuming at step %d of %d", start, total)
+    cache: dict[int, dict[str, Any]] = {}
+
+    def sample(index: int) -> dict[str, Any]:
+        if not config.cache_encoded:
+            return load_sample(data, processor, index)
+        if index not in cache:
+            cache[index] = load_sample(data, processor, index)
+        return cache[index]
+
     for step, indices in plan.steps(start, total, rank, world):
         lrs.append(scheduler.get_last_lr()[0])
-        loss_sum = _accumulate(accelerator, model, (load_sample(data, processor, i) for i in indices), accum)
+        loss_sum = _accumulate(accelerator, model, (sample(i) for i in indices), accum)
         accelerator.clip_grad_norm_(model.parameters(), config.grad_clip)
         optimizer.step()
         scheduler.step()

@@ -12,8 +12,11 @@ loss is near zero, then the checkpoint deployed twice:
   through the real services; its SR against the expert's (the rollouts that made the labels).
 
 The issue's targets are checked: SR within 10 points of the expert's, agreement >= 95 %, the last
-epoch's loss < 0.05; this recipe does not reach them yet, so the test reports them as an expected
-failure with the figures (a broken step of the path fails it outright). The image
+epoch's loss < 0.05. The recipe here (2 episodes, 70 epochs at batch 1, lr 2e-3 cosine, the paper's
+frozen vision side) reaches the loss and the agreement; the closed loop does not reach the expert's
+SR (the deployed agent leaves the expert's states within a few decisions, and a model that memorised
+87 states does not generalise), so the test ends as an expected failure with the figures, and a
+broken step of the path fails it outright (docs/benchmarks.md, "Overfit and deploy"). The image
 budgets and the history length are passed explicitly to every step, so training and deployment see
 the same inputs whatever the defaults are.
 """
@@ -33,17 +36,20 @@ pytest.importorskip("torch")
 
 from tests.support import run_cli  # noqa: E402
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+# about 5 minutes on an idle 2-core machine (the issue's 10); the bound leaves room for a loaded one
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
-EPISODES = int(os.environ.get("AGENTVLN_OVERFIT_EPISODES", "3"))  # train episodes of one scene
+EPISODES = int(os.environ.get("AGENTVLN_OVERFIT_EPISODES", "2"))  # train episodes of one scene (87 samples)
 HISTORY = 2  # history frames: export --history and the brain's AGENTVLN_BRAIN_HISTORY_FRAMES
 CURRENT_MAX_PIXELS = 640 * 480  # the current frame at its own size ...
 PROCESSOR_MAX_PIXELS = 224 * 224  # ... which the tiny model's image processor brings to 8 x 12 visual tokens
 HISTORY_MAX_PIXELS = 56 * 56  # a history frame: 2 x 2 visual tokens
-EPOCHS = int(os.environ.get("AGENTVLN_OVERFIT_EPOCHS", "10"))  # batch 1: one optimizer step per sample
+EPOCHS = int(os.environ.get("AGENTVLN_OVERFIT_EPOCHS", "70"))  # batch 1: one optimizer step per sample
 HIDDEN = int(os.environ.get("AGENTVLN_OVERFIT_HIDDEN", "128"))  # the tiny language model's width ...
 LAYERS = int(os.environ.get("AGENTVLN_OVERFIT_LAYERS", "2"))  # ... and depth
-LR = os.environ.get("AGENTVLN_OVERFIT_LR", "5e-3")
+LR = os.environ.get("AGENTVLN_OVERFIT_LR", "2e-3")  # cosine to zero: the last epochs settle the memorised answers
+VISION = os.environ.get("AGENTVLN_OVERFIT_VISION", "frozen")  # frozen (paper), merger or all
+SCHEDULE = os.environ.get("AGENTVLN_OVERFIT_SCHEDULE", "cosine")
 ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}  # 2 threads on a busy 2-core machine: several x slower
 
 
@@ -128,7 +134,8 @@ def test_a_tiny_model_overfit_on_expert_episodes_drives_the_services_like_the_ex
     _cli("train", "--model", str(tiny), "--data", str(chat), "--out", str(checkpoint), "--lr", LR,
          "--batch-size", "1", "--max-steps", str(EPOCHS * samples), "--warmup-ratio", "0.02",
          "--save-every", "100000", "--current-max-pixels", str(CURRENT_MAX_PIXELS),
-         "--history-max-pixels", str(HISTORY_MAX_PIXELS), timeout=3000)
+         "--history-max-pixels", str(HISTORY_MAX_PIXELS), "--vision", VISION, "--lr-schedule", SCHEDULE,
+         "--cache-encoded", timeout=3000)
     losses = json.loads((checkpoint / "trainer-state" / "progress.json").read_text())["losses"]
     final_loss = sum(losses[-samples:]) / samples  # the last epoch's mean
     trained = time.monotonic()
@@ -137,12 +144,22 @@ def test_a_tiny_model_overfit_on_expert_episodes_drives_the_services_like_the_ex
     measured = time.monotonic()
 
     run = tmp_path / "eval"
-    # the image budgets are not set on the brain: it reads them from the checkpoint (agentvln-training.json)
-    brain = {"AGENTVLN_BRAIN_HISTORY_FRAMES": str(HISTORY), "AGENTVLN_BRAIN_DEVICE": "cpu"}
+    # the image budgets are not set on the brain: it reads them from the checkpoint (agentvln-training.json).
+    # The services as the expert had them: candidates from the truth map (the labeller's), no planner recovery,
+    # and one primitive per decision (a label per step, as the data were made: official execution, interval 1)
+    brain = {"AGENTVLN_BRAIN_HISTORY_FRAMES": str(HISTORY), "AGENTVLN_BRAIN_DEVICE": "cpu",
+             "AGENTVLN_BRAIN_EXECUTION": "official", "AGENTVLN_BRAIN_PLAN_INTERVAL": "1",
+             "AGENTVLN_PLANNER_RECOVERY_ENABLED": "false"}
     _cli("eval", "--brain", "transformers", "--model", str(checkpoint), "--episodes", str(episodes),
-         "--out", str(run), "--plots", "0", "--episode-timeout", "240", timeout=3000, env=brain)
+         "--out", str(run), "--plots", "0", "--episode-timeout", "240", "--map-source", "truth", timeout=3000,
+         env=brain)
     summary = json.loads((run / "results.json").read_text())["summary"]
-    figures = {"episodes": len(data["tasks"]), "samples": samples, "hidden": HIDDEN, "layers": LAYERS, "lr": LR,
+    ends = [{"outcome": e["outcome"], "ne": round(e["metrics"]["ne"], 2), "steps": e["steps"],
+             "decisions": e["decisions"]} for e in map(json.loads, (run / "episodes.jsonl").read_text().splitlines())]
+    expert_steps = [t["total_steps"] for t in data["tasks"]]
+    figures = {"episodes": len(data["tasks"]), "samples": samples, "expert_steps": expert_steps, "ends": ends,
+               "hidden": HIDDEN, "layers": LAYERS, "lr": LR,
+               "vision": VISION, "schedule": SCHEDULE,
                "expert_sr": expert_sr, "sr": summary["sr"],
                "final_loss": final_loss, "first_loss": losses[0], "steps": len(losses), **agreed,
                "seconds": {"data": built - started, "train": trained - built, "agreement": measured - trained,
