@@ -15,8 +15,9 @@ The issue's targets are checked: SR within 10 points of the expert's, agreement 
 epoch's loss < 0.05. The recipe here (2 episodes, 70 epochs at batch 1, lr 2e-3 cosine, the paper's
 frozen vision side) reaches the loss and the agreement; the closed loop does not reach the expert's
 SR (the deployed agent leaves the expert's states within a few decisions, and a model that memorised
-87 states does not generalise), so the test ends as an expected failure with the figures, and a
-broken step of the path fails it outright (docs/benchmarks.md, "Overfit and deploy"). The image
+87 states does not generalise), so the test ends as an expected failure with the figures; a broken
+step of the path, or a loss or agreement short of its target, fails it outright (docs/benchmarks.md,
+"Overfit and deploy"). The image
 budgets and the history length are passed explicitly to every step, so training and deployment see
 the same inputs whatever the defaults are.
 """
@@ -171,10 +172,10 @@ def test_a_tiny_model_overfit_on_expert_episodes_drives_the_services_like_the_ex
     print(json.dumps(figures, indent=1))
     # the path itself must work: every episode scored, every sample decided, the loss well down
     assert summary["scored"] == len(data["tasks"]) and agreed["samples"] == samples, figures
-    assert final_loss < losses[0] / 3, figures
-    # the issue's targets; not reached yet by this recipe (docs/benchmarks.md, "Overfit and deploy"):
-    # an expected failure with the figures, so a recipe that reaches them turns the test green
-    targets = {"loss < 0.05": final_loss < 0.05, "agreement >= 95 %": agreed["agreement"] >= 0.95,
-               "SR within 10 points of the expert's": summary["sr"] >= expert_sr - 0.10}
-    if not all(targets.values()):
-        pytest.xfail(f"targets not met: {[k for k, ok in targets.items() if not ok]}; {json.dumps(figures)[:1500]}")
+    # the issue's targets that this recipe reaches (docs/benchmarks.md, "Overfit and deploy"): a regression fails
+    assert final_loss < 0.05, figures
+    assert agreed["agreement"] >= 0.95, figures
+    # the closed loop's is not reached yet: an expected failure with the figures, so a recipe (or data) that
+    # reaches it turns the test green
+    if summary["sr"] < expert_sr - 0.10:
+        pytest.xfail(f"target not met: SR within 10 points of the expert's; {json.dumps(figures)[:1500]}")
