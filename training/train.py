@@ -55,8 +55,7 @@ class TrainConfig(BaseModel):
                                          description="decay every parameter (official code); False: matrices only")
     warmup_ratio: float = Field(default=0.03, ge=0, lt=1, description="linear warmup, then cosine (paper)")
     lr_schedule: Literal["cosine", "constant"] = Field(
-        default="cosine", description="after the warmup: cosine to zero (paper) or constant (ours: short runs on "
-                                      "tiny data, where the cosine's tail learns nothing)")
+        default="cosine", description="after the warmup: cosine to zero (paper) or constant (ours)")
     vision: Literal["frozen", "merger", "all"] = Field(
         default="frozen", description="what of the vision side trains: frozen (encoder and merger: paper), merger "
                                       "(the official code's tune_mm_mlp), all (the encoder too; ours: a model "
