@@ -56,7 +56,7 @@ def test_the_detector_setting_is_checked_at_start() -> None:
     assert PerceptionSettings().detector == "sim-instances"
     assert PerceptionSettings(detector="none").detector == "none"
     assert PerceptionSettings(detector="tests.perception.helpers:CentreDetector").detector.endswith(":CentreDetector")
-    with pytest.raises(ValidationError, match="sim-instances, none, owlv2 or module:Class"):
+    with pytest.raises(ValidationError, match="sim-instances, none, owlv2, learned or module:Class"):
         PerceptionSettings(detector="grounding dino")
     with pytest.raises(ValueError, match="cannot be imported"):
         load_detector("tests.perception.no_such_module:Detector")
