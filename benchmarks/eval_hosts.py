@@ -24,7 +24,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from tests.eval_hosts import LEASE_MS, Bodies  # noqa: E402
-from tests.netns import leftovers, unavailable  # noqa: E402
+from tests.netns import unavailable  # noqa: E402
 
 
 def _run(bodies: Bodies, episodes: Path, out: Path, robots: list[str]) -> dict:
@@ -65,9 +65,7 @@ def main() -> int:
             one = _run(bodies, episodes, folder / "one", bodies.robots[:1])
             many = _run(bodies, episodes, folder / "many", bodies.robots)
         finally:
-            tag = bodies.topo.tag
-            bodies.close()
-            assert leftovers(tag) == []
+            assert bodies.close() == []
     print(json.dumps({"machine": {"cpus": os.cpu_count(), "load_1min": round(os.getloadavg()[0], 1),
                                   "python": platform.python_version()},
                       "hosts_ready_s": round(ready, 1), "one_host": one, f"{args.hosts}_hosts": many,

@@ -27,7 +27,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from tests.netns import Shape, leftovers, unavailable  # noqa: E402
+from tests.netns import Shape, unavailable  # noqa: E402
 from tests.robot_split import Split, json_lines  # noqa: E402
 from tests.support import wait_for  # noqa: E402
 
@@ -101,9 +101,7 @@ def main() -> int:
         if args.cut:
             report["cut"] = cut(split, logs)
     finally:
-        tag = split.topo.tag
-        split.close()
-        report["namespaces_left"] = leftovers(tag)
+        report["namespaces_left"] = split.close()
     print(json.dumps(report, indent=2))
     return 0
 

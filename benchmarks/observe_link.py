@@ -34,7 +34,7 @@ import numpy as np  # noqa: E402
 from agentvln.shared.codec import Encoding, decode, encode  # noqa: E402
 from agentvln.shared.contracts.body import Observation, ObserveRequest, observation  # noqa: E402
 from agentvln.shared.messages import BodyState, RGBDFrame  # noqa: E402
-from tests.netns import Shape, leftovers, unavailable  # noqa: E402
+from tests.netns import Shape, unavailable  # noqa: E402
 from tests.robot_split import Split  # noqa: E402
 
 VARIANTS: dict[str, dict] = {
@@ -112,9 +112,7 @@ def main() -> int:
         report["offline"] = offline(split.shape)
         report["load_after"] = list(os.getloadavg())
     finally:
-        tag = split.topo.tag
-        split.close()
-        report["namespaces_left"] = leftovers(tag)
+        report["namespaces_left"] = split.close()
     print(json.dumps(report, indent=2))
     return 0
 

@@ -92,5 +92,6 @@ class Bodies:
         return [AGENTVLN, "eval", "--connect", f"tcp/127.0.0.1:{PORT}", "--robots", ",".join(robots or self.robots),
                 "--episodes", str(episodes), "--brain", "oracle", "--out", str(out), "--plots", "0", *extra]
 
-    def close(self) -> None:
-        self.topo.close()
+    def close(self) -> list[str]:
+        """Everything removed; the namespaces left behind (``Topology.close``)."""
+        return self.topo.close()

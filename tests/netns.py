@@ -140,8 +140,9 @@ class Topology:
         wait_for(lambda: _said(proc, "listening"), 30, f"the relay in {host.role} to listen", interval=0.1)
         return proc
 
-    def close(self) -> None:
-        """Every process by its pid (last started first), then every namespace (their veths go with them)."""
+    def close(self) -> list[str]:
+        """Every process by its pid (last started first), then every namespace (their veths go with them).
+        Returns this topology's namespaces still present afterwards (none, unless a removal failed)."""
         for host in self.hosts.values():
             for proc in reversed(host.procs):
                 with contextlib.suppress(Exception):
@@ -150,6 +151,7 @@ class Topology:
             sh("ip", "netns", "del", host.ns, check=False)
         self.hosts.clear()
         self.links.clear()
+        return leftovers(self.tag)
 
 
 def _said(proc: Proc, text: str) -> bool:

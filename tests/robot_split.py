@@ -182,8 +182,9 @@ class Split:
         return [name for name, proc in {**self.services, **{f"router-{k}": v for k, v in self.routers.items()}}.items()
                 if not proc.alive()]
 
-    def close(self) -> None:
-        self.topo.close()
+    def close(self) -> list[str]:
+        """Everything removed; the namespaces left behind (``Topology.close``)."""
+        return self.topo.close()
 
 
 def _length(path: list[list[float]]) -> float:

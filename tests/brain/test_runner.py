@@ -196,15 +196,21 @@ class DepthReader(ReplayPolicy):
         return await super().decide(inp)
 
 
-@pytest.mark.parametrize("needs_depth", [False, True])
-async def test_the_policy_is_shown_colour_only_unless_it_reads_depth(needs_depth: bool) -> None:
+async def _run_depth_reader(needs_depth: bool, **settings: object) -> tuple[FakeServices, DepthReader]:
+    """One task to its STOP with a policy that does or does not read depth, under these brain settings."""
     services = FakeServices()
-    settings = BrainSettings(_env_file=None, robot="unit", event_frame_width=0)  # type: ignore[call-arg]
+    brain = BrainSettings(_env_file=None, robot="unit", event_frame_width=0, **settings)  # type: ignore[call-arg]
     policy = DepthReader(["STOP"])
     policy.needs_depth = needs_depth
-    runner = Runner(Task(task_id="t1", instruction="Stop."), policy, services, settings,  # type: ignore[arg-type]
-                    EventPublisher(None, settings.keys), PromptBuilder(), is_cancelled=lambda: False)
+    runner = Runner(Task(task_id="t1", instruction="Stop."), policy, services, brain,  # type: ignore[arg-type]
+                    EventPublisher(None, brain.keys), PromptBuilder(), is_cancelled=lambda: False)
     await runner.run()
+    return services, policy
+
+
+@pytest.mark.parametrize("needs_depth", [False, True])
+async def test_the_policy_is_shown_colour_only_unless_it_reads_depth(needs_depth: bool) -> None:
+    services, policy = await _run_depth_reader(needs_depth)
     (observe,) = [r for s, r in services.calls if s == "sim/observe"]
     assert isinstance(observe, ObserveRequest) and not observe.encoded  # by default: exact, raw colour
     assert observe.depth is needs_depth and observe.depth_mode == ("float32" if needs_depth else "none")
@@ -214,14 +220,8 @@ async def test_the_policy_is_shown_colour_only_unless_it_reads_depth(needs_depth
 
 @pytest.mark.parametrize("needs_depth", [False, True])
 async def test_the_brain_fetches_the_encodings_its_settings_name_and_the_policy_gets_arrays(needs_depth: bool) -> None:
-    services = FakeServices()
-    settings = BrainSettings(_env_file=None, robot="unit", event_frame_width=0, observe_rgb="jpeg",  # type: ignore[call-arg]
-                             observe_jpeg_quality=70, observe_depth="uint16_mm_zstd")
-    policy = DepthReader(["STOP"])
-    policy.needs_depth = needs_depth
-    runner = Runner(Task(task_id="t1", instruction="Stop."), policy, services, settings,  # type: ignore[arg-type]
-                    EventPublisher(None, settings.keys), PromptBuilder(), is_cancelled=lambda: False)
-    await runner.run()
+    services, policy = await _run_depth_reader(needs_depth, observe_rgb="jpeg", observe_jpeg_quality=70,
+                                               observe_depth="uint16_mm_zstd")
     (observe,) = [r for s, r in services.calls if s == "sim/observe"]
     assert isinstance(observe, ObserveRequest) and observe.rgb == "jpeg" and observe.jpeg_quality == 70
     assert observe.depth_mode == ("uint16_mm_zstd" if needs_depth else "none")  # depth only for a depth reader

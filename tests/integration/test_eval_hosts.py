@@ -28,7 +28,7 @@ from typing import Any
 import pytest
 
 from tests.eval_hosts import LEASE_MS, Bodies, env
-from tests.netns import AGENTVLN, PYTHON, leftovers, unavailable
+from tests.netns import AGENTVLN, PYTHON, unavailable
 from tests.robot_split import json_lines
 from tests.support import wait_for
 
@@ -67,9 +67,7 @@ def hosts(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Bodies]:
         assert tuple(bodies.robots) == ROBOTS
         yield bodies
     finally:
-        tag = bodies.topo.tag
-        bodies.close()
-        assert leftovers(tag) == [], "namespaces left behind"
+        assert bodies.close() == [], "namespaces left behind"
 
 
 def _records(out: Path) -> dict[str, dict[str, Any]]:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.netns import Shape, leftovers, unavailable
+from tests.netns import Shape, unavailable
 from tests.robot_split import Split, json_lines
 from tests.support import wait_for
 
@@ -42,9 +42,7 @@ def split(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Split]:
         split.start_services()
         yield split
     finally:
-        tag = split.topo.tag
-        split.close()
-        assert leftovers(tag) == [], "namespaces left behind"
+        assert split.close() == [], "namespaces left behind"
 
 
 def _succeeds(split: Split, tries: int = 3, backend: str | None = None) -> dict:
