@@ -147,6 +147,17 @@ def test_only_holders_of_the_profiles_certificates_connect(secure: tuple[Secure,
     assert not _opens(profile.settings("cli").model_copy(update={"zenoh_config_file": no_cert}))
 
 
+def _put_until_seen(session: zenoh.Session, key: str, payload: bytes, seen: list[tuple[str, bytes]],
+                    what: str) -> None:
+    """Put until the watcher has it: a put is fire-and-forget, and one made before the router has the
+    watcher's subscription is dropped (the same put again, every 50 ms, is harmless)."""
+    def arrived() -> bool:
+        session.put(key, payload, encoding="application/json")
+        return any(k == key for k, _ in seen)
+
+    wait_for(arrived, 10, what)
+
+
 def test_the_acl_refuses_a_rogue_while_the_services_work(secure: tuple[Secure, Network], tmp_path: Path) -> None:
     profile, net = secure
     keys = profile.keys
@@ -173,6 +184,9 @@ def test_the_acl_refuses_a_rogue_while_the_services_work(secure: tuple[Secure, N
                     _rogue_add(thief, keys.skill("sim", "observe"), hits),
                     rogue.liveliness().declare_token(keys.alive("demo", "add", str(rogue.zid()))),
                     thief.liveliness().declare_token(keys.alive("sim", "observe", str(thief.zid())))]
+        # the subscription must reach the router before the forgeries: a put before it is dropped, ACL or not
+        ready = keys.task_event("ready")
+        _put_until_seen(brain, ready, b'{"ready": 1}', seen, "the watcher's subscription")
         forged = b'{"engaged": true}'
         for session in (rogue, thief):
             session.put(keys.estop, forged, encoding="application/json")
@@ -180,9 +194,8 @@ def test_the_acl_refuses_a_rogue_while_the_services_work(secure: tuple[Secure, N
             session.put(keys.body_velocity, b'{"v": 0.5, "omega": 0, "seq": 1}', encoding="application/json")
             session.put(keys.task_event("forged"), b'{"forged": 1}', encoding="application/json")
         # the real ones, after the forgeries: once these arrive, the forgeries would have
-        gateway.put(keys.estop, b'{"engaged": false}', encoding="application/json")
-        brain.put(keys.task_event("real"), b'{"real": 1}', encoding="application/json")
-        wait_for(lambda: {k for k, _ in seen} >= {keys.estop, keys.task_event("real")}, 10, "the real puts")
+        _put_until_seen(gateway, keys.estop, b'{"engaged": false}', seen, "the gateway's e-stop")
+        _put_until_seen(brain, keys.task_event("real"), b'{"real": 1}', seen, "the brain's task event")
         for _ in range(3):
             assert client.call_sync("demo/add", {"a": 2, "b": 40}, timeout=10)["sum"] == 42
         # a raw get without the replier check: only the demo service answers
@@ -196,7 +209,7 @@ def test_the_acl_refuses_a_rogue_while_the_services_work(secure: tuple[Secure, N
 
         assert hits == []  # no query was routed to a rogue queryable
         assert not [t for t in tokens if t.endswith((str(rogue.zid()), str(thief.zid())))]
-        assert [p for k, p in seen if k == keys.estop] == [b'{"engaged": false}']
+        assert {p for k, p in seen if k == keys.estop} == {b'{"engaged": false}'}
         assert all(b"forged" not in p for k, p in seen if k == keys.body_state)
         assert not [k for k, _ in seen if k == keys.body_velocity or "forged" in k]
         for entity in entities:
