@@ -199,7 +199,8 @@ async def _run(config, episodes: list, episode_file: Path, out: Path, workers: i
                 if stack is not None and stack.revive(robot):
                     await _wait_live({robot: clients[robot]}, stack)
 
-            lost = await run_all(clients, todo, config, results, plots, done, before)
+            lost = await run_all(clients, todo, config, results, plots, done, before,
+                                 lost_window=settings.zenoh_lease_ms / 1000 + 1.0)  # tokens outlive a lease
     finally:
         if session is not None:
             session.close()

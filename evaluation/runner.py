@@ -263,24 +263,34 @@ class ResultLog:
             fh.write(record.model_dump_json() + "\n")
 
 
-async def robot_lost(client: SkillClient, checks: int = 2, interval: float = 1.0) -> bool:
-    """Whether the robot's services have left liveliness (its host or link is gone): missing at every one of
-    ``checks`` looks ``interval`` s apart, so one slow liveliness reply on a busy machine does not drop a robot."""
-    for i in range(checks):
-        if i:
-            await asyncio.sleep(interval)
-        if SERVICES <= {ref.service for ref in await client.list_skills(timeout=2.0)}:
+async def robot_lost(client: SkillClient, window: float = 3.0, interval: float = 0.5, misses: int = 2) -> bool:
+    """Whether the robot's services have left liveliness (its host or link is gone), watched for ``window`` s.
+
+    Lost once they are missing at ``misses`` looks in a row, so one slow liveliness reply on a busy machine does
+    not drop a robot. Seen present is no verdict until the window ends: a dead host's tokens linger until its
+    link's lease runs out, and a killed process's call may fail before its router has withdrawn them, so the
+    window must outlast the lease.
+    """
+    loop = asyncio.get_running_loop()
+    end, missing = loop.time() + window, 0
+    while True:
+        present = SERVICES <= {ref.service for ref in await client.list_skills(timeout=min(2.0, window))}
+        missing = 0 if present else missing + 1
+        if missing >= misses:
+            return True
+        if loop.time() >= end:
             return False
-    return True
+        await asyncio.sleep(interval)
 
 
 async def run_all(clients: dict[str, SkillClient], episodes: list[Episode], config: RunConfig, results: ResultLog,
                   plots: int, on_done: Callable[[EpisodeRecord], None],
-                  before_episode: Callable[[str], Awaitable[None]] | None = None) -> list[str]:
+                  before_episode: Callable[[str], Awaitable[None]] | None = None, lost_window: float = 3.0,
+                  ) -> list[str]:
     """Each robot takes the next waiting episode until none is left; the robots lost on the way.
 
-    An episode whose robot is lost (``robot_lost`` after a call got no answer) is queued again for the
-    others, and a worker stays while episodes are in flight, since a lost one may come back to the queue.
+    An episode whose robot is lost (``robot_lost`` over ``lost_window`` s after a call got no answer) is queued
+    again for the others, and a worker stays while episodes are in flight, since a lost one may come back to the queue.
     Episodes still waiting when every robot is lost stay unrecorded (a rerun of the command runs them).
     """
     waiting = asyncio.Queue[Episode]()
@@ -314,7 +324,7 @@ async def run_all(clients: dict[str, SkillClient], episodes: list[Episode], conf
                                                raise_transport=True)
                 except TransportFailure as failure:
                     plotted -= want_plot
-                    if await robot_lost(client):
+                    if await robot_lost(client, lost_window):
                         log.warning("robot %s lost during episode %s (%s); queued again for the others", robot,
                                     ep.episode_id, failure)
                         lost.append(robot)

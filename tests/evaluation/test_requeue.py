@@ -19,6 +19,7 @@ from agentvln.shared.messages import BodyState, Task, TaskState
 from agentvln.shared.skills import SkillTimeout, SkillUnavailable
 
 GOAL = (3.0, 4.0)
+WINDOW = 1.2  # s of liveliness watching after a failed call: looks 0.5 s apart, so three of them
 
 
 def _episode(i: int) -> Episode:
@@ -34,15 +35,26 @@ class _Ref:
 
 class FakeClient:
     """One robot: ``dies_on`` (an episode id) makes it vanish at that episode's first ``brain/get``;
-    ``fails_on`` makes that call time out while the robot stays live."""
+    ``fails_on`` makes that call time out while the robot stays live. ``stale`` liveliness looks still show a
+    dead robot (its tokens outlive it until a lease runs out); ``blinks`` looks miss a live one (slow replies)."""
 
-    def __init__(self, dies_on: str | None = None, fails_on: str | None = None) -> None:
+    def __init__(self, dies_on: str | None = None, fails_on: str | None = None, stale: int = 0,
+                 blinks: int = 0) -> None:
         self.dies_on, self.fails_on = dies_on, fails_on
+        self.stale, self.blinks = stale, blinks
+        self.looks = 0
         self.alive = True
         self.episode: str | None = None
         self.resets: list[ResetRequest] = []
 
     async def list_skills(self, timeout: float = 1.0) -> list[_Ref]:
+        self.looks += 1
+        if self.alive and self.blinks:
+            self.blinks -= 1
+            return []
+        if not self.alive and self.stale:
+            self.stale -= 1
+            return [_Ref(s) for s in SERVICES]
         return [_Ref(s) for s in SERVICES] if self.alive else []
 
     async def call(self, skill: str, request: Any, output: Any = None, timeout: float = 0) -> Any:
@@ -75,7 +87,7 @@ async def _run(tmp_path: Path, clients: dict[str, FakeClient], count: int) -> tu
     config = RunConfig(brain="oracle", episodes_file="unused")
     results = ResultLog(tmp_path, config)
     lost = await run_all(clients, [_episode(i) for i in range(count)], config, results, 0,  # type: ignore[arg-type]
-                         lambda _: None)
+                         lambda _: None, lost_window=WINDOW)
     return results, lost
 
 
@@ -88,6 +100,24 @@ async def test_a_lost_robot_s_episode_is_run_again_on_another(tmp_path: Path) ->
     assert all(r.outcome == "stop" and not r.reruns for k, r in results.records.items() if k != "1")
     assert all(r.episode is not None and r.episodes_file is None for r in a.resets + b.resets)  # by content
     assert (tmp_path / "episodes.jsonl").read_text().count("\n") == 4  # the lost attempt is not recorded
+
+
+async def test_a_dead_robot_whose_tokens_linger_is_still_found_lost(tmp_path: Path) -> None:
+    """Its call failed before its router withdrew its tokens (or before a dead host's lease ran out): the first
+    look still shows it; the episode must not be recorded as that robot's error."""
+    a, b = FakeClient(), FakeClient(dies_on="1", stale=1)
+    results, lost = await _run(tmp_path, {"a": a, "b": b}, 3)
+    assert lost == ["b"] and b.stale == 0
+    assert results.records["1"].robot == "a" and results.records["1"].reruns == ["b"]
+    assert all(r.outcome == "stop" for r in results.records.values())
+
+
+async def test_one_missed_liveliness_look_does_not_drop_a_live_robot(tmp_path: Path) -> None:
+    client = FakeClient(fails_on="0", blinks=1)
+    results, lost = await _run(tmp_path, {"a": client}, 2)
+    assert lost == [] and client.blinks == 0 and client.looks >= 3  # watched to the window's end
+    assert results.records["0"].outcome.startswith("error: brain/get: no reply within")
+    assert results.records["1"].outcome == "stop"
 
 
 async def test_a_live_robot_s_failed_call_is_that_episode_s_error(tmp_path: Path) -> None:
