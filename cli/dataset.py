@@ -1,4 +1,5 @@
-"""``agentvln dataset``: build AgentVLN-Instruct from expert rollouts; validate, audit, export it."""
+"""``agentvln dataset``: build AgentVLN-Instruct from expert rollouts; validate, audit, export it; or record the
+oracle expert through the services (samples whose states are the deployed ones)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,8 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from agentvln.cli.common import err_console, fail, out_console
 
-app = typer.Typer(help="AgentVLN-Instruct: build (expert rollouts), validate, audit, export.", no_args_is_help=True)
+app = typer.Typer(help="AgentVLN-Instruct: build (expert rollouts), validate, audit, export; record (the oracle "
+                  "through the services).", no_args_is_help=True)
 
 
 @app.command()
@@ -60,6 +62,70 @@ def build(
     report = audit(data)
     out_console.print_json(json.dumps(report))
     err_console.print(f"wrote {out}/exploration_data.json(.gz) and {len({t['scene_id'] for t in data['tasks']})} LMDBs")
+
+
+@app.command()
+def record(
+    episodes: Annotated[Path, typer.Option(help="R2R-CE episode file (.json or .json.gz)")],
+    out: Annotated[Path, typer.Option(help="output folder: train.jsonl + images/, the expert run and its recordings")
+                   ] = Path("data/agentvln-recorded"),
+    history: Annotated[int, typer.Option(min=0, max=32, help="history frames (the brain's history_frames)")] = 8,
+    map_source: Annotated[str, typer.Option(help="truth (the labeller's map: deterministic) | depth")] = "truth",
+    execution: Annotated[str, typer.Option(help="paper | official (the brain's execution mode)")] = "paper",
+    plan_interval: Annotated[int, typer.Option(min=1, max=100, help="official execution: primitives per decision")
+                             ] = 4,
+    conjunctions: Annotated[str, typer.Option(help="task (each episode's prompts its own: reproducible) | run")
+                            ] = "task",
+    keep_failed: Annotated[bool, typer.Option("--keep-failed", help="also the episodes the expert failed")] = False,
+) -> None:
+    """The oracle expert run through the real services, each decision recorded by the brain: samples whose
+    states are the ones their labels lead to when deployed (docs/training.md, "Expert data from the services").
+
+    Deploy what is trained on this data with the same --history, --map-source, --execution,
+    --plan-interval and --conjunctions (the brain settings it records under: out/recording.json).
+    """
+    import os
+    import subprocess
+    import sys
+
+    from agentvln.dataset.recorded import recorded_tasks, samples_of, successful_episodes
+
+    if map_source not in ("truth", "depth"):
+        fail(f"unknown map source {map_source!r}: truth or depth", code=2)
+    if execution not in ("paper", "official"):
+        fail(f"unknown execution {execution!r}: paper or official", code=2)
+    if conjunctions not in ("task", "run"):
+        fail(f"unknown conjunctions {conjunctions!r}: task or run", code=2)
+    if (out / "train.jsonl").exists():
+        fail(f"{out} holds a recorded dataset already; use another --out", code=2)
+    settings = {"AGENTVLN_BRAIN_HISTORY_FRAMES": str(history), "AGENTVLN_BRAIN_EXECUTION": execution,
+                "AGENTVLN_BRAIN_PLAN_INTERVAL": str(plan_interval), "AGENTVLN_BRAIN_CONJUNCTIONS": conjunctions,
+                "AGENTVLN_PLANNER_RECOVERY_ENABLED": "false",
+                "AGENTVLN_BRAIN_RECORD_INPUTS": str((out / "recordings").resolve())}
+    done = subprocess.run([sys.executable, "-m", "agentvln.cli", "eval", "--brain", "oracle", "--episodes",
+                           str(episodes), "--out", str(out / "expert"), "--map-source", map_source, "--plots", "0"],
+                          env={**os.environ, **settings}, check=False)
+    if done.returncode != 0:
+        fail(f"the expert run failed (exit {done.returncode}); its logs are under {out / 'expert'}", code=1)
+    succeeded = successful_episodes(out / "expert" / "results.json")
+    n = kept = 0
+    try:
+        with (out / "train.jsonl").open("w") as fh:
+            for folder, task in recorded_tasks(out / "recordings"):
+                if not keep_failed and not succeeded.get(str(task.episode_id), False):
+                    continue
+                kept += 1
+                for sample in samples_of(folder, task, out):
+                    fh.write(json.dumps(sample) + "\n")
+                    n += 1
+    except ValueError as exc:
+        fail(str(exc), code=1)
+    (out / "recording.json").write_text(json.dumps({"episodes": str(episodes), "map_source": map_source,
+                                                    "environment": settings, "episodes_kept": kept,
+                                                    "expert_sr": sum(succeeded.values()) / max(1, len(succeeded))},
+                                                   indent=1))
+    err_console.print(f"wrote {n} samples of {kept} episodes to {out}/train.jsonl (expert SR "
+                      f"{sum(succeeded.values())}/{len(succeeded)})")
 
 
 @app.command()

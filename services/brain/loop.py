@@ -66,6 +66,8 @@ class Runner:
         self.max_steps = task.options.max_steps or settings.max_steps
         self.max_seconds = task.options.max_seconds or settings.max_seconds
         dialect = task.options.dialect or settings.dialect
+        if settings.conjunctions == "task":
+            builder = agentvln.PromptBuilder(builder.seed)  # the task's own sequence, from its start
         self.dialect: Dialect[Any] = (agentvln.AgentVLNDialect(builder) if dialect == "agentvln"
                                       else ToolsDialect(settings.qd_rounds))
         self.tools: list[dict[str, Any]] | None = None
@@ -227,6 +229,8 @@ class Runner:
             if self.settings.record_inputs is not None:
                 await self._record_input(prompt, images, tools, frame.seq, [seq for seq, _ in shown], view, round_)
             raw = await self._ask(self._input(frame, candidates, prompt, images, system=d.system, tools=tools))
+            if self.settings.record_inputs is not None:
+                await self._record_output(raw, round_)
             parsed = d.parse(raw)
             question = d.question(parsed, frame.seq) if round_ < d.rounds else None
             if question is None:
@@ -266,9 +270,20 @@ class Runner:
                          instruction=self.task.instruction, candidates=candidate_pixels([c.pixel for c in view.candidates]),
                          system=d.system, prompt=prompt, history=[f"frames/{s:08d}.png" for s in history],
                          current=current, tools=tools)
-        folder = Path(self.settings.record_inputs or ".") / self.task.task_id
-        name = f"decision_{self.task.decisions:04d}" + (f"_{round_}" if round_ else "")
+        folder, name = self._recording(round_)
         await asyncio.to_thread(_write_recording, folder, name, inp, list(zip(inp.frames, images, strict=True)))
+
+    def _recording(self, round_: int) -> tuple[Path, str]:
+        """This task's recording folder and the current decision's file stem in it."""
+        folder = Path(self.settings.record_inputs or ".") / self.task.task_id
+        return folder, f"decision_{self.task.decisions:04d}" + (f"_{round_}" if round_ else "")
+
+    async def _record_output(self, raw: str, round_: int) -> None:
+        """The policy's text for the recorded input (``<stem>.output.txt``) and, once, ``task.json`` (the task's
+        id, episode and instruction): with them a recording is a training sample (``agentvln dataset record``)."""
+        folder, name = self._recording(round_)
+        task = self.task.model_dump_json(include={"task_id", "episode_id", "instruction"}, indent=1)
+        await asyncio.to_thread(_write_output, folder, name, raw, task)
 
     async def _answer(self, question: Question) -> str:
         """A QD-PCoT question answered in words; a pixel in it refers to this decision's frame."""
@@ -354,6 +369,13 @@ def _write_recording(folder: Path, name: str, inp: ModelInput, frames: list[tupl
             if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
                 raise OSError(f"cannot write {path}")
     (folder / f"{name}.json").write_text(inp.model_dump_json(indent=1))
+
+
+def _write_output(folder: Path, name: str, raw: str, task: str) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / f"{name}.output.txt").write_text(raw)
+    if not (folder / "task.json").exists():
+        (folder / "task.json").write_text(task)
 
 
 def _planar_pose(frame: CameraView) -> PlanarPose:

@@ -61,6 +61,11 @@ class BrainSettings(ServiceSettings):
                                      "official - as the official evaluation executes it (whole action sequences, "
                                      "re-asked every plan_interval primitives, any coordinate snapped, the "
                                      "consecutive-target stop rule)")
+    conjunctions: Literal["run", "task"] = Field(
+        default="run", description="agentvln dialect's conjunction draws: run - one sequence over the service's "
+                                   "tasks (the official evaluation's); task - each task starts it afresh, so a "
+                                   "task's prompts depend on its own decisions only (a recorded expert run and a "
+                                   "deployment meet the same prompts, episode by episode)")
     plan_interval: int = Field(default=4, ge=1, le=100, description="official: primitives per model call")
     snap_px: float = Field(default=10.0, ge=0, le=100, description="a coordinate this near a candidate (px) is that "
                                                                    "candidate (paper: waypoints; official: any)")
@@ -78,7 +83,9 @@ class BrainSettings(ServiceSettings):
     keep_finished: int = Field(default=1000, ge=1, description="finished tasks kept for `get`")
     keep_event_tasks: int = Field(default=64, ge=1, le=10_000, description="tasks whose events `events` can replay")
     record_inputs: Path | None = Field(default=None, description=(
-        "debug: write each decision's model input here (<task>/decision_NNNN.json, frames as lossless PNG)"))
+        "write each decision's model input here (<task>/decision_NNNN.json, frames as lossless PNG), the "
+        "policy's answer (decision_NNNN.output.txt) and the task (task.json): debugging, and the expert "
+        "recordings of `agentvln dataset record`"))
     event_frame_width: int = Field(default=320, ge=0, le=1920,
                                    description="decision events carry the frame as a JPEG this wide (0: none)")
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import random
 from typing import Any
 
 import numpy as np
@@ -12,7 +13,8 @@ import pytest
 from pydantic import BaseModel
 
 from agentvln.services.brain.backends.replay import ReplayPolicy
-from agentvln.services.brain.dialects.agentvln import PromptBuilder, actions_text, target_text, waypoint_text
+from agentvln.services.brain.dialects.agentvln import (CONJUNCTIONS, PromptBuilder, actions_text, target_text,
+                                                       waypoint_text)
 from agentvln.services.brain.loop import Runner
 from agentvln.services.brain.settings import BrainSettings
 from agentvln.services.brain.tasks import EventPublisher
@@ -325,3 +327,34 @@ async def test_record_inputs_writes_each_decisions_model_input_and_its_frames_lo
     assert inputs[0].candidates == [(10, 40), (30, 40), (50, 40)]
     assert inputs[2].prompt.count("<image>") == 3 and (inputs[2].system is None) is (dialect == "agentvln")
     assert np.array_equal(read_frame(folder / "frames/00000101.png"), np.full((48, 64, 3), 101, np.uint8))
+    # each input's answer beside it, and the task once: a recording is a training sample (dataset record)
+    assert [(folder / f"decision_{n:04d}.output.txt").read_text() for n in range(3)] == outputs
+    assert json.loads((folder / "task.json").read_text()) == {
+        "task_id": "t1", "episode_id": None, "instruction": "Walk past the sofa and stop by the plant."}
+
+
+@pytest.mark.parametrize(("conjunctions", "same"), [("task", True), ("run", False)])
+async def test_conjunctions_run_on_across_tasks_or_start_afresh_with_each(conjunctions: str, same: bool) -> None:
+    """``run`` (the official evaluation's): one sequence over the service's tasks; ``task``: each task's
+    prompts are its own, whatever the service ran before (a recorded run and a deployment meet the same)."""
+    settings = BrainSettings(_env_file=None, robot="unit", event_frame_width=0, conjunctions=conjunctions)  # type: ignore[call-arg]
+    shared = PromptBuilder()  # the service's, as BrainState holds it
+    prompts: list[list[str]] = []
+
+    class Capture(ReplayPolicy):
+        async def decide(self, inp: Any) -> Any:
+            prompts[-1].append(inp.prompt)
+            return await super().decide(inp)
+
+    for n in range(2):  # two decisions each (the first two draws of seed 42 are the same; the third is not)
+        task = Task(task_id=f"t{n}", instruction="Walk to the plant.")
+        prompts.append([])
+        runner = Runner(task, Capture([actions_text(["left"]), "STOP"]), FakeServices(), settings,  # type: ignore[arg-type]
+                        EventPublisher(None, settings.keys), shared, is_cancelled=lambda: False)
+        await runner.run()
+    reference = random.Random(42)
+    draws = [reference.choice(CONJUNCTIONS) for _ in range(4)]
+    assert [p.endswith(f"{d}<image>.") for p, d in zip(prompts[0], draws, strict=False)] == [True, True]
+    assert (prompts[1] == prompts[0]) is same
+    if not same:  # the second task's prompts carry the sequence's third and fourth draws
+        assert [p.endswith(f"{d}<image>.") for p, d in zip(prompts[1], draws[2:], strict=True)] == [True, True]

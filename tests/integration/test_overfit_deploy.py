@@ -1,25 +1,23 @@
 """Overfit and deploy, end to end, through the public CLI (docs/benchmarks.md, "Overfit and deploy").
 
 A researcher's path on a handful of train episodes: ``agentvln episodes generate``, ``agentvln
-dataset build`` without noise or perturbations, ``agentvln dataset export``, ``agentvln train`` of a
-tiny Qwen2.5-VL from scratch (random weights, a tokenizer learnt on the export's text) until its
-loss is near zero, then the checkpoint deployed twice:
+dataset record`` (the oracle expert run through the real services, each decision's model input
+recorded by the brain and labelled with the oracle's answer to it), ``agentvln train`` of a tiny
+Qwen2.5-VL from scratch (random weights, a tokenizer learnt on the samples' own text) until its loss
+is near zero, then the checkpoint deployed twice:
 
-- **decision agreement**: every exported sample (a state of the expert's trajectory) is given to the
-  brain's own ``transformers`` backend exactly as a decision would be, its greedy output parsed with
-  the dialect's parser and compared with the expert's label (same kind, same pixel, same actions);
+- **decision agreement**: every sample (a decision of the expert's run) is given to the brain's own
+  ``transformers`` backend exactly as a decision would be, its greedy output parsed with the
+  dialect's parser and compared with the expert's label (same kind, same pixel, same actions);
 - **closed loop**: ``agentvln eval --brain transformers --model <checkpoint>`` on the same episodes
-  through the real services; its SR against the expert's (the rollouts that made the labels).
+  through the real services, under the brain settings the data were recorded with; its SR against
+  the expert's, and how many episodes retrace the expert's trajectory exactly.
 
 The issue's targets are checked: SR within 10 points of the expert's, agreement >= 95 %, the last
-epoch's loss < 0.05. The recipe here (2 episodes, 70 epochs at batch 1, lr 2e-3 cosine, the paper's
-frozen vision side) reaches the loss and the agreement; the closed loop does not reach the expert's
-SR (the deployed agent leaves the expert's states within a few decisions, and a model that memorised
-87 states does not generalise), so the test ends as an expected failure with the figures; a broken
-step of the path, or a loss or agreement short of its target, fails it outright (docs/benchmarks.md,
-"Overfit and deploy"). The image
-budgets and the history length are passed explicitly to every step, so training and deployment see
-the same inputs whatever the defaults are.
+epoch's loss < 0.05. ``agentvln dataset build`` data (the official tool's format) do not reach the
+SR: their states follow the privileged path follower, not the labels as the brain executes them
+(docs/benchmarks.md). The image budgets and the history length are passed explicitly to every step,
+so training and deployment see the same inputs whatever the defaults are.
 """
 
 from __future__ import annotations
@@ -37,15 +35,19 @@ pytest.importorskip("torch")
 
 from tests.support import run_cli  # noqa: E402
 
-# about 5 minutes on an idle 2-core machine (the issue's 10); the bound leaves room for a loaded one
+# about 2 minutes on an idle 2-core machine (the issue's 10); the bound leaves room for a loaded one
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
-EPISODES = int(os.environ.get("AGENTVLN_OVERFIT_EPISODES", "2"))  # train episodes of one scene (87 samples)
-HISTORY = 2  # history frames: export --history and the brain's AGENTVLN_BRAIN_HISTORY_FRAMES
+SCENES = int(os.environ.get("AGENTVLN_OVERFIT_SCENES", "3"))  # train scenes ...
+PER_SCENE = int(os.environ.get("AGENTVLN_OVERFIT_PER_SCENE", "2"))  # ... and episodes of each (31 samples)
+HISTORY = 2  # history frames: dataset record --history, i.e. the brain's AGENTVLN_BRAIN_HISTORY_FRAMES
 CURRENT_MAX_PIXELS = 640 * 480  # the current frame at its own size ...
 PROCESSOR_MAX_PIXELS = 224 * 224  # ... which the tiny model's image processor brings to 8 x 12 visual tokens
 HISTORY_MAX_PIXELS = 56 * 56  # a history frame: 2 x 2 visual tokens
 EPOCHS = int(os.environ.get("AGENTVLN_OVERFIT_EPOCHS", "70"))  # batch 1: one optimizer step per sample
+RECORDED = {"AGENTVLN_BRAIN_HISTORY_FRAMES": str(HISTORY), "AGENTVLN_BRAIN_EXECUTION": "paper",
+            "AGENTVLN_BRAIN_CONJUNCTIONS": "task", "AGENTVLN_PLANNER_RECOVERY_ENABLED": "false"}
+"""The brain and planner settings of the recording (``dataset record``'s defaults and --history), deployed alike."""
 HIDDEN = int(os.environ.get("AGENTVLN_OVERFIT_HIDDEN", "128"))  # the tiny language model's width ...
 LAYERS = int(os.environ.get("AGENTVLN_OVERFIT_LAYERS", "2"))  # ... and depth
 LR = os.environ.get("AGENTVLN_OVERFIT_LR", "2e-3")  # cosine to zero: the last epochs settle the memorised answers
@@ -61,7 +63,7 @@ def _cli(*args: str, timeout: float, env: dict[str, str] | None = None) -> str:
 
 
 def _texts(chat: Path) -> list[str]:
-    """Every text of the export's conversations (what the tiny model's tokenizer is trained on)."""
+    """Every text of the samples' conversations (what the tiny model's tokenizer is trained on)."""
     out = []
     for line in (chat / "train.jsonl").read_text().splitlines():
         for m in json.loads(line)["messages"]:
@@ -118,14 +120,15 @@ def test_a_tiny_model_overfit_on_expert_episodes_drives_the_services_like_the_ex
     from agentvln.services.brain.vlm.tiny import build_tiny_qwen
 
     started = time.monotonic()
-    episodes, instruct, chat = tmp_path / "train.json.gz", tmp_path / "instruct", tmp_path / "chat"
-    _cli("episodes", "generate", "--split", "train", "--scenes", "1", "--per-scene", str(EPISODES),
+    episodes, chat = tmp_path / "train.json.gz", tmp_path / "recorded"
+    _cli("episodes", "generate", "--split", "train", "--scenes", str(SCENES), "--per-scene", str(PER_SCENE),
          "--out", str(episodes), timeout=120)
-    _cli("dataset", "build", "--episodes", str(episodes), "--noise", "0", "--perturb", "0", "--out", str(instruct),
-         timeout=300)
-    _cli("dataset", "export", str(instruct), "--out", str(chat), "--history", str(HISTORY), timeout=120)
-    data = json.loads((instruct / "exploration_data.json").read_text())
-    expert_sr = sum(bool(t["success"]) for t in data["tasks"]) / len(data["tasks"])
+    _cli("dataset", "record", "--episodes", str(episodes), "--out", str(chat), "--history", str(HISTORY),
+         timeout=600)
+    recording = json.loads((chat / "recording.json").read_text())
+    assert {k: recording["environment"][k] for k in RECORDED} == RECORDED, recording
+    expert = {e["episode_id"]: e for e in json.loads((chat / "expert" / "results.json").read_text())["episodes"]}
+    expert_sr = recording["expert_sr"]
     samples = len((chat / "train.jsonl").read_text().splitlines())
     built = time.monotonic()
 
@@ -145,20 +148,17 @@ def test_a_tiny_model_overfit_on_expert_episodes_drives_the_services_like_the_ex
     measured = time.monotonic()
 
     run = tmp_path / "eval"
-    # the image budgets are not set on the brain: it reads them from the checkpoint (agentvln-training.json).
-    # The services as the expert had them: candidates from the truth map (the labeller's), no planner recovery,
-    # and one primitive per decision (a label per step, as the data were made: official execution, interval 1)
-    brain = {"AGENTVLN_BRAIN_HISTORY_FRAMES": str(HISTORY), "AGENTVLN_BRAIN_DEVICE": "cpu",
-             "AGENTVLN_BRAIN_EXECUTION": "official", "AGENTVLN_BRAIN_PLAN_INTERVAL": "1",
-             "AGENTVLN_PLANNER_RECOVERY_ENABLED": "false"}
+    # the image budgets are not set on the brain: it reads them from the checkpoint (agentvln-training.json)
     _cli("eval", "--brain", "transformers", "--model", str(checkpoint), "--episodes", str(episodes),
-         "--out", str(run), "--plots", "0", "--episode-timeout", "240", "--map-source", "truth", timeout=3000,
-         env=brain)
+         "--out", str(run), "--plots", "0", "--episode-timeout", "240", "--map-source", recording["map_source"],
+         timeout=3000, env={**RECORDED, "AGENTVLN_BRAIN_DEVICE": "cpu"})
     summary = json.loads((run / "results.json").read_text())["summary"]
-    ends = [{"outcome": e["outcome"], "ne": round(e["metrics"]["ne"], 2), "steps": e["steps"],
-             "decisions": e["decisions"]} for e in map(json.loads, (run / "episodes.jsonl").read_text().splitlines())]
-    expert_steps = [t["total_steps"] for t in data["tasks"]]
-    figures = {"episodes": len(data["tasks"]), "samples": samples, "expert_steps": expert_steps, "ends": ends,
+    deployed = {e["episode_id"]: e for e in map(json.loads, (run / "episodes.jsonl").read_text().splitlines())}
+    ends = [{"episode": k, "outcome": e["outcome"], "ne": round(e["metrics"]["ne"], 2), "steps": e["steps"],
+             "decisions": e["decisions"], "expert": {"outcome": expert[k]["outcome"], "steps": expert[k]["steps"]},
+             "same_trajectory": e["trajectory"] == expert[k]["trajectory"]} for k, e in sorted(deployed.items())]
+    figures = {"episodes": len(expert), "kept": recording["episodes_kept"], "samples": samples, "ends": ends,
+               "retraced": sum(e["same_trajectory"] for e in ends),
                "hidden": HIDDEN, "layers": LAYERS, "lr": LR,
                "vision": VISION, "schedule": SCHEDULE,
                "expert_sr": expert_sr, "sr": summary["sr"],
@@ -171,11 +171,8 @@ def test_a_tiny_model_overfit_on_expert_episodes_drives_the_services_like_the_ex
         Path(report).write_text(json.dumps(figures, indent=1))
     print(json.dumps(figures, indent=1))
     # the path itself must work: every episode scored, every sample decided, the loss well down
-    assert summary["scored"] == len(data["tasks"]) and agreed["samples"] == samples, figures
+    assert summary["scored"] == len(expert) and agreed["samples"] == samples, figures
     # the issue's targets that this recipe reaches (docs/benchmarks.md, "Overfit and deploy"): a regression fails
     assert final_loss < 0.05, figures
     assert agreed["agreement"] >= 0.95, figures
-    # the closed loop's is not reached yet: an expected failure with the figures, so a recipe (or data) that
-    # reaches it turns the test green
-    if summary["sr"] < expert_sr - 0.10:
-        pytest.xfail(f"target not met: SR within 10 points of the expert's; {json.dumps(figures)[:1500]}")
+    assert summary["sr"] >= expert_sr - 0.10, figures
