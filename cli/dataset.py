@@ -79,7 +79,7 @@ def record(
     keep_failed: Annotated[bool, typer.Option("--keep-failed", help="also the episodes the expert failed")] = False,
 ) -> None:
     """The oracle expert run through the real services, each decision recorded by the brain: samples whose
-    states are the ones their labels lead to when deployed (docs/training.md, "Expert data from the services").
+    states are the ones their labels lead to when deployed (dataset/README.md, "Recorded expert decisions").
 
     Deploy what is trained on this data with the same --history, --map-source, --execution,
     --plan-interval and --conjunctions (the brain settings it records under: out/recording.json).

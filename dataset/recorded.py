@@ -36,17 +36,23 @@ class RecordedTask(BaseModel):
 
 
 def recorded_tasks(recordings: Path) -> list[tuple[Path, RecordedTask]]:
-    """The recording folders under ``recordings`` that hold a task file, sorted by folder name."""
-    found = []
+    """The recording folders under ``recordings`` that hold a task file, one per episode, sorted by folder name.
+
+    An episode recorded more than once (an interrupted expert run, resumed: the cut-off attempt left its
+    folder) keeps its newest folder only, the attempt the run's results describe."""
+    newest: dict[str, tuple[float, Path, RecordedTask]] = {}
     for folder in sorted(p for p in recordings.iterdir() if p.is_dir()):
         path = folder / "task.json"
         if not path.exists():
             continue
         try:
-            found.append((folder, RecordedTask.model_validate_json(path.read_text())))
+            task = RecordedTask.model_validate_json(path.read_text())
         except ValidationError as exc:
             raise ValueError(f"{path}: not a recorded task: {exc.errors()[0]['msg']}") from None
-    return found
+        key, stamp = task.episode_id or task.task_id, path.stat().st_mtime
+        if key not in newest or stamp >= newest[key][0]:
+            newest[key] = (stamp, folder, task)
+    return sorted(((folder, task) for _, folder, task in newest.values()), key=lambda t: t[0].name)
 
 
 def samples_of(folder: Path, task: RecordedTask, out: Path) -> Iterator[dict[str, Any]]:

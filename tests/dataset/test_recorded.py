@@ -56,6 +56,16 @@ def test_a_decision_without_its_answer_ends_the_task_s_samples(tmp_path: Path) -
     assert [s["id"] for s in samples_of(folder, task, tmp_path / "chat")] == ["7/0"]
 
 
+def test_an_episode_recorded_twice_keeps_its_newest_attempt(tmp_path: Path) -> None:
+    """A resumed expert run records the cut-off episode again, under a new task id."""
+    import os
+
+    old = _recording(tmp_path / "rec", task_id="zzz-cut-off", answers=("<action> FORWARD",))
+    os.utime(old / "task.json", (1_000_000, 1_000_000))
+    _recording(tmp_path / "rec", task_id="aaa-rerun")
+    assert [f.name for f, _ in recorded_tasks(tmp_path / "rec")] == ["aaa-rerun"]
+
+
 @pytest.mark.parametrize(("damage", "says"), [
     (lambda f: (f / "task.json").write_text('{"task_id": 3}'), "not a recorded task"),
     (lambda f: (f / "decision_0000.json").write_text("{}"), "not a recorded model input"),
