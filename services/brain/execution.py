@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agentvln.services.brain.dialects.agentvln import STAGES, Parsed, snap
-from agentvln.services.brain.dialects.base import View
+from agentvln.services.brain.dialects.base import View, in_image
 from agentvln.services.brain.settings import BrainSettings
 from agentvln.shared.contracts.brain import (ExecutedCall, ExecutionRecord, PlannerCall, PlannerOutcome, Refusal,
                                              StopRuleState)
@@ -70,12 +70,6 @@ class StopRule:
         if len(self.points) < self.count:
             return False
         return all(math.dist(a, b) <= self.distance for a, b in itertools.pairwise(self.points))
-
-
-def in_image(pixel: tuple[float, float], width: int, height: int) -> bool:
-    """Whether perception can resolve the pixel (its own bounds: pixel centres -0.5 .. size - 0.5)."""
-    u, v = pixel
-    return math.isfinite(u) and math.isfinite(v) and -0.5 <= u < width - 0.5 and -0.5 <= v < height - 0.5
 
 
 def floor_ray(frame: CameraView, pixel: tuple[float, float], camera_height: float) -> tuple[float, float]:

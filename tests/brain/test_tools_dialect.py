@@ -113,6 +113,25 @@ def test_tool_arguments_a_skill_cannot_take_are_a_clear_error(skill: str, argume
         perception_request(call, 41) if skill.startswith("perception/") else motion_request(call, CANDIDATES, 41, 30)
 
 
+@pytest.mark.parametrize("pixel", [[640, 300], [-1, 10], [320, 480]])
+def test_a_pixel_outside_the_image_is_refused_before_the_planner_and_falls_back_to_forward(pixel: list[int]) -> None:
+    import numpy as np
+
+    from agentvln.services.brain.dialects.base import View
+    from agentvln.services.brain.dialects.tools import ToolsDialect
+
+    call = SkillCall(skill="planner/navigate", arguments={"pixel": pixel})
+    with pytest.raises(ToolArgumentError, match=r"is outside the 640x480 image"):
+        motion_request(call, CANDIDATES, 41, 30, (640, 480))
+    view = View(instruction="go", rgb=np.zeros((480, 640, 3), np.uint8), frame_seq=41, candidates=CANDIDATES,
+                history=[], remaining_steps=30)
+    plan = ToolsDialect(0).plan(call, view)
+    assert plan.request == MoveRequest(action="forward", count=1) and plan.refused is not None
+    assert plan.refused.error == "bad_arguments" and "outside the 640x480 image" in (plan.note or "")
+    inside = ToolsDialect(0).plan(SkillCall(skill="planner/navigate", arguments={"pixel": [639, 479]}), view)
+    assert inside.request is not None and inside.request.pixel == (639, 479)  # type: ignore[union-attr]
+
+
 def test_questions_refer_to_the_decisions_frame() -> None:
     request, output = perception_request(SkillCall(skill="perception/measure",
                                                    arguments={"question": "How far is <320, 300>?", "frame_seq": 3}), 41)

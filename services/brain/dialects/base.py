@@ -8,6 +8,7 @@ into a perception question (QD-PCoT) or the planner request of the decision. Two
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Protocol, TypeVar
 
@@ -21,6 +22,12 @@ from agentvln.shared.messages import CandidateWaypoint, SkillCall
 from agentvln.shared.skills import SkillDescription
 
 ParsedT = TypeVar("ParsedT")
+
+
+def in_image(pixel: tuple[float, float], width: int, height: int) -> bool:
+    """Whether perception can resolve the pixel (its own bounds: pixel centres -0.5 .. size - 0.5)."""
+    u, v = pixel
+    return math.isfinite(u) and math.isfinite(v) and -0.5 <= u < width - 0.5 and -0.5 <= v < height - 0.5
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ import numpy as np
 from pydantic import BaseModel, Field, ValidationError, model_validator
 
 from agentvln.services.brain.backends.base import Outcome
-from agentvln.services.brain.dialects.base import Plan, Question, View
+from agentvln.services.brain.dialects.base import Plan, Question, View, in_image
 from agentvln.shared.contracts.perception import Answer, MeasureRequest, PixelRequest, PixelResult
 from agentvln.shared.contracts.planner import MoveRequest, NavigateRequest, StopRequest
 from agentvln.shared.messages import CandidateWaypoint, SkillCall
@@ -159,8 +159,12 @@ def _validated(model: type[BaseModel], arguments: dict[str, Any]) -> Any:
 
 
 def motion_request(call: SkillCall, candidates: list[CandidateWaypoint], frame_seq: int,
-                   remaining_steps: int) -> NavigateRequest | MoveRequest:
-    """The planner request a motion tool call stands for, in this decision's terms."""
+                   remaining_steps: int, image_size: tuple[int, int] | None = None) -> NavigateRequest | MoveRequest:
+    """The planner request a motion tool call stands for, in this decision's terms.
+
+    A pixel outside the ``image_size`` (width, height) image is refused here, as any unusable argument (the
+    decision falls back to one FORWARD, the refusal logged and kept in the task's results), rather than sent to
+    the planner, whose perception would fail on it and leave the robot standing."""
     if call.skill == "planner/move":
         return _validated(MoveRequest, call.arguments)
     if call.skill != "planner/navigate":
@@ -168,6 +172,9 @@ def motion_request(call: SkillCall, candidates: list[CandidateWaypoint], frame_s
     args: NavigateArguments = _validated(NavigateArguments, call.arguments)
     budget = {"max_steps": args.max_steps or remaining_steps, "goal_radius": args.goal_radius}
     if args.pixel is not None:
+        if image_size is not None and not in_image(args.pixel, *image_size):
+            raise ToolArgumentError(f"pixel ({args.pixel[0]:g}, {args.pixel[1]:g}) is outside the "
+                                    f"{image_size[0]}x{image_size[1]} image")
         return NavigateRequest(pixel=args.pixel, frame_seq=frame_seq, **budget)
     chosen = next((c for c in candidates if c.id == args.candidate), None)
     if chosen is None:
@@ -247,7 +254,8 @@ class ToolsDialect:
         if parsed is None or parsed.skill.startswith("perception/"):
             return Plan("correction", forward)
         try:
-            request = motion_request(parsed, view.candidates, view.frame_seq, view.remaining_steps)
+            size = (int(view.rgb.shape[1]), int(view.rgb.shape[0])) if view.rgb is not None else None
+            request = motion_request(parsed, view.candidates, view.frame_seq, view.remaining_steps, size)
         except ToolArgumentError as exc:
             return Plan("correction", forward, refused=Outcome(skill=parsed.skill, error="bad_arguments"),
                         note=f"{parsed.skill} {parsed.arguments}: {exc}")
