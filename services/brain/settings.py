@@ -30,6 +30,9 @@ class BrainSettings(ServiceSettings):
                                     "frame the transformers backend would)")
     model_path: Path | None = Field(default=None, description="transformers: a local Qwen2.5-VL / Qwen3-VL folder")
     device: str = Field(default="auto", description="transformers: auto, cpu, cuda, cuda:1, ...")
+    torch_threads: int | None = Field(default=None, ge=1, le=256, description=(
+        "transformers: torch's intra-op CPU threads (torch.set_num_threads); unset: torch's default, every core, "
+        "which on a Jetson or a small PC also runs the other services"))
     current_max_pixels: int | None = Field(default=None, ge=0, description=(
         "transformers: pixels of the current frame; unset: the checkpoint's (agentvln-training.json), else full "
         "size; 0: full size"))

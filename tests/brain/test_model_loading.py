@@ -63,3 +63,24 @@ async def test_a_failed_load_fails_the_task_and_the_next_task_retries(lone_sessi
     finally:
         worker.cancel()
     assert len(attempts) == 2
+
+
+def test_torch_threads_caps_torch_s_cpu_threads_at_load(tmp_path, monkeypatch) -> None:
+    """Set, the load caps torch's intra-op threads (a Jetson's cores are shared with the other services);
+    unset, it leaves torch's default alone. The policy itself is not built here: that needs a model."""
+    import torch
+
+    from agentvln.services.brain.backends import transformers_vlm
+
+    monkeypatch.setattr(transformers_vlm, "TransformersPolicy", lambda *a, **k: type("P", (), {"device": "cpu"})())
+    monkeypatch.setattr(transformers_vlm, "resolve_budgets", lambda settings: transformers_vlm.InputBudgets())
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)  # not 1, whatever the test run's own setting: the cap must show
+        transformers_vlm.load(BrainSettings(backend="transformers", model_path=tmp_path, robot="unit"))
+        assert torch.get_num_threads() == 2
+        transformers_vlm.load(BrainSettings(backend="transformers", model_path=tmp_path, robot="unit",
+                                            torch_threads=1))
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)

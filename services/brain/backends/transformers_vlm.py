@@ -196,6 +196,10 @@ def load(settings: BrainSettings) -> TransformersPolicy:
     if settings.model_path is None:
         raise ValueError("the transformers backend needs AGENTVLN_BRAIN_MODEL_PATH")
     started = time.perf_counter()
+    if settings.torch_threads is not None:
+        import torch
+
+        torch.set_num_threads(settings.torch_threads)
     budgets = resolve_budgets(settings)
     policy = TransformersPolicy(settings.model_path, settings.device, budgets=budgets,
                                 vision_cache_frames=settings.vision_cache_frames)
