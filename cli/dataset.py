@@ -77,6 +77,8 @@ def record(
     conjunctions: Annotated[str, typer.Option(help="task (each episode's prompts its own: reproducible) | run")
                             ] = "task",
     keep_failed: Annotated[bool, typer.Option("--keep-failed", help="also the episodes the expert failed")] = False,
+    workers: Annotated[int, typer.Option(min=1, max=16, help="robots (one full stack each) recording in parallel")
+                       ] = 1,
 ) -> None:
     """The oracle expert run through the real services, each decision recorded by the brain: samples whose
     states are the ones their labels lead to when deployed (dataset/README.md, "Recorded expert decisions").
@@ -103,7 +105,8 @@ def record(
                 "AGENTVLN_PLANNER_RECOVERY_ENABLED": "false",
                 "AGENTVLN_BRAIN_RECORD_INPUTS": str((out / "recordings").resolve())}
     done = subprocess.run([sys.executable, "-m", "agentvln.cli", "eval", "--brain", "oracle", "--episodes",
-                           str(episodes), "--out", str(out / "expert"), "--map-source", map_source, "--plots", "0"],
+                           str(episodes), "--out", str(out / "expert"), "--map-source", map_source, "--plots", "0",
+                           "--workers", str(workers)],
                           env={**os.environ, **settings}, check=False)
     if done.returncode != 0:
         fail(f"the expert run failed (exit {done.returncode}); its logs are under {out / 'expert'}", code=1)
