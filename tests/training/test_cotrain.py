@@ -21,13 +21,6 @@ pytestmark = pytest.mark.timeout(600)
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from agentvln.services.brain.vlm.tiny import build_tiny_qwen
-
-    return build_tiny_qwen(tmp_path_factory.mktemp("tiny") / "qwen")
-
-
-@pytest.fixture(scope="module")
 def llava(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return llava_file(tmp_path_factory.mktemp("llava"), 3)
 

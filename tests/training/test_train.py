@@ -25,13 +25,6 @@ pytestmark = pytest.mark.timeout(600)
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from agentvln.services.brain.vlm.tiny import build_tiny_qwen
-
-    return build_tiny_qwen(tmp_path_factory.mktemp("tiny") / "qwen")
-
-
-@pytest.fixture(scope="module")
 def chat(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("data")
     built = run_cli("dataset", "build", "--out", str(root / "instruct"), "--scenes", "1", "--per-scene", "2",

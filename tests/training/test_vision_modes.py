@@ -19,13 +19,6 @@ from tests.training.synthetic import chat_export  # noqa: E402
 pytestmark = pytest.mark.timeout(300)
 
 
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from agentvln.services.brain.vlm.tiny import build_tiny_qwen
-
-    return build_tiny_qwen(tmp_path_factory.mktemp("tiny") / "qwen")
-
-
 def _config(tmp_path: Path, tiny: Path, **kw: object) -> TrainConfig:
     return TrainConfig(model=tiny, data=tmp_path / "chat", out=tmp_path / "out", **kw)
 
