@@ -92,18 +92,40 @@ async def wait_task(client, task_id: str, timeout: float = 120.0) -> dict:  # no
 
 
 class TaskEvents:
-    """Collects every task event of a robot while in use: ``with TaskEvents(session, keys) as events:``."""
+    """Collects every task event of a robot while in use: ``with TaskEvents(session, keys, settings) as events:``.
 
-    def __init__(self, session, keys) -> None:  # noqa: ANN001 - zenoh.Session, Keys
-        self.session, self.keys = session, keys
+    ``settings`` reach the same router: a second session there puts a probe on a task-event key until the
+    collector has it, so the subscription is known to the router before the test publishes anything (a
+    put that reaches the router first is dropped). Probes are not collected.
+    """
+
+    def __init__(self, session, keys, settings) -> None:  # noqa: ANN001 - zenoh.Session, Keys, ZenohSettings
+        self.session, self.keys, self.settings = session, keys, settings
         self.events: list = []
+        self.probe = f"probe-{os.getpid()}-{time.monotonic_ns()}"
+        self.probed = False
 
-    def __enter__(self) -> list:
+    def _collect(self, sample) -> None:  # noqa: ANN001 - zenoh.Sample
         from agentvln.shared.contracts.brain import TaskEvent
 
-        self._sub = self.session.declare_subscriber(
-            self.keys.all_task_events, lambda s: self.events.append(TaskEvent.model_validate_json(s.payload.to_bytes())))
-        time.sleep(0.3)  # let the subscription reach the router
+        if str(sample.key_expr) == self.keys.task_event(self.probe):
+            self.probed = True
+            return
+        self.events.append(TaskEvent.model_validate_json(sample.payload.to_bytes()))
+
+    def __enter__(self) -> list:
+        from agentvln.shared.zenoh_session import open_session
+
+        self._sub = self.session.declare_subscriber(self.keys.all_task_events, self._collect)
+        other = open_session(self.settings)
+        try:
+            def probed() -> bool:
+                other.put(self.keys.task_event(self.probe), b"{}")
+                return self.probed
+
+            wait_for(probed, 30, "the task-event subscription to reach the router", interval=0.05)
+        finally:
+            other.close()
         return self.events
 
     def __exit__(self, *exc: object) -> None:

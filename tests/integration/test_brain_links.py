@@ -54,7 +54,7 @@ async def test_the_oracle_brain_finishes_on_compressed_frames(client: SkillClien
                                                               network: Network) -> None:
     _, eps = episodes
     episode = eps[0]
-    with TaskEvents(session, network.keys) as events:
+    with TaskEvents(session, network.keys, network.settings()) as events:
         await client.call("sim/reset", {"episode_id": episode.episode_id}, timeout=20)
         task = await client.call("brain/submit", {"instruction": episode.instruction.instruction_text,
                                                   "episode_id": str(episode.episode_id)}, timeout=10)

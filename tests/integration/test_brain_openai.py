@@ -107,7 +107,7 @@ async def test_tools_dialect_with_a_qd_pcot_round(client: SkillClient, model_ser
     model_server.script = [call("perception__measure", {"question": "How much free space is ahead?"}),
                            call("planner__move", {"action": "right", "count": 2}),
                            call("done", {})]
-    with TaskEvents(session, network.keys) as events:
+    with TaskEvents(session, network.keys, network.settings()) as events:
         task = await client.call("brain/submit", {"instruction": "Turn right and stop.",
                                                   "options": {"dialect": "tools"}}, timeout=10)
         done = await wait_task(client, task["task_id"])

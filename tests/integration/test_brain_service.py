@@ -46,7 +46,7 @@ async def test_the_oracle_brain_completes_episodes(client: SkillClient, episodes
                                                    network: Network) -> None:
     _, eps = episodes
     successes = 0
-    with TaskEvents(session, network.keys) as events:
+    with TaskEvents(session, network.keys, network.settings()) as events:
         for episode in eps:
             await client.call("sim/reset", {"episode_id": episode.episode_id}, timeout=20)
             task = await client.call("brain/submit", {"instruction": episode.instruction.instruction_text,
@@ -67,7 +67,7 @@ async def test_the_oracle_brain_completes_episodes(client: SkillClient, episodes
 async def test_the_rules_brain_looks_around_and_explores(client: SkillClient, episodes, session: zenoh.Session,
                                                         network: Network) -> None:
     _, eps = episodes
-    with TaskEvents(session, network.keys) as events:
+    with TaskEvents(session, network.keys, network.settings()) as events:
         await client.call("sim/reset", {"episode_id": eps[0].episode_id}, timeout=20)
         task = await client.call("brain/submit", {"instruction": eps[0].instruction.instruction_text,
                                                   "options": {"backend": "rules", "max_steps": 120}}, timeout=10)

@@ -33,7 +33,7 @@ pytestmark = pytest.mark.usefixtures("stack")
 async def test_a_task_runs_decisions_with_the_tiny_model(client: SkillClient, session: zenoh.Session,
                                                          network: Network) -> None:
     await client.call("sim/reset", {"scene_id": "apt1-000002"}, timeout=20)
-    with TaskEvents(session, network.keys) as events:
+    with TaskEvents(session, network.keys, network.settings()) as events:
         task = await client.call("brain/submit", {"instruction": "Walk past the sofa and stop by the plant."},
                                  timeout=10)
         done = await wait_task(client, task["task_id"])

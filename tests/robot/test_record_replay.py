@@ -31,7 +31,7 @@ def _decisions(events: list, task_id: str) -> list[tuple[str, str]]:
 
 async def _run_task(client: SkillClient, session: zenoh.Session, network: Network, instruction: str,
                     episode_id: str) -> tuple[dict, list[tuple[str, str]]]:
-    with TaskEvents(session, network.keys) as events:
+    with TaskEvents(session, network.keys, network.settings()) as events:
         task = await client.call("brain/submit", {"instruction": instruction, "episode_id": episode_id,
                                                   "options": {"max_steps": MAX_STEPS}}, timeout=10)
         done = await wait_task(client, task["task_id"], timeout=240)
