@@ -94,38 +94,36 @@ async def wait_task(client, task_id: str, timeout: float = 120.0) -> dict:  # no
 class TaskEvents:
     """Collects every task event of a robot while in use: ``with TaskEvents(session, keys, settings) as events:``.
 
-    ``settings`` reach the same router: a second session there puts a probe on a task-event key until the
-    collector has it, so the subscription is known to the router before the test publishes anything (a
-    put that reaches the router first is dropped). Probes are not collected.
+    ``settings`` reach the same router. Before any event can be missed, a second session there puts on a
+    probe key until a probe subscriber of this session, declared after the events subscriber, has it: the
+    router takes one session's declarations in order, so the events subscription is known there too (a put
+    that reaches the router before a subscription is dropped). The probe key is outside the task events,
+    so no service sees it.
     """
 
     def __init__(self, session, keys, settings) -> None:  # noqa: ANN001 - zenoh.Session, Keys, ZenohSettings
         self.session, self.keys, self.settings = session, keys, settings
         self.events: list = []
-        self.probe = f"probe-{os.getpid()}-{time.monotonic_ns()}"
         self.probed = False
 
-    def _collect(self, sample) -> None:  # noqa: ANN001 - zenoh.Sample
-        from agentvln.shared.contracts.brain import TaskEvent
-
-        if str(sample.key_expr) == self.keys.task_event(self.probe):
-            self.probed = True
-            return
-        self.events.append(TaskEvent.model_validate_json(sample.payload.to_bytes()))
-
     def __enter__(self) -> list:
+        from agentvln.shared.contracts.brain import TaskEvent
         from agentvln.shared.zenoh_session import open_session
 
-        self._sub = self.session.declare_subscriber(self.keys.all_task_events, self._collect)
+        self._sub = self.session.declare_subscriber(
+            self.keys.all_task_events, lambda s: self.events.append(TaskEvent.model_validate_json(s.payload.to_bytes())))
+        key = f"{self.keys.prefix}/test-probe/{os.getpid()}-{time.monotonic_ns()}"
+        probe = self.session.declare_subscriber(key, lambda s: setattr(self, "probed", True))
         other = open_session(self.settings)
         try:
             def probed() -> bool:
-                other.put(self.keys.task_event(self.probe), b"{}")
+                other.put(key, b"")
                 return self.probed
 
             wait_for(probed, 30, "the task-event subscription to reach the router", interval=0.05)
         finally:
             other.close()
+            probe.undeclare()
         return self.events
 
     def __exit__(self, *exc: object) -> None:
