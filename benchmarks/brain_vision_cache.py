@@ -99,8 +99,10 @@ def decisions(n: int) -> list[Any]:
     return out
 
 
-def run(kind: str, reps: int, first_token: bool = False) -> dict[str, Any]:
-    """The four cases on one model; ``first_token``: stop after one new token (prepare + prefill only)."""
+def run(kind: str, reps: int, first_token: bool = False, history_max_pixels: int | None = 128 * 28 * 28
+        ) -> dict[str, Any]:
+    """The four cases on one model; ``first_token``: stop after one new token (prepare + prefill only);
+    ``history_max_pixels`` None: history frames at their own size (the official default)."""
     import torch
 
     from agentvln.services.brain.backends.transformers_vlm import TransformersPolicy
@@ -111,8 +113,7 @@ def run(kind: str, reps: int, first_token: bool = False) -> dict[str, Any]:
         max_new, extra = 1, {}
     for key, value in extra.items():  # forced lengths: the policy's generate passes only max_new_tokens
         setattr(model.generation_config, key, value)
-    # the budgets the documented figures were measured at (the official default shows history at full size)
-    budgets = InputBudgets(history_max_pixels=128 * 28 * 28, current_max_pixels=640 * 480)
+    budgets = InputBudgets(history_max_pixels=history_max_pixels, current_max_pixels=640 * 480)
     cached = TransformersPolicy.from_loaded(model, processor, "cpu", max_new_tokens=max_new, budgets=budgets)
     plain = TransformersPolicy.from_loaded(model, processor, "cpu", max_new_tokens=max_new, budgets=budgets,
                                            vision_cache_frames=0)
@@ -160,6 +161,8 @@ def main() -> None:
     parser.add_argument("--model", choices=("tiny", "wide", "both"), default="both")
     parser.add_argument("--reps", type=int, default=5)
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    parser.add_argument("--history-max-pixels", type=int, default=128 * 28 * 28,
+                        help="a history frame's pixel budget (0: its own size, the official default)")
     args = parser.parse_args()
     import logging
     import os
@@ -172,10 +175,11 @@ def main() -> None:
     logging.disable(logging.INFO)  # the policy's per-call log line
     runs = {"tiny": [("tiny", False), ("tiny", True)], "wide": [("wide", False)]}
     for kind, first_token in [r for k in (("tiny", "wide") if args.model == "both" else (args.model,)) for r in runs[k]]:
-        r = run(kind, args.reps, first_token)
+        r = run(kind, args.reps, first_token, args.history_max_pixels or None)
         print(f"\n{kind}{' (first token only)' if first_token else ''}: ViT {r['vit_params'] / 1e6:.1f} M + LLM "
               f"{r['llm_params'] / 1e6:.1f} M parameters, {r['visual_tokens']} visual tokens, {r['new_tokens']} new "
-              f"tokens, {r['threads']} threads, median of {args.reps}; load average {os.getloadavg()[0]:.1f}")
+              f"tokens, {r['threads']} threads, history frames at {args.history_max_pixels or 'their own'} pixels, median "
+              f"of {args.reps}; load average {os.getloadavg()[0]:.1f}")
         print(f"{'case':8} {'encoded':>7} {'wall ms':>9} {'prepare':>9} {'generate':>9} {'cpu ms':>9}  "
               "off / case (wall, cpu)")
         for case in CASES:
