@@ -111,6 +111,7 @@ def record(
     if done.returncode != 0:
         fail(f"the expert run failed (exit {done.returncode}); its logs are under {out / 'expert'}", code=1)
     succeeded = successful_episodes(out / "expert" / "results.json")
+    successes = sum(succeeded.values())
     n = kept = 0
     try:
         with (out / "train.jsonl").open("w") as fh:
@@ -125,10 +126,10 @@ def record(
         fail(str(exc), code=1)
     (out / "recording.json").write_text(json.dumps({"episodes": str(episodes), "map_source": map_source,
                                                     "environment": settings, "episodes_kept": kept,
-                                                    "expert_sr": sum(succeeded.values()) / max(1, len(succeeded))},
+                                                    "expert_sr": successes / max(1, len(succeeded))},
                                                    indent=1))
     err_console.print(f"wrote {n} samples of {kept} episodes to {out}/train.jsonl (expert SR "
-                      f"{sum(succeeded.values())}/{len(succeeded)})")
+                      f"{successes}/{len(succeeded)})")
 
 
 @app.command()

@@ -19,12 +19,16 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from typing import TypeVar
+
 from pydantic import BaseModel, ValidationError
 
 from agentvln.services.brain.dialects.agentvln import parse
 from agentvln.shared.model_input import ModelInput, chat_messages
 
-MODES = {"stop": "stop", "waypoint": "waypoint", "target": "target", "actions": "actions"}
+SAMPLE_KINDS = frozenset({"stop", "waypoint", "target", "actions"})
+"""The parsed kinds a label may have (its sample's ``mode``): the official grammar's four forms."""
+ModelT = TypeVar("ModelT", bound=BaseModel)
 
 
 class RecordedTask(BaseModel):
@@ -33,6 +37,19 @@ class RecordedTask(BaseModel):
     task_id: str
     episode_id: str | None = None
     instruction: str
+
+    @property
+    def episode(self) -> str:
+        """What the samples are named and kept by: the episode, or the task for a task that named none."""
+        return self.episode_id or self.task_id
+
+
+def _read(model: type[ModelT], path: Path, what: str) -> ModelT:
+    """``path`` as ``model``, or a ValueError naming the file and the first problem."""
+    try:
+        return model.model_validate_json(path.read_text())
+    except ValidationError as exc:
+        raise ValueError(f"{path}: not a recorded {what}: {exc.errors()[0]['msg']}") from None
 
 
 def recorded_tasks(recordings: Path) -> list[tuple[Path, RecordedTask]]:
@@ -45,11 +62,8 @@ def recorded_tasks(recordings: Path) -> list[tuple[Path, RecordedTask]]:
         path = folder / "task.json"
         if not path.exists():
             continue
-        try:
-            task = RecordedTask.model_validate_json(path.read_text())
-        except ValidationError as exc:
-            raise ValueError(f"{path}: not a recorded task: {exc.errors()[0]['msg']}") from None
-        key, stamp = task.episode_id or task.task_id, path.stat().st_mtime
+        task = _read(RecordedTask, path, "task")
+        key, stamp = task.episode, path.stat().st_mtime
         if key not in newest or stamp >= newest[key][0]:
             newest[key] = (stamp, folder, task)
     return sorted(((folder, task) for _, folder, task in newest.values()), key=lambda t: t[0].name)
@@ -60,25 +74,22 @@ def samples_of(folder: Path, task: RecordedTask, out: Path) -> Iterator[dict[str
 
     A decision without its answer (the run was cut off) ends the task's samples; a tools-dialect
     recording is refused (its samples come from ``agentvln dataset export --dialect tools``)."""
-    episode = task.episode_id or task.task_id
+    episode = task.episode
     for path in sorted(folder.glob("decision_[0-9][0-9][0-9][0-9].json")):
         answer_path = path.with_suffix(".output.txt")
         if not answer_path.exists():
             return
-        try:
-            inp = ModelInput.model_validate_json(path.read_text())
-        except ValidationError as exc:
-            raise ValueError(f"{path}: not a recorded model input: {exc.errors()[0]['msg']}") from None
+        inp = _read(ModelInput, path, "model input")
         if inp.dialect != "agentvln":
             raise ValueError(f"{path}: a {inp.dialect} recording; only the agentvln dialect's are samples here")
         answer = answer_path.read_text()
         parsed = parse(answer)
-        if parsed.kind not in MODES:
+        if parsed.kind not in SAMPLE_KINDS:
             raise ValueError(f"{answer_path}: the expert's answer {answer[:80]!r} is not in the official grammar")
         moved = inp.model_copy(update={"history": [_copy(folder, ref, out, episode) for ref in inp.history],
                                        "current": _copy(folder, inp.current, out, episode)})
         decision = int(path.stem.split("_")[1])
-        yield {"id": f"{episode}/{decision}", "mode": MODES[parsed.kind], "episode_id": episode,
+        yield {"id": f"{episode}/{decision}", "mode": parsed.kind, "episode_id": episode,
                "messages": chat_messages(moved.prompt, moved.frames, moved.system, answer),
                "model_input": moved.model_dump(exclude_none=True)}
 

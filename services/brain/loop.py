@@ -282,8 +282,7 @@ class Runner:
         """The policy's text for the recorded input (``<stem>.output.txt``) and, once, ``task.json`` (the task's
         id, episode and instruction): with them a recording is a training sample (``agentvln dataset record``)."""
         folder, name = self._recording(round_)
-        task = self.task.model_dump_json(include={"task_id", "episode_id", "instruction"}, indent=1)
-        await asyncio.to_thread(_write_output, folder, name, raw, task)
+        await asyncio.to_thread(_write_output, folder, name, raw, self.task)
 
     async def _answer(self, question: Question) -> str:
         """A QD-PCoT question answered in words; a pixel in it refers to this decision's frame."""
@@ -371,11 +370,12 @@ def _write_recording(folder: Path, name: str, inp: ModelInput, frames: list[tupl
     (folder / f"{name}.json").write_text(inp.model_dump_json(indent=1))
 
 
-def _write_output(folder: Path, name: str, raw: str, task: str) -> None:
+def _write_output(folder: Path, name: str, raw: str, task: Task) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     (folder / f"{name}.output.txt").write_text(raw)
-    if not (folder / "task.json").exists():
-        (folder / "task.json").write_text(task)
+    if not (folder / "task.json").exists():  # written once, at the task's first answer
+        (folder / "task.json").write_text(task.model_dump_json(include={"task_id", "episode_id", "instruction"},
+                                                               indent=1))
 
 
 def _planar_pose(frame: CameraView) -> PlanarPose:
